@@ -1,0 +1,1 @@
+"""earnet-jax: EAR-Net absolute rotation estimation in JAX/Flax."""

@@ -1,0 +1,291 @@
+"""SO(3) geometry: exp/log, Euler angles, angle bins, projection, means, alignment.
+
+Conventions (see README): absolute rotations are world-to-camera, relative
+rotation of edge (i, j) is `R_ij = R_j R_i^T`, Euler angles are stored as
+`(yaw, pitch, roll)` with `R = Rz(yaw) Ry(pitch) Rx(roll)` (scipy
+`Rotation.from_euler('ZYX', angles)`). Every function takes arbitrary leading
+batch dimensions `...`, is jittable and vmappable, and has finite gradients.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+# Below this squared angle, exp/log switch to Taylor series.
+_SMALL_ANGLE_SQ = 1e-6
+# Above pi minus this, log uses the symmetric part (sin(theta) ~ 0 there).
+_NEAR_PI = 0.1
+
+
+def hat(v):
+    """Skew-symmetric matrix of a 3-vector. `[..., 3] -> [..., 3, 3]`."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = jnp.zeros_like(x)
+    return jnp.stack(
+        [
+            jnp.stack([zero, -z, y], -1),
+            jnp.stack([z, zero, -x], -1),
+            jnp.stack([-y, x, zero], -1),
+        ],
+        -2,
+    )
+
+
+def vee(m):
+    """Inverse of `hat` (of the skew part). `[..., 3, 3] -> [..., 3]`."""
+    return 0.5 * jnp.stack(
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+        -1,
+    )
+
+
+def _safe_where(cond, x):
+    """`x` where `cond`, else 1: keeps a branch's gradient finite where it is unused."""
+    return jnp.where(cond, x, jnp.ones_like(x))
+
+
+def exp_so3(v):
+    """Rodrigues' formula. `[..., 3]` axis-angle -> `[..., 3, 3]` rotation."""
+    theta_sq = jnp.sum(v * v, -1)
+    small = theta_sq < _SMALL_ANGLE_SQ
+    theta = jnp.sqrt(_safe_where(~small, theta_sq))
+    a = jnp.where(small, 1.0 - theta_sq / 6.0 + theta_sq**2 / 120.0, jnp.sin(theta) / theta)
+    b = jnp.where(
+        small,
+        0.5 - theta_sq / 24.0 + theta_sq**2 / 720.0,
+        (1.0 - jnp.cos(theta)) / _safe_where(~small, theta_sq),
+    )
+    k = hat(v)
+    eye = jnp.eye(3, dtype=v.dtype)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def log_so3(r):
+    """Axis-angle of a rotation, angle in [0, pi]. `[..., 3, 3] -> [..., 3]`.
+
+    Three branches: Taylor series near 0, `theta / sin(theta)` in between,
+    and the symmetric part `(R + R^T) / 2 - cos(theta) I = (1 - cos) a a^T`
+    near pi where `sin(theta)` carries no precision.
+    """
+    w = vee(r)  # sin(theta) * axis
+    s_sq = jnp.sum(w * w, -1)
+    cos = 0.5 * (jnp.trace(r, axis1=-2, axis2=-1) - 1.0)
+    cos = jnp.clip(cos, -1.0, 1.0)
+    small = (s_sq < _SMALL_ANGLE_SQ) & (cos > 0)
+    near_pi = cos < math.cos(math.pi - _NEAR_PI)
+    mid = ~small & ~near_pi
+
+    # theta / sin(theta) as a series in s = sin(theta): 1 + s^2/6 + 3 s^4/40.
+    v_small = w * (1.0 + s_sq / 6.0 + 3.0 * s_sq**2 / 40.0)[..., None]
+
+    s = jnp.sqrt(_safe_where(mid, s_sq))
+    theta_mid = jnp.arctan2(s, cos)
+    v_mid = w * (theta_mid / s)[..., None]
+
+    sym = 0.5 * (r + jnp.swapaxes(r, -1, -2)) - cos[..., None, None] * jnp.eye(3, dtype=r.dtype)
+    diag = jnp.diagonal(sym, axis1=-2, axis2=-1)
+    k = jnp.argmax(diag, -1)
+    col = jnp.take_along_axis(sym, k[..., None, None], -1)[..., 0]  # [..., 3]
+    col_norm = jnp.sqrt(_safe_where(near_pi, jnp.sum(col * col, -1)))
+    axis = col / col_norm[..., None]
+    sin_along_axis = jnp.sum(axis * w, -1)
+    sign = jnp.where(sin_along_axis < 0, -1.0, 1.0)
+    theta_pi = jnp.arctan2(jnp.abs(sin_along_axis), cos)
+    v_pi = axis * (sign * theta_pi)[..., None]
+
+    return jnp.where(small[..., None], v_small, jnp.where(near_pi[..., None], v_pi, v_mid))
+
+
+def geodesic_angle(r1, r2):
+    """Angle of `r1^T r2` in radians, in [0, pi]. `[..., 3, 3] x 2 -> [...]`.
+
+    Computed as atan2(|sin|, cos), which is accurate at 0 and pi, unlike arccos.
+    """
+    d = jnp.swapaxes(r1, -1, -2) @ r2
+    w = vee(d)
+    s_sq = jnp.sum(w * w, -1)
+    nonzero = s_sq > 0
+    s = jnp.where(nonzero, jnp.sqrt(_safe_where(nonzero, s_sq)), 0.0)
+    cos = 0.5 * (jnp.trace(d, axis1=-2, axis2=-1) - 1.0)
+    return jnp.arctan2(s, cos)
+
+
+def euler_to_matrix(angles):
+    """`(yaw, pitch, roll)` `[..., 3]` -> `Rz(yaw) Ry(pitch) Rx(roll)` `[..., 3, 3]`."""
+    cy, cp, cr = (jnp.cos(angles[..., i]) for i in range(3))
+    sy, sp, sr = (jnp.sin(angles[..., i]) for i in range(3))
+    return jnp.stack(
+        [
+            jnp.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+            jnp.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+            jnp.stack([-sp, cp * sr, cp * cr], -1),
+        ],
+        -2,
+    )
+
+
+def matrix_to_euler(r):
+    """Inverse of `euler_to_matrix`: yaw, roll in [-pi, pi), pitch in [-pi/2, pi/2]."""
+    yaw = jnp.arctan2(r[..., 1, 0], r[..., 0, 0])
+    pitch = jnp.arctan2(-r[..., 2, 0], jnp.hypot(r[..., 0, 0], r[..., 1, 0]))
+    roll = jnp.arctan2(r[..., 2, 1], r[..., 2, 2])
+    return jnp.stack([yaw, pitch, roll], -1)
+
+
+def bin_centers(num_bins=360):
+    """Bin centres over [-pi, pi): `-pi + (k + 0.5) 2 pi / B`. `[B]`."""
+    return -math.pi + (jnp.arange(num_bins) + 0.5) * (2 * math.pi / num_bins)
+
+
+def angle_to_bin(angle, num_bins=360):
+    """Index of the bin holding each angle (wrapped into [-pi, pi)). `[...] -> [...] int32`."""
+    frac = jnp.mod(angle + math.pi, 2 * math.pi) / (2 * math.pi)
+    return jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
+
+
+def one_hot_bins(angle, num_bins=360):
+    """One-hot bin targets. `[...] -> [..., B]`."""
+    return jax.nn.one_hot(angle_to_bin(angle, num_bins), num_bins)
+
+
+def soft_bins(angle, num_bins=360, sigma=math.radians(2.0)):
+    """Wrapped-Gaussian bin targets of width `sigma` (radians). `[...] -> [..., B]`."""
+    diff = bin_centers(num_bins) - angle[..., None]
+    diff = jnp.mod(diff + math.pi, 2 * math.pi) - math.pi
+    return jax.nn.softmax(-0.5 * (diff / sigma) ** 2, -1)
+
+
+def expected_angle(logits, circular=False):
+    """Decodes bin logits `[..., B]` to angles `[...]` (paper Eq. 2).
+
+    `circular=False` is the paper's expectation over bin centres; `circular=True`
+    takes atan2 of the expected sine and cosine, which has no wrap-around bias.
+    """
+    probs = jax.nn.softmax(logits, -1)
+    centers = bin_centers(logits.shape[-1]).astype(probs.dtype)
+    if circular:
+        return jnp.arctan2(probs @ jnp.sin(centers), probs @ jnp.cos(centers))
+    return probs @ centers
+
+
+@jax.custom_jvp
+def project_to_so3(m):
+    """Nearest rotation in Frobenius norm (SVD with det correction). `[..., 3, 3]`.
+
+    The derivative is the polar factor's closed form, whose denominators are
+    sums (not differences) of singular values: finite when singular values
+    coincide, as for a sum of identical rotations.
+    """
+    return _project_and_factors(m)[0]
+
+
+def _project_and_factors(m):
+    u, s, vt = jnp.linalg.svd(m)
+    det = jnp.linalg.det(u @ vt)
+    d = jnp.concatenate([jnp.ones_like(s[..., :2]), jnp.sign(det)[..., None]], -1)
+    d = jnp.where(d == 0, 1.0, d)
+    r = (u * d[..., None, :]) @ vt
+    return r, s * d, vt
+
+
+@project_to_so3.defjvp
+def _project_to_so3_jvp(primals, tangents):
+    (m,), (dm,) = primals, tangents
+    r, signed_s, vt = _project_and_factors(m)
+    v = jnp.swapaxes(vt, -1, -2)
+    rt_dm = jnp.swapaxes(r, -1, -2) @ dm
+    a = vt @ (rt_dm - jnp.swapaxes(rt_dm, -1, -2)) @ v
+    denom = signed_s[..., :, None] + signed_s[..., None, :]
+    denom = jnp.where(jnp.abs(denom) < 1e-9, 1e-9, denom)
+    omega = v @ (a / denom) @ vt
+    return r, r @ omega
+
+
+def chordal_mean(rotations, weights=None):
+    """Weighted chordal L2 mean: `project(sum_i w_i R_i)`. `[..., N, 3, 3] -> [..., 3, 3]`."""
+    if weights is None:
+        total = jnp.sum(rotations, -3)
+    else:
+        total = jnp.sum(weights[..., None, None] * rotations, -3)
+    return project_to_so3(total)
+
+
+def matrix_to_quaternion(r):
+    """Unit quaternion `(w, x, y, z)` with w >= 0 (Shepperd's method). `[..., 3, 3] -> [..., 4]`."""
+    tr = jnp.trace(r, axis1=-2, axis2=-1)
+    d = jnp.diagonal(r, axis1=-2, axis2=-1)
+    # 4 q_k^2 for k = w, x, y, z; pick the largest to divide by.
+    four_sq = jnp.stack([1 + tr, 1 + 2 * d[..., 0] - tr, 1 + 2 * d[..., 1] - tr,
+                         1 + 2 * d[..., 2] - tr], -1)
+    w = vee(r) * 2  # (R21 - R12, R02 - R20, R10 - R01)
+    sym = jnp.stack([r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0],
+                     r[..., 1, 2] + r[..., 2, 1]], -1)
+    cands = jnp.stack(
+        [
+            jnp.stack([four_sq[..., 0], w[..., 0], w[..., 1], w[..., 2]], -1),
+            jnp.stack([w[..., 0], four_sq[..., 1], sym[..., 0], sym[..., 1]], -1),
+            jnp.stack([w[..., 1], sym[..., 0], four_sq[..., 2], sym[..., 2]], -1),
+            jnp.stack([w[..., 2], sym[..., 1], sym[..., 2], four_sq[..., 3]], -1),
+        ],
+        -2,
+    )
+    k = jnp.argmax(four_sq, -1)
+    q = jnp.take_along_axis(cands, k[..., None, None], -2)[..., 0, :]
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    return q * jnp.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def quaternion_to_matrix(q):
+    """Unit quaternion `(w, x, y, z)` `[..., 4]` -> rotation `[..., 3, 3]`."""
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = (q[..., i] for i in range(4))
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def quaternion_mean(rotations, weights=None):
+    """Markley's quaternion average: top eigenvector of `sum_i w_i q_i q_i^T`.
+
+    `[..., N, 3, 3] -> [..., 3, 3]`. Forward use only: the eigendecomposition's
+    gradient is undefined when the other three eigenvalues coincide (all
+    inputs equal). For gradients use `chordal_mean`.
+    """
+    q = matrix_to_quaternion(rotations)
+    if weights is not None:
+        q = q * jnp.sqrt(weights)[..., None]
+    a = jnp.swapaxes(q, -1, -2) @ q
+    _, vecs = jnp.linalg.eigh(a)
+    return quaternion_to_matrix(vecs[..., -1])
+
+
+def align_rotations(pred, gt):
+    """Gauge alignment `S* = argmin_S sum_i ||S - R_i^T R^_i||_F^2` (paper Eq. 9).
+
+    pred, gt: `[..., N, 3, 3]` world-to-camera rotations. Returns `S*`
+    `[..., 3, 3]` with `pred @ S* ~ gt`.
+    """
+    return chordal_mean(jnp.swapaxes(pred, -1, -2) @ gt)
+
+
+def aligned_errors(pred, gt):
+    """Per-camera angular error after gauge alignment, radians. `[..., N, 3, 3] -> [..., N]`."""
+    s = align_rotations(pred, gt)
+    return geodesic_angle(pred @ s[..., None, :, :], gt)
+
+
+def relative_rotations(rotations, i, j):
+    """`R_ij = R_j R_i^T` for index arrays i, j. `[..., N, 3, 3] -> [..., E, 3, 3]`."""
+    return rotations[..., j, :, :] @ jnp.swapaxes(rotations[..., i, :, :], -1, -2)
+
+
+def random_rotations(key, shape, dtype=jnp.float32):
+    """Uniformly distributed rotations `[*shape, 3, 3]` (normalised Gaussian quaternions)."""
+    q = jax.random.normal(key, (*shape, 4), dtype)
+    return quaternion_to_matrix(q)
