@@ -149,8 +149,9 @@ def one_hot_bins(angle, num_bins=360):
     return jax.nn.one_hot(angle_to_bin(angle, num_bins), num_bins)
 
 
-def soft_bins(angle, num_bins=360, sigma=math.radians(2.0)):
-    """Wrapped-Gaussian bin targets of width `sigma` (radians). `[...] -> [..., B]`."""
+def soft_bins(angle, num_bins=360, sigma_deg=2.0):
+    """Wrapped-Gaussian bin targets of width `sigma_deg`. `[...] -> [..., B]`."""
+    sigma = math.radians(sigma_deg)
     diff = bin_centers(num_bins) - angle[..., None]
     diff = jnp.mod(diff + math.pi, 2 * math.pi) - math.pi
     return jax.nn.softmax(-0.5 * (diff / sigma) ** 2, -1)
