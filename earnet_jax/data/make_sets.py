@@ -1,0 +1,167 @@
+"""Samples image sets of every scan of a split and writes the index file.
+
+    python -m earnet_jax.data.make_sets --dataset scannet --root DIR --split train \
+        --out sets.npz [--frame_range 0:500] [--frame_step 10] [--sets_per_scan 150] \
+        [--overlap_min 0.4 --overlap_max 0.8] [--num_outliers 0] [--seed 0]
+
+Index file (npz, no pickles; `load_index` reads it), with S sets of N images
+(N = set_size + num_outliers):
+    scan        `[S]` str      scan id
+    frame_ids   `[S, N]` int   frame numbers
+    image_paths `[S, N]` str   absolute image paths
+    rotations   `[S, N, 3, 3]` float64 absolute rotations, world-to-camera
+    outlier     `[S, N]` bool  True for the appended other-scan images
+    overlaps    `[S, set_size, set_size]` float32 symmetric overlap of the inliers
+    meta        JSON string: arguments, per-scan set counts, skipped frames, missing scans
+"""
+
+import json
+import logging
+import pathlib
+import time
+import zlib
+
+import numpy as np
+from absl import app, flags
+
+from earnet_jax.data import overlap as overlap_lib
+from earnet_jax.data import sampling
+
+log = logging.getLogger(__name__)
+
+
+def read_split(dataset, root, split, frame_range=None):
+    """Dispatches to the dataset's reader: `(scans, missing)`."""
+    if dataset in ("scannet", "synthetic"):
+        from earnet_jax.data import scannet as reader
+    elif dataset == "7scenes":
+        from earnet_jax.data import seven_scenes as reader
+    elif dataset == "dtu":
+        from earnet_jax.data import dtu as reader
+    else:
+        raise ValueError(f"unknown dataset {dataset!r} (scannet, synthetic, 7scenes, dtu)")
+    return reader.read_split(root, split, frame_range)
+
+
+def _scan_seed(seed, scan_id):
+    # Stable per-scan stream: adding or removing scans leaves the others' sets unchanged.
+    return np.random.default_rng([seed, zlib.crc32(scan_id.encode())])
+
+
+def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap_range=(0.4, 0.8),
+                seed=0, frame_range=None, frame_step=1, num_outliers=0, grid_width=40,
+                rel_tol=0.1):
+    """Samples `sets_per_scan` sets per scan and writes the index. Returns `out`.
+
+    frame_range: `(a, b)`, frame numbers a <= k < b; frame_step: keep every
+    k-th readable frame (ScanNet at 30 fps is very redundant: 10 is typical).
+    num_outliers: images appended from other scans (corrupted sets, 0..10).
+    Deterministic from `seed`.
+    """
+    start = time.perf_counter()
+    scans, missing = read_split(dataset, root, split, frame_range)
+    for s in scans:
+        s.frames = s.frames[::frame_step]
+    per_scan, sets = {}, []
+    for scan_idx, scan in enumerate(scans):
+        if len(scan.frames) < set_size:
+            per_scan[scan.scan_id] = 0
+            log.warning("%s: only %d frames, no sets", scan.scan_id, len(scan.frames))
+            continue
+        clouds = overlap_lib.frame_clouds(scan, grid_width)
+        matrix = overlap_lib.overlap_matrix(clouds, rel_tol)
+        chosen = sampling.sample_sets(matrix, sets_per_scan, set_size, overlap_range,
+                                      _scan_seed(seed, scan.scan_id))
+        per_scan[scan.scan_id] = len(chosen)
+        if len(chosen) < sets_per_scan:
+            log.warning("%s: only %d of %d sets found", scan.scan_id, len(chosen), sets_per_scan)
+        for row in chosen:
+            sets.append((scan_idx, row, matrix[np.ix_(row, row)]))
+    sizes = [len(s.frames) for s in scans]
+    n = set_size + num_outliers
+    num = len(sets)
+    scan_col = np.array([scans[s].scan_id for s, _, _ in sets], dtype=str)
+    frame_ids = np.zeros((num, n), np.int64)
+    paths = np.empty((num, n), dtype=object)
+    rotations = np.zeros((num, n, 3, 3))
+    outlier = np.zeros((num, n), bool)
+    overlaps = np.zeros((num, set_size, set_size), np.float32)
+    for k, (scan_idx, row, ov) in enumerate(sets):
+        members = [(scan_idx, r) for r in row]
+        if num_outliers:
+            picks = sampling.outlier_frames(np.random.default_rng([seed, 1, k]), sizes,
+                                            scan_idx, num_outliers)
+            members += [tuple(p) for p in picks]
+            outlier[k, set_size:] = True
+        for m, (s, r) in enumerate(members):
+            fr = scans[s].frames[r]
+            frame_ids[k, m] = fr.frame_id
+            paths[k, m] = str(pathlib.Path(fr.image_path).resolve())
+            rotations[k, m] = fr.rotation
+        overlaps[k] = ov
+    meta = {
+        "dataset": dataset, "root": str(root), "split": split, "set_size": set_size,
+        "num_outliers": num_outliers, "overlap_range": list(overlap_range), "seed": seed,
+        "frame_range": list(frame_range) if frame_range else None, "frame_step": frame_step,
+        "rel_tol": rel_tol, "grid_width": grid_width, "sets_per_scan": per_scan,
+        "skipped_frames": {s.scan_id: s.skip_counts() for s in scans if s.skipped},
+        "missing_scans": missing,
+    }
+    out = pathlib.Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "wb") as f:
+        np.savez(f, scan=scan_col, frame_ids=frame_ids,
+                 image_paths=paths.astype(str).reshape(num, n), rotations=rotations,
+                 outlier=outlier, overlaps=overlaps, meta=np.array(json.dumps(meta)))
+    log.info("%s: %d sets from %d scans in %.1f s", out, num, len(scans),
+             time.perf_counter() - start)
+    return out
+
+
+def load_index(path):
+    """Reads an index (or prepared index) file into a dict of arrays; `meta` is a dict."""
+    with np.load(path, allow_pickle=False) as z:
+        index = {k: z[k] for k in z.files}
+    index["meta"] = json.loads(str(index["meta"]))
+    return index
+
+
+def _parse_range(text):
+    if not text:
+        return None
+    a, b = text.split(":")
+    return int(a), int(b)
+
+
+def main(argv):
+    del argv
+    cfg = flags.FLAGS
+    logging.basicConfig(level=logging.INFO)
+    out = build_index(cfg.dataset, cfg.root, cfg.split, cfg.out,
+                      sets_per_scan=cfg.sets_per_scan, set_size=cfg.set_size,
+                      overlap_range=(cfg.overlap_min, cfg.overlap_max), seed=cfg.seed,
+                      frame_range=_parse_range(cfg.frame_range), frame_step=cfg.frame_step,
+                      num_outliers=cfg.num_outliers)
+    index = load_index(out)
+    print(f"wrote {len(index['scan'])} sets to {out}; per scan: {index['meta']['sets_per_scan']}")
+
+
+def _define_flags():
+    """CLI flags, defined only when run as a script (other CLIs share names)."""
+    flags.DEFINE_enum("dataset", "scannet", ["scannet", "synthetic", "7scenes", "dtu"], "Layout.")
+    flags.DEFINE_string("root", None, "Dataset root.", required=True)
+    flags.DEFINE_string("split", "train", "Split name (scannet: train/val/test/trainval).")
+    flags.DEFINE_string("out", None, "Output index file (.npz).", required=True)
+    flags.DEFINE_string("frame_range", "", "a:b, frame numbers a <= k < b.")
+    flags.DEFINE_integer("frame_step", 1, "Keep every k-th frame.")
+    flags.DEFINE_integer("sets_per_scan", 150, "Sets per scan (paper: 150 train, 15 test).")
+    flags.DEFINE_integer("set_size", 7, "Images per set.")
+    flags.DEFINE_float("overlap_min", 0.4, "Lowest pairwise overlap (low-overlap setup: 0.1).")
+    flags.DEFINE_float("overlap_max", 0.8, "Highest pairwise overlap (low-overlap setup: 0.2).")
+    flags.DEFINE_integer("num_outliers", 0, "Images appended from other scans (0..10).")
+    flags.DEFINE_integer("seed", 0, "Random seed.")
+
+
+if __name__ == "__main__":
+    _define_flags()
+    app.run(main)

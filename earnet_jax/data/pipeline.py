@@ -1,0 +1,139 @@
+"""Grain input pipeline over an index file (raw from make_sets, or prepared).
+
+    ds = make_dataset("prepared_256.npz", image_size=256, batch_size=8, seed=0, train=True)
+    it = iter(ds)
+    batch = next(it)   # images [B, N, H, W, 3] float32 (ImageNet-normalised),
+                       # rotations [B, N, 3, 3] float32 world-to-camera ground truth,
+                       # outlier [B, N] bool (only for corrupted-set indices)
+    state = it.get_state()   # JSON-able; it.set_state(state) resumes exactly
+
+Order of operations: source -> (train: global shuffle + repeat) -> shard
+`[process_index::process_count]` -> per-example random map (pair choice,
+decode, colour jitter, normalise) -> batch -> optional worker processes.
+Every random choice comes from Grain's per-element seeds derived from `seed`,
+so the stream is the same for any num_workers and resumes exactly.
+
+train=False: no shuffle, no jitter, one pass in index order, and the last
+batch is kept even when smaller than batch_size (drop_remainder=False): eval
+code must not assume a fixed batch size.
+"""
+
+import pathlib
+
+import grain
+import jax
+import numpy as np
+
+from earnet_jax.data.make_sets import load_index
+from earnet_jax.data.prepare import load_image
+from earnet_jax.normalization import normalize_images
+
+# Colour jitter ranges (multiplicative factors), drawn once per set.
+BRIGHTNESS = 0.25
+CONTRAST = 0.25
+SATURATION = 0.25
+
+
+class SetSource(grain.sources.RandomAccessDataSource):
+    """Random access to the image sets of an index file.
+
+    Element: dict(images uint8 `[N, S, S, 3]`, rotations float32 `[N, 3, 3]`,
+    outlier bool `[N]`). A prepared index reads its memory-mapped array
+    (opened lazily, so the source pickles cheaply into worker processes); a
+    raw index decodes and resizes with OpenCV on access.
+    """
+
+    def __init__(self, index_file, image_size):
+        index = load_index(index_file)
+        self._image_size = image_size
+        self._rotations = index["rotations"].astype(np.float32)
+        self._outlier = index["outlier"]
+        self._paths = index["image_paths"]
+        self._image_idx = index.get("image_idx")
+        self._images_file = None
+        self._images = None
+        if self._image_idx is not None:
+            meta = index["meta"]
+            if meta["image_size"] != image_size:
+                raise ValueError(f"{index_file} was prepared at {meta['image_size']}, "
+                                 f"not {image_size}")
+            self._images_file = str(pathlib.Path(index_file).parent / meta["images_file"])
+
+    def __len__(self):
+        return len(self._rotations)
+
+    def __getitem__(self, i):
+        if self._image_idx is not None:
+            if self._images is None:
+                self._images = np.load(self._images_file, mmap_mode="r")
+            images = np.asarray(self._images[self._image_idx[i]])
+        else:
+            images = np.stack([load_image(p, self._image_size) for p in self._paths[i]])
+        return {"images": images, "rotations": self._rotations[i], "outlier": self._outlier[i]}
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_images"] = None
+        return state
+
+
+def colour_jitter(images, rng):
+    """Same random brightness / contrast / saturation for all images of a set.
+
+    images: float32 `[N, H, W, 3]` in [0, 255] -> same shape, clipped. No
+    geometric augmentation: flips would change the rotations.
+    """
+    b = rng.uniform(1 - BRIGHTNESS, 1 + BRIGHTNESS)
+    c = rng.uniform(1 - CONTRAST, 1 + CONTRAST)
+    s = rng.uniform(1 - SATURATION, 1 + SATURATION)
+    x = images * b
+    mean = x.mean(axis=(1, 2, 3), keepdims=True)
+    x = (x - mean) * c + mean
+    grey = x @ np.array([0.299, 0.587, 0.114], np.float32)
+    x = grey[..., None] + (x - grey[..., None]) * s
+    return np.clip(x, 0, 255)
+
+
+class _MakeExample(grain.transforms.RandomMap):
+    def __init__(self, images_per_example, augment, keep_outlier):
+        self._k = images_per_example
+        self._augment = augment
+        self._keep_outlier = keep_outlier
+
+    def random_map(self, element, rng):
+        n = len(element["rotations"])
+        sel = np.arange(n)
+        if self._k is not None:
+            sel = np.sort(rng.choice(n, self._k, replace=False))
+        images = element["images"][sel].astype(np.float32)
+        if self._augment:
+            images = colour_jitter(images, rng)
+        out = {"images": normalize_images(images), "rotations": element["rotations"][sel]}
+        if self._keep_outlier:
+            out["outlier"] = element["outlier"][sel]
+        return out
+
+
+def make_dataset(index_file, *, image_size: int, batch_size: int, seed: int, train: bool,
+                 images_per_example: int | None = None, num_workers: int = 0,
+                 augment: bool = True):
+    """Batched image sets as a `grain.IterDataset` (see module docstring).
+
+    images_per_example: None = whole sets; k = k random images of a set (2:
+        pairs for the pretraining stage).
+    num_workers: worker processes (0 = in-process). Outside `absl.app.run`,
+        call `flags.FLAGS(sys.argv, known_only=True)` before using workers.
+    augment: colour jitter (train only).
+    """
+    source = SetSource(index_file, image_size)
+    keep_outlier = bool(source._outlier.any())
+    ds = grain.MapDataset.source(source).seed(seed)
+    if train:
+        ds = ds.shuffle().repeat()
+    ds = ds[jax.process_index()::jax.process_count()]
+    ds = ds.random_map(_MakeExample(images_per_example, augment and train, keep_outlier))
+    ds = ds.batch(batch_size, drop_remainder=train)
+    it = ds.to_iter_dataset()
+    if num_workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+    return it

@@ -1,0 +1,100 @@
+"""Image-set sampling from an overlap matrix, view graphs, corrupted sets.
+
+The paper's appendix on sampling is not part of our copy of the paper; the
+rule used here is the one of DESIGN.md: every pair of a set has overlap in
+`[lo, hi]`. Sets are grown greedily at random (a random start frame, then a
+random frame compatible with all chosen ones) and duplicates are rejected.
+"""
+
+import numpy as np
+
+from earnet_jax.data import overlap as overlap_lib
+
+
+def sample_sets(overlap, num_sets, set_size=7, overlap_range=(0.4, 0.8), rng=None,
+                max_attempts=None):
+    """Draws up to `num_sets` distinct sets whose pairwise overlaps are in range.
+
+    overlap: `[F, F]` symmetric. Returns int `[S, set_size]` frame indices
+    (each row sorted), S <= num_sets when the scan has too few valid sets.
+    max_attempts: greedy tries (default 50 per requested set).
+    """
+    rng = np.random.default_rng(rng)
+    lo, hi = overlap_range
+    ok = (overlap >= lo) & (overlap <= hi)
+    np.fill_diagonal(ok, False)
+    starts = np.flatnonzero(ok.sum(1) >= set_size - 1)
+    found, seen = [], set()
+    if len(starts) == 0:
+        return np.zeros((0, set_size), np.int64)
+    for _ in range(max_attempts or 50 * num_sets):
+        chosen = [rng.choice(starts)]
+        cand = ok[chosen[0]].copy()
+        while len(chosen) < set_size:
+            options = np.flatnonzero(cand)
+            if len(options) == 0:
+                break
+            nxt = rng.choice(options)
+            chosen.append(nxt)
+            cand &= ok[nxt]
+        key = tuple(sorted(int(c) for c in chosen))
+        if len(key) == set_size and key not in seen:
+            seen.add(key)
+            found.append(key)
+            if len(found) == num_sets:
+                break
+    return np.array(found, np.int64).reshape(-1, set_size)
+
+
+def view_graph(clouds, *, temporal_window=3, neighbours=10, candidates=40, min_overlap=0.1,
+               rel_tol=0.1, max_angle_deg=90.0, chunk=1024):
+    """Sparse view graph of a whole scan for large-scale inference.
+
+    Edges: every frame to its next `temporal_window` frames, plus for each
+    frame its `neighbours` best-overlapping frames (overlap >= min_overlap)
+    among the `candidates` nearest by pose distance (camera-centre distance
+    in metres + angle between optical axes in radians; axes further apart
+    than `max_angle_deg` are excluded). Memory is O(F * chunk), so scans of
+    thousands of frames work. Returns int64 `[E, 2]`, i < j, unique, sorted.
+    """
+    f = clouds.num_frames
+    idx = np.arange(f)
+    edges = [np.stack([idx[:-d], idx[d:]], -1) for d in range(1, min(temporal_window, f - 1) + 1)]
+    centres = -np.einsum("fji,fj->fi", clouds.rot_cw, clouds.t_cw)  # [F, 3]
+    axes = clouds.rot_cw[:, 2, :]
+    cand = min(candidates, f - 1)
+    for s in range(0, f if cand > 0 else 0, chunk):
+        rows = idx[s:s + chunk]
+        dist = np.linalg.norm(centres[rows, None] - centres[None], axis=-1)
+        cos = np.clip(axes[rows] @ axes.T, -1, 1)
+        score = dist + np.arccos(cos)
+        score[cos < np.cos(np.radians(max_angle_deg))] = np.inf
+        score[np.abs(rows[:, None] - idx[None]) <= temporal_window] = np.inf
+        near = np.argpartition(score, cand - 1, axis=1)[:, :cand]  # [R, C]
+        finite = np.isfinite(np.take_along_axis(score, near, 1))
+        i = np.repeat(rows[:, None], cand, 1)[finite]
+        j = near[finite]
+        o = overlap_lib.pair_overlap(clouds, i, j, rel_tol)
+        dense = np.full((len(rows), cand), -1.0, np.float32)
+        dense[finite] = o
+        top = np.argsort(-dense, 1)[:, :neighbours]
+        keep = np.take_along_axis(dense, top, 1) >= min_overlap
+        edges.append(np.stack([np.repeat(rows[:, None], top.shape[1], 1)[keep],
+                               np.take_along_axis(near, top, 1)[keep]], -1))
+    e = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+    e = np.sort(e, 1)
+    return np.unique(e, axis=0).astype(np.int64)
+
+
+def outlier_frames(rng, scan_sizes, own_scan, count):
+    """`count` random (scan, frame) picks from scans other than `own_scan`.
+
+    Different scans show different scenes, so these images have no overlap
+    with the set (the paper's corrupted sets). scan_sizes: frames per scan.
+    Returns int `[count, 2]`.
+    """
+    others = np.array([s for s in range(len(scan_sizes)) if s != own_scan and scan_sizes[s]])
+    if count and len(others) == 0:
+        raise ValueError("corrupted sets need at least two scans")
+    picks = rng.choice(others, count) if count else np.zeros(0, np.int64)
+    return np.array([[s, rng.integers(scan_sizes[s])] for s in picks], np.int64).reshape(-1, 2)
