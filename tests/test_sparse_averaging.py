@@ -1,0 +1,120 @@
+"""Edge-list solvers: agreement with dense CARA, recovery on k-NN graphs, degenerate graphs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from earnet_jax import averaging, geometry, pairs, sparse_averaging
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def _knn_edges(points, k):
+    """Unique undirected k-nearest-neighbour edges (i < j) of points `[N, 3]`."""
+    _, nb = cKDTree(points).query(points, k + 1)
+    e = np.sort(np.stack([np.repeat(np.arange(len(points)), k), nb[:, 1:].ravel()], 1), 1)
+    e = np.unique(e, axis=0)
+    return e[:, 0].astype(np.int32), e[:, 1].astype(np.int32)
+
+
+def _measure(gt, edge_i, edge_j, rng, noise_deg):
+    rel = gt[edge_j] @ np.swapaxes(gt[edge_i], -1, -2)
+    noise = Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg), (len(edge_i), 3)))
+    return noise.as_matrix() @ rel
+
+
+def _errors_deg(pred, gt):
+    """Per-camera error after chordal alignment, via scipy. `[N, 3, 3] x 2 -> [N]`."""
+    s = Rotation.from_matrix(np.swapaxes(pred, -1, -2) @ gt).mean().as_matrix()
+    return Rotation.from_matrix(np.swapaxes(pred @ s, -1, -2) @ gt).magnitude() * 180 / np.pi
+
+
+@pytest.mark.parametrize("robust", [None, pytest.param("gm", marks=pytest.mark.slow)])
+def test_sparse_matches_dense_on_complete_graph(x64, robust):
+    n = 6
+    rng = np.random.default_rng(0)
+    gt = Rotation.random(n, random_state=rng).as_matrix()
+    i, j = pairs.pair_indices(n)
+    rel = jnp.asarray(_measure(gt, i, j, rng, 4.0))
+    conf = jnp.asarray(rng.uniform(0.1, 1.0, len(i)))
+    dense = averaging.cara(rel, conf, num_iterations=4, robust=robust)
+    sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, num_iterations=4, robust=robust,
+                                          cg_tol=1e-12, cg_maxiter=100)
+    assert bool(dense.ok) and bool(sparse.ok)
+    assert _errors_deg(np.asarray(sparse.rotations), np.asarray(dense.rotations)).max() < 1e-4
+
+
+def test_exact_recovery_on_knn_graph(x64):
+    rng = np.random.default_rng(1)
+    n = 80
+    i, j = _knn_edges(rng.uniform(size=(n, 3)), 5)
+    gt = Rotation.random(n, random_state=rng).as_matrix()
+    rel = _measure(gt, i, j, rng, 0.0)
+    res = sparse_averaging.sparse_cara(i, j, rel, rng.uniform(0.1, 1, len(i)), n,
+                                       num_iterations=3, cg_tol=1e-10)
+    assert bool(res.ok)
+    assert _errors_deg(np.asarray(res.rotations), gt).max() < 1e-4
+
+
+def test_sparse_cao_gradients(x64):
+    n = 5
+    rng = np.random.default_rng(2)
+    i, j = pairs.pair_indices(n)
+    rel = jnp.asarray(_measure(Rotation.random(n, random_state=rng).as_matrix(), i, j, rng, 5.0))
+    conf = jnp.asarray(rng.uniform(0.2, 1, len(i)))
+    tree = sparse_averaging.SpanningTree(i, j, np.asarray(conf), n)
+    v = jnp.asarray(rng.normal(0, 0.05, (len(i), 3)))
+
+    @jax.jit
+    def f(v, conf):
+        r = geometry.exp_so3(v) @ rel
+        start = averaging.chain_tree(jnp.asarray(tree.parent), tree.to_parent(r))
+        return sparse_averaging.sparse_cao(i, j, r, conf, start, num_images=n, num_iterations=2,
+                                           cg_tol=1e-12, cg_maxiter=50)
+
+    check_grads(f, (v, conf), order=1, modes=("rev",))
+
+
+def test_disconnected_and_zero_weights():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(size=(40, 3))
+    pts[20:] += 10.0  # two clusters that no k-NN edge joins
+    i, j = _knn_edges(pts, 4)
+    assert not np.any((i < 20) != (j < 20))
+    gt = Rotation.random(40, random_state=rng).as_matrix()
+    rel = jnp.asarray(_measure(gt, i, j, rng, 2.0), jnp.float32)
+    for conf in (np.ones(len(i)), np.zeros(len(i))):
+        res = sparse_averaging.sparse_cara(i, j, rel, conf, 40, num_iterations=3)
+        assert not bool(res.ok)
+        assert bool(jnp.all(jnp.isfinite(res.rotations)))
+        classical = sparse_averaging.classical_robust_averaging_edges(i, j, rel, conf, 40)
+        assert not classical.ok and np.all(np.isfinite(classical.rotations))
+    # Within each cluster the forest start plus CAO still recovers the rotations.
+    res = sparse_averaging.sparse_cara(i, j, rel, np.ones(len(i)), 40, num_iterations=3)
+    assert _errors_deg(np.asarray(res.rotations[:20], np.float64), gt[:20]).mean() < 2.0
+
+
+def test_classical_robust_averaging_rejects_outliers():
+    rng = np.random.default_rng(4)
+    n, noise = 150, 2.0
+    i, j = _knn_edges(rng.uniform(size=(n, 3)), 8)
+    gt = Rotation.random(n, random_state=rng).as_matrix()
+    rel = _measure(gt, i, j, rng, noise)
+    outlier = rng.uniform(size=len(i)) < 0.1
+    rel[outlier] = Rotation.random(int(outlier.sum()), random_state=rng).as_matrix()
+    ones = np.ones(len(i))
+    robust = sparse_averaging.classical_robust_averaging_edges(i, j, rel, ones, n)
+    plain = sparse_averaging.classical_robust_averaging_edges(i, j, rel, ones, n,
+                                                              l1_iterations=0, robust=None,
+                                                              irls_iterations=5)
+    assert robust.ok
+    assert np.median(_errors_deg(robust.rotations, gt)) < noise
+    assert np.median(_errors_deg(plain.rotations, gt)) > 2 * noise
