@@ -1,0 +1,266 @@
+"""Inference speed and memory: jitted JAX EAR-Net vs the PyTorch module (paper Table 2).
+
+    python benchmarks/inference.py [--image_size=128 --batch_sizes=1 --scene_images=500]
+
+Part 1, image sets of N images: image sets/s for each batch size, split into
+model (encoder + PFA + decoder), averaging (CARA) and total (uint8 in,
+Prediction out), plus the encoder / pair-head split of the model time. The
+PyTorch module stops at relative rotations, so its averaging time is the JAX
+CARA's and its total is model + that. Each (framework, batch size) runs in
+its own subprocess so that its peak resident memory (`resource.ru_maxrss`,
+whole process, includes the framework itself) is its own. PyTorch runs in
+eval mode under `torch.inference_mode()` with `torch.set_num_threads(cores)`;
+XLA's CPU backend also uses every core. Random weights (speed does not
+depend on them).
+
+Part 2, large scene: `predict_scene` on K synthetic images with a banded
+view graph (each image linked to the next 10) topped up with random edges
+to 10 K edges, for K = scene_images / 2 and scene_images, each in a
+subprocess: wall time (compile included), its sparse CARA part, peak RSS.
+
+Prints a table and a JSON document (also written to --json_out if given).
+"""
+
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+flags.DEFINE_integer("num_images", 7, "Images per set (N).")
+flags.DEFINE_integer("image_size", 256, "Square image size, multiple of 16.")
+flags.DEFINE_list("batch_sizes", ["1", "30"], "Sets per batch.")
+flags.DEFINE_list("widths", ["64", "128", "256"], "Encoder widths (paper: 64,128,256).")
+flags.DEFINE_integer("repeats", 3, "Timed calls per measurement at batch 1 (median; after one "
+                     "warm-up).")
+flags.DEFINE_integer("repeats_large", 1, "Timed calls per measurement at batch > 1.")
+flags.DEFINE_bool("torch", True, "Also time the PyTorch module.")
+flags.DEFINE_integer("scene_images", 2000, "Largest K of the large-scene part (0 = skip).")
+flags.DEFINE_integer("scene_image_size", 64, "Image size of the large-scene part.")
+flags.DEFINE_list("scene_widths", ["16", "32", "64"], "Encoder widths of the large-scene model.")
+flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
+flags.DEFINE_enum("worker", None, ["jax", "torch", "scene"], "Internal: run one measurement.")
+flags.DEFINE_integer("batch", 1, "Internal: batch size of a jax/torch worker.")
+
+
+def _peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def _timed(fn, repeats):
+    """Median seconds of `fn()` over `repeats` calls after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _model_config(widths):
+    from earnet_jax import model as model_lib
+
+    cfg = model_lib.default_model_config()
+    cfg.widths = tuple(int(w) for w in widths)
+    if cfg.widths != (64, 128, 256):  # shrink the heads with the encoder
+        cfg.pfa_width = cfg.rotation_hidden = 2 * cfg.widths[-1]
+        cfg.confidence_hidden = (2 * cfg.widths[-1], cfg.widths[-1])
+    return cfg
+
+
+def _variables(cfg, num_images, size):
+    import jax
+
+    from earnet_jax import model as model_lib
+
+    net = model_lib.build_model(cfg)
+    # rbg keys: threefry initialisers are slow to compile on CPU, weights are irrelevant here.
+    return net, model_lib.init_variables(net, jax.random.key(0, impl="rbg"), num_images,
+                                         (size, size))
+
+
+def _images(batch, n, size):
+    return np.random.default_rng(0).integers(0, 256, (batch, n, size, size, 3), dtype=np.uint8)
+
+
+def jax_worker(batch):
+    import jax
+
+    from earnet_jax import averaging, inference
+    from earnet_jax import model as model_lib
+    from earnet_jax.normalization import normalize_images
+    from earnet_jax.pairs import pair_indices
+
+    n, size = FLAGS.num_images, FLAGS.image_size
+    cfg = _model_config(FLAGS.widths)
+    net, variables = _variables(cfg, n, size)
+    images = _images(batch, n, size)
+    x = jax.device_put(normalize_images(images))
+    model = jax.jit(lambda v, x: net.apply(v, x, train=False, use_averaging=False))
+    out = model(variables, x)
+    cara = jax.jit(lambda r, c: averaging.cara(r, c, num_iterations=cfg.num_iterations))
+    encode = jax.jit(lambda v, x: net.apply(v, x, method=model_lib.EARNet.encode))
+    feats = encode(variables, x.reshape(-1, size, size, 3))
+    i, j = pair_indices(n)
+    fi = feats.reshape(batch, n, *feats.shape[1:])[:, i].reshape(-1, *feats.shape[1:])
+    fj = feats.reshape(batch, n, *feats.shape[1:])[:, j].reshape(-1, *feats.shape[1:])
+    decode = jax.jit(lambda v, a, b: net.apply(v, a, b, method=model_lib.EARNet.decode_pairs))
+    predict = inference.make_predict_fn(variables, cfg)
+    block = jax.block_until_ready
+    r = FLAGS.repeats if batch == 1 else FLAGS.repeats_large
+    return dict(
+        model_s=_timed(lambda: block(model(variables, x)), r),
+        averaging_s=_timed(lambda: block(cara(out.relative_rotations, out.confidences)), r),
+        total_s=_timed(lambda: block(predict(images)), r),
+        encoder_s=_timed(lambda: block(encode(variables, x.reshape(-1, size, size, 3))), r),
+        pair_head_s=_timed(lambda: block(decode(variables, fi, fj)), r),
+    )
+
+
+def torch_worker(batch):
+    import jax
+    import torch
+
+    from earnet_jax import averaging, torch_model
+    from earnet_jax.normalization import normalize_images
+
+    torch.set_num_threads(os.cpu_count())
+    n, size = FLAGS.num_images, FLAGS.image_size
+    cfg = _model_config(FLAGS.widths)
+    module = torch_model.build_torch_model(cfg, (size // 16) ** 2).eval()
+    x = torch.from_numpy(normalize_images(_images(batch, n, size))).permute(0, 1, 4, 2, 3)
+    x = x.contiguous()
+    flat = x.flatten(0, 1)
+    i, j = np.triu_indices(n, 1)
+    r = FLAGS.repeats if batch == 1 else FLAGS.repeats_large
+    with torch.inference_mode():
+        _, rel, conf = module(x)
+        feats = module.encode(flat)
+        fi = feats.reshape(batch, n, *feats.shape[1:])[:, i].flatten(0, 1)
+        fj = feats.reshape(batch, n, *feats.shape[1:])[:, j].flatten(0, 1)
+        model_s = _timed(lambda: module(x), r)
+        encoder_s = _timed(lambda: module.encode(flat), r)
+        pair_head_s = _timed(lambda: module.decode_pairs(fi, fj), r)
+    cara = jax.jit(lambda r, c: averaging.cara(r, c, num_iterations=cfg.num_iterations))
+    rel, conf = jax.device_put(rel.numpy()), jax.device_put(conf.numpy())
+    averaging_s = _timed(lambda: jax.block_until_ready(cara(rel, conf)), r)
+    return dict(model_s=model_s, averaging_s=averaging_s, total_s=model_s + averaging_s,
+                encoder_s=encoder_s, pair_head_s=pair_head_s,
+                torch_threads=torch.get_num_threads())
+
+
+def _scene_edges(k, num_edges, rng):
+    """Banded graph (i, i + d), d = 1..10, topped up with random pairs to `num_edges`."""
+    band = [(i, i + d) for d in range(1, 11) for i in range(k - d)]
+    edges = set(band[:num_edges])
+    while len(edges) < num_edges:
+        a, b = sorted(rng.choice(k, 2, replace=False))
+        edges.add((int(a), int(b)))
+    return np.array(sorted(edges), np.int32)
+
+
+def scene_worker(k):
+    from earnet_jax import inference
+    from earnet_jax.sparse_averaging import sparse_cara
+
+    size = FLAGS.scene_image_size
+    cfg = _model_config(FLAGS.scene_widths)
+    _, variables = _variables(cfg, 2, size)
+    edges = _scene_edges(k, 10 * k, np.random.default_rng(0))
+
+    def image(index):  # synthetic, generated on demand: images never all in memory
+        return np.random.default_rng(index).integers(0, 256, (size, size, 3), dtype=np.uint8)
+
+    start = time.perf_counter()
+    rot, rel, conf, ok = inference.predict_scene(variables, cfg, image, edges, num_images=k)
+    total_s = time.perf_counter() - start
+    start = time.perf_counter()
+    sparse_cara(edges[:, 0], edges[:, 1], rel, conf, k)
+    averaging_s = time.perf_counter() - start
+    return dict(images=k, edges=len(edges), total_s=total_s, averaging_s=averaging_s,
+                ok=ok, finite=bool(np.isfinite(rot).all()))
+
+
+def _run_worker(kind, **flag_values):
+    argv = [sys.executable, __file__, f"--worker={kind}"]
+    for name in ("num_images", "image_size", "repeats", "repeats_large", "scene_image_size"):
+        argv.append(f"--{name}={FLAGS[name].value}")
+    argv += [f"--widths={','.join(FLAGS.widths)}",
+             f"--scene_widths={','.join(FLAGS.scene_widths)}"]
+    argv += [f"--{k}={v}" for k, v in flag_values.items()]
+    done = subprocess.run(argv, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{kind} worker failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _table(results):
+    n = results["num_images"]
+    lines = [f"Image sets of N={n} at {results['image_size']}x{results['image_size']}, "
+             f"widths {results['widths']}, {results['cores']} cores "
+             f"(torch threads = cores), median of {results['repeats']} calls at batch 1, "
+             f"{results['repeats_large']} above",
+             f"{'framework':9} {'batch':>5} {'sets/s':>8} {'model s':>9} {'avg s':>8} "
+             f"{'total s':>9} {'encoder s':>10} {'pairs s':>9} {'peak RSS MB':>12}"]
+    for row in results["sets"]:
+        lines.append(f"{row['framework']:9} {row['batch']:>5} {row['sets_per_s']:>8.2f} "
+                     f"{row['model_s']:>9.3f} {row['averaging_s']:>8.4f} {row['total_s']:>9.3f} "
+                     f"{row['encoder_s']:>10.3f} {row['pair_head_s']:>9.3f} "
+                     f"{row['peak_rss_mb']:>12.0f}")
+    if results["scene"]:
+        lines.append(f"Large scene, {results['scene_image_size']}px images, widths "
+                     f"{results['scene_widths']}, predict_scene (compile included)")
+        lines.append(f"{'images':>7} {'edges':>7} {'total s':>9} {'sparse CARA s':>14} "
+                     f"{'peak RSS MB':>12} {'ok':>4}")
+        for row in results["scene"]:
+            lines.append(f"{row['images']:>7} {row['edges']:>7} {row['total_s']:>9.2f} "
+                         f"{row['averaging_s']:>14.2f} {row['peak_rss_mb']:>12.0f} "
+                         f"{str(row['ok']):>4}")
+    return "\n".join(lines)
+
+
+def main(argv):
+    del argv
+    if FLAGS.worker:
+        if FLAGS.worker == "jax":
+            result = jax_worker(FLAGS.batch)
+        elif FLAGS.worker == "torch":
+            result = torch_worker(FLAGS.batch)
+        else:
+            result = scene_worker(FLAGS.scene_images)
+        print(json.dumps(dict(result, peak_rss_mb=_peak_rss_mb())))
+        return
+
+    results = dict(num_images=FLAGS.num_images, image_size=FLAGS.image_size,
+                   widths=[int(w) for w in FLAGS.widths], cores=os.cpu_count(),
+                   repeats=FLAGS.repeats, repeats_large=FLAGS.repeats_large,
+                   memory="peak ru_maxrss of a fresh process, MB",
+                   scene_image_size=FLAGS.scene_image_size,
+                   scene_widths=[int(w) for w in FLAGS.scene_widths], sets=[], scene=[])
+    frameworks = ["jax", "torch"] if FLAGS.torch else ["jax"]
+    for batch in (int(b) for b in FLAGS.batch_sizes):
+        for framework in frameworks:
+            row = _run_worker(framework, batch=batch)
+            row.update(framework=framework, batch=batch, sets_per_s=batch / row["total_s"])
+            results["sets"].append(row)
+            print(f"done {framework} batch {batch}", file=sys.stderr, flush=True)
+    if FLAGS.scene_images:
+        for k in (FLAGS.scene_images // 2, FLAGS.scene_images):
+            results["scene"].append(_run_worker("scene", scene_images=k))
+            print(f"done scene K={k}", file=sys.stderr, flush=True)
+    print(_table(results))
+    print(json.dumps(results, indent=2))
+    if FLAGS.json_out:
+        with open(FLAGS.json_out, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    app.run(main)

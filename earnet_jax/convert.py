@@ -1,0 +1,62 @@
+"""Checkpoint conversion between earnet-jax and PyTorch (needs the `torch` extra).
+
+Export a trained model as a `torch_model.TorchEARNet` state_dict:
+    python -m earnet_jax.convert --checkpoint DIR --out earnet.safetensors
+    python -m earnet_jax.convert --checkpoint DIR --out earnet.pth --format pth
+Import a torchvision ResNet18 state_dict into the encoder of a checkpoint,
+writing a new checkpoint (same layout, same config):
+    python -m earnet_jax.convert --torchvision_resnet18 resnet18.pth --checkpoint DIR --out DIR2
+
+DIR is what `load_predictor` reads (e.g. `workdir/models/e2e`). To build the
+matching module: `torch_model.build_torch_model(model_config,
+torch_model.feature_positions(variables))`.
+"""
+
+import sys
+
+import torch
+from absl import app, flags
+
+from earnet_jax import inference, torch_model
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("checkpoint", None, "Checkpoint directory (as read by load_predictor).")
+flags.DEFINE_string("out", None, "Output file (export) or checkpoint directory (import).")
+flags.DEFINE_enum("format", "safetensors", ["safetensors", "pth"], "Export file format.")
+flags.DEFINE_string("torchvision_resnet18", None,
+                    "torchvision resnet18 .pth to import into the encoder of --checkpoint.")
+
+
+def export_state_dict(checkpoint_dir, out, fmt="safetensors"):
+    """Writes the TorchEARNet state_dict of the checkpoint to `out` (safetensors or pth)."""
+    variables, _ = inference.load_variables_and_config(checkpoint_dir)
+    state = torch_model.jax_to_torch_state_dict(variables)
+    if fmt == "safetensors":
+        from safetensors.torch import save_file
+
+        save_file(state, str(out))
+    else:
+        torch.save(state, out)
+
+
+def import_torchvision_resnet18(pth, checkpoint_dir, out_dir):
+    """Checkpoint `checkpoint_dir` with its encoder taken from a torchvision resnet18 `pth`,
+    written to `out_dir`."""
+    variables, model_config = inference.load_variables_and_config(checkpoint_dir)
+    variables = torch_model.torchvision_resnet18_to_encoder(pth, variables)
+    inference.save_inference_checkpoint(out_dir, variables, model_config)
+
+
+def main(argv):
+    del argv
+    if not FLAGS.checkpoint or not FLAGS.out:
+        raise app.UsageError("--checkpoint and --out are required")
+    if FLAGS.torchvision_resnet18:
+        import_torchvision_resnet18(FLAGS.torchvision_resnet18, FLAGS.checkpoint, FLAGS.out)
+    else:
+        export_state_dict(FLAGS.checkpoint, FLAGS.out, FLAGS.format)
+    print(f"wrote {FLAGS.out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    app.run(main)

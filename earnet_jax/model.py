@@ -1,0 +1,275 @@
+"""EAR-Net in Flax linen: ResNet18 encoder, PFA unit, dual-branch decoder, CARA.
+
+Layout is NHWC. Module and parameter names mirror torchvision's ResNet
+(`conv1`, `bn1`, `layer2_0/downsample_conv`, ...) so that `torch_model` can
+map them one to one onto `conv1`, `bn1`, `layer2.0.downsample.0`, ...
+
+Pieces for large scenes, applied on their own with `model.apply(variables,
+..., method=...)`:
+  `EARNet.encode`        images `[M, H, W, 3]` -> features `[M, H/16, W/16, C]`
+  `EARNet.decode_pairs`  features `(F_i, F_j)` `[M, h, w, C]` x 2 -> logits,
+                         relative rotations, confidences of the M pairs.
+"""
+
+import math
+from collections.abc import Sequence
+from functools import partial
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from earnet_jax import averaging, geometry
+from earnet_jax.pairs import pair_indices
+
+# PyTorch's BatchNorm momentum 0.1 (weight of the new batch) is Flax's 0.9.
+_BN_MOMENTUM = 0.9
+_BN_EPSILON = 1e-5
+# PyTorch's inits: torchvision ResNet convs are kaiming normal (fan_out, relu
+# gain), untruncated; nn.Linear weights are uniform with bound 1/sqrt(fan_in).
+# (Truncated normals would also cost ~1 s of XLA CPU compile time each.)
+_conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+_dense_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+def default_model_config():
+    """Full-size EAR-Net (paper): ResNet18 widths, 360 bins, T = 3 CAO iterations."""
+    return ml_collections.ConfigDict(
+        dict(
+            num_bins=360,
+            widths=(64, 128, 256),  # stem/layer1, layer2, layer3
+            pfa_width=512,
+            rotation_hidden=512,
+            confidence_hidden=(512, 256),
+            # "zero": zero-init last confidence layer (exactly 0.5, trains at
+            # full speed); "scaled": divide its logits by `confidence_scale`
+            # (the paper's way).
+            confidence_init="zero",
+            confidence_scale=1000.0,
+            circular_decoding=False,
+            num_iterations=3,
+            dtype="float32",  # compute dtype; params stay float32
+        )
+    )
+
+
+class ModelOutput(NamedTuple):
+    """EAR-Net outputs for B sets of N images, P = N(N-1)/2 pairs (pairs.pair_indices).
+
+    euler_logits: `[B, P, 3, num_bins]` float32, angles ordered (yaw, pitch, roll).
+    relative_rotations: `[B, P, 3, 3]` float32, `R_ij = R_j R_i^T`.
+    confidences: `[B, P]` float32 in (0, 1).
+    rotations: `[B, N, 3, 3]` float32 absolute rotations from CARA, or None
+        when called with `use_averaging=False`.
+    ok: `[B]` bool from CARA (view graph connected, finite), or None.
+    """
+
+    euler_logits: jax.Array
+    relative_rotations: jax.Array
+    confidences: jax.Array
+    rotations: jax.Array | None
+    ok: jax.Array | None
+
+
+def _batch_norm(train, dtype, name):
+    return nn.BatchNorm(
+        use_running_average=not train,
+        momentum=_BN_MOMENTUM,
+        epsilon=_BN_EPSILON,
+        dtype=dtype,
+        name=name,
+    )
+
+
+class BasicBlock(nn.Module):
+    """torchvision BasicBlock: two 3x3 convs, 1x1 conv + BN shortcut when the shape changes."""
+
+    features: int
+    strides: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train):
+        """`[M, h, w, C_in]` -> `[M, h / strides, w / strides, features]`."""
+        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype, kernel_init=_conv_init)
+        pad1 = ((1, 1), (1, 1))  # symmetric, as torchvision (not XLA 'SAME')
+        y = conv(self.features, (3, 3), strides=self.strides, padding=pad1, name="conv1")(x)
+        y = nn.relu(_batch_norm(train, self.dtype, "bn1")(y))
+        y = conv(self.features, (3, 3), padding=pad1, name="conv2")(y)
+        y = _batch_norm(train, self.dtype, "bn2")(y)
+        if self.strides != 1 or x.shape[-1] != self.features:
+            x = conv(self.features, (1, 1), strides=self.strides, padding="VALID",
+                     name="downsample_conv")(x)
+            x = _batch_norm(train, self.dtype, "downsample_bn")(x)
+        return nn.relu(x + y)
+
+
+class ResNetEncoder(nn.Module):
+    """ResNet18 stem + layer1..layer3 (two BasicBlocks each): stride 16."""
+
+    widths: Sequence[int] = (64, 128, 256)
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, images, train):
+        """Normalised images `[M, H, W, 3]` -> features `[M, H/16, W/16, widths[-1]]`."""
+        x = images.astype(self.dtype)
+        x = nn.Conv(self.widths[0], (7, 7), strides=2, padding=((3, 3), (3, 3)), use_bias=False,
+                    dtype=self.dtype, kernel_init=_conv_init, name="conv1")(x)
+        x = nn.relu(_batch_norm(train, self.dtype, "bn1")(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # pads with -inf
+        for layer, (width, stride) in enumerate(zip(self.widths, (1, 2, 2), strict=True), 1):
+            for block in range(2):
+                x = BasicBlock(width, stride if block == 0 else 1, self.dtype,
+                               name=f"layer{layer}_{block}")(x, train)
+        return x
+
+
+def correlation_volume(f_i, f_j):
+    """PFA 4D correlation, channels = positions of the second image.
+
+    `[M, h, w, C]` x 2 -> `[M, h, w, h * w]` with
+    `Q[m, h1, w1, h2 * w + w2] = <F_i[m, h1, w1], F_j[m, h2, w2]> / sqrt(C)`.
+    The paper's sum over C channels grows like sqrt(C) (or C, since ReLU
+    features are non-negative); dividing by sqrt(C) keeps the volume's scale
+    independent of the encoder width, which stabilises training and keeps
+    bfloat16 in range.
+    """
+    m, h, w, c = f_j.shape
+    q = jnp.einsum("mabc,mxyc->mabxy", f_i, f_j) / math.sqrt(c)
+    return q.reshape(m, h, w, h * w)
+
+
+class PairHead(nn.Module):
+    """PFA (correlation + residual block + average pool) and the dual-branch decoder."""
+
+    num_bins: int = 360
+    pfa_width: int = 512
+    rotation_hidden: int = 512
+    confidence_hidden: Sequence[int] = (512, 256)
+    confidence_init: str = "zero"
+    confidence_scale: float = 1000.0
+    circular_decoding: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, f_i, f_j, train):
+        """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, num_bins]`,
+        relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
+        q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype))
+        x = BasicBlock(self.pfa_width, 1, self.dtype, name="pfa")(q, train)
+        x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
+
+        dense = partial(nn.Dense, dtype=self.dtype, kernel_init=_dense_init)
+        r = nn.relu(dense(self.rotation_hidden, name="rotation_fc1")(x))
+        logits = dense(3 * self.num_bins, name="rotation_fc2")(r)
+        logits = logits.astype(jnp.float32).reshape(-1, 3, self.num_bins)
+        angles = geometry.expected_angle(logits, circular=self.circular_decoding)  # [M, 3]
+        rel = geometry.euler_to_matrix(angles)
+
+        c = x
+        for k, width in enumerate(self.confidence_hidden, 1):
+            c = nn.relu(dense(width, name=f"confidence_fc{k}")(c))
+        if self.confidence_init == "zero":
+            last = dense(1, kernel_init=nn.initializers.zeros,
+                         name=f"confidence_fc{len(self.confidence_hidden) + 1}")
+            c_logits = last(c).astype(jnp.float32)
+        elif self.confidence_init == "scaled":
+            last = dense(1, name=f"confidence_fc{len(self.confidence_hidden) + 1}")
+            c_logits = last(c).astype(jnp.float32) / self.confidence_scale
+        else:
+            raise ValueError(f"confidence_init must be 'zero' or 'scaled', "
+                             f"got {self.confidence_init!r}")
+        return logits, rel, jax.nn.sigmoid(c_logits[:, 0])
+
+
+class EARNet(nn.Module):
+    """End-to-end absolute rotations from image sets (paper Fig. 2)."""
+
+    num_bins: int = 360
+    widths: Sequence[int] = (64, 128, 256)
+    pfa_width: int = 512
+    rotation_hidden: int = 512
+    confidence_hidden: Sequence[int] = (512, 256)
+    confidence_init: str = "zero"
+    confidence_scale: float = 1000.0
+    circular_decoding: bool = False
+    num_iterations: int = 3
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        self.encoder = ResNetEncoder(tuple(self.widths), self.dtype)
+        self.pair_head = PairHead(
+            num_bins=self.num_bins,
+            pfa_width=self.pfa_width,
+            rotation_hidden=self.rotation_hidden,
+            confidence_hidden=tuple(self.confidence_hidden),
+            confidence_init=self.confidence_init,
+            confidence_scale=self.confidence_scale,
+            circular_decoding=self.circular_decoding,
+            dtype=self.dtype,
+        )
+
+    def encode(self, images, train=False):
+        """Normalised images `[M, H, W, 3]` -> features `[M, H/16, W/16, widths[-1]]`."""
+        return self.encoder(images, train)
+
+    def decode_pairs(self, f_i, f_j, train=False):
+        """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
+        relative_rotations `[M, 3, 3]`, confidences `[M]`)."""
+        return self.pair_head(f_i, f_j, train)
+
+    def __call__(self, images, train, use_averaging=True):
+        """Image sets `[B, N, H, W, 3]` (normalised float32, H, W multiples of 16) -> ModelOutput.
+
+        The encoder sees each image once (as one `[B*N, ...]` batch); the P
+        pairs of every set are gathered from the features and go through the
+        pair head as one `[B*P, ...]` batch. `use_averaging=False` (pair
+        pretraining) skips CARA: `rotations` and `ok` are None.
+        """
+        b, n, h, w, _ = images.shape
+        if h % 16 or w % 16:
+            raise ValueError(f"image size must be a multiple of 16, got {h}x{w}")
+        feats = self.encode(images.reshape(b * n, h, w, 3), train)
+        feats = feats.reshape(b, n, *feats.shape[1:])
+        i, j = pair_indices(n)
+        p = len(i)
+        f_i = feats[:, i].reshape(b * p, *feats.shape[2:])
+        f_j = feats[:, j].reshape(b * p, *feats.shape[2:])
+        logits, rel, conf = self.decode_pairs(f_i, f_j, train)
+        logits = logits.reshape(b, p, 3, self.num_bins)
+        rel = rel.reshape(b, p, 3, 3)
+        conf = conf.reshape(b, p)
+        if not use_averaging:
+            return ModelOutput(logits, rel, conf, None, None)
+        result = averaging.cara(rel, conf, num_iterations=self.num_iterations)
+        return ModelOutput(logits, rel, conf, result.rotations, result.ok)
+
+
+def build_model(model_config):
+    """EARNet from a ConfigDict with the keys of `default_model_config()`."""
+    cfg = model_config
+    return EARNet(
+        num_bins=cfg.num_bins,
+        widths=tuple(cfg.widths),
+        pfa_width=cfg.pfa_width,
+        rotation_hidden=cfg.rotation_hidden,
+        confidence_hidden=tuple(cfg.confidence_hidden),
+        confidence_init=cfg.confidence_init,
+        confidence_scale=cfg.confidence_scale,
+        circular_decoding=cfg.circular_decoding,
+        num_iterations=cfg.num_iterations,
+        dtype=jnp.dtype(cfg.dtype),
+    )
+
+
+def init_variables(model, key, num_images, image_size):
+    """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.
+
+    `image_size` is `(H, W)`: the PFA's input channels are `(H/16) (W/16)`, so
+    the parameters fit one image size. Averaging is skipped (no parameters).
+    """
+    images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)
+    return jax.jit(partial(model.init, train=False, use_averaging=False))(key, images)

@@ -1,0 +1,282 @@
+"""PyTorch EAR-Net (the network part) and weight conversion to and from Flax.
+
+torch is an optional extra: only this module (and `convert`) imports it.
+Module names follow torchvision's ResNet (`conv1`, `bn1`, `layer1.0.conv1`,
+`layer2.0.downsample.0`, ...) so that a torchvision resnet18 state_dict loads
+into the encoder; the pair head is `pfa.*`, `rotation_fc{1,2}.*`,
+`confidence_fc{1,2,3}.*`. Layout is NCHW.
+
+The module stops at relative rotations and confidences: absolute rotations
+come from feeding those into the JAX `averaging.cara` (no torch CARA).
+
+Flax <-> torch names: `encoder/layer2_0/downsample_conv/kernel` <->
+`layer2.0.downsample.0.weight` (HWIO <-> OIHW), `.../bn1/scale` <->
+`bn1.weight`, batch_stats `mean`/`var` <-> `running_mean`/`running_var`,
+Dense `kernel` [in, out] <-> Linear `weight` [out, in].
+"""
+
+import math
+import pathlib
+
+import jax
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from earnet_jax import model as model_lib
+
+
+class BasicBlock(nn.Module):
+    """torchvision's BasicBlock (expansion 1)."""
+
+    def __init__(self, in_channels, channels, stride=1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, channels, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(channels)
+        self.downsample = None
+        if stride != 1 or in_channels != channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, channels, 1, stride, bias=False), nn.BatchNorm2d(channels))
+
+    def forward(self, x):
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        shortcut = x if self.downsample is None else self.downsample(x)
+        return F.relu(shortcut + y)
+
+
+def _euler_to_matrix(angles):
+    """`(yaw, pitch, roll)` `[..., 3]` -> `Rz Ry Rx` `[..., 3, 3]` (as geometry.euler_to_matrix)."""
+    cy, cp, cr = (torch.cos(angles[..., i]) for i in range(3))
+    sy, sp, sr = (torch.sin(angles[..., i]) for i in range(3))
+    rows = [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+
+class TorchEARNet(nn.Module):
+    """EAR-Net encoder + PFA + dual-branch decoder, numerically equal to `model.EARNet`.
+
+    feature_positions: `(H/16) (W/16)` of the training image size (the PFA's
+    input channels). Build from a model config with `build_torch_model`.
+    """
+
+    def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
+                 rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
+                 confidence_scale=1000.0, circular_decoding=False):
+        super().__init__()
+        self.num_bins = num_bins
+        self.circular_decoding = circular_decoding
+        self.logit_scale = 1.0 / confidence_scale if confidence_init == "scaled" else 1.0
+        self.conv1 = nn.Conv2d(3, widths[0], 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(widths[0])
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        in_channels = widths[0]
+        for layer, (width, stride) in enumerate(zip(widths, (1, 2, 2), strict=True), 1):
+            blocks = [BasicBlock(in_channels, width, stride), BasicBlock(width, width)]
+            setattr(self, f"layer{layer}", nn.Sequential(*blocks))
+            in_channels = width
+        self.pfa = BasicBlock(feature_positions, pfa_width)
+        self.rotation_fc1 = nn.Linear(pfa_width, rotation_hidden)
+        self.rotation_fc2 = nn.Linear(rotation_hidden, 3 * num_bins)
+        sizes = (pfa_width, *confidence_hidden, 1)
+        self.confidence = [f"confidence_fc{k}" for k in range(1, len(sizes))]
+        for name, n_in, n_out in zip(self.confidence, sizes[:-1], sizes[1:], strict=True):
+            setattr(self, name, nn.Linear(n_in, n_out))
+        centers = -math.pi + (torch.arange(num_bins) + 0.5) * (2 * math.pi / num_bins)
+        self.register_buffer("bin_centers", centers, persistent=False)
+
+    def encode(self, images):
+        """Normalised images `[M, 3, H, W]` -> features `[M, C, H/16, W/16]`."""
+        x = self.maxpool(F.relu(self.bn1(self.conv1(images))))
+        return self.layer3(self.layer2(self.layer1(x)))
+
+    def decode_pairs(self, f_i, f_j):
+        """Feature pairs `[M, C, h, w]` x 2 -> (euler_logits `[M, 3, B]`,
+        relative_rotations `[M, 3, 3]`, confidences `[M]`)."""
+        m, c, h, w = f_j.shape
+        # Correlation / sqrt(C), channels = positions (h2, w2) of the second image.
+        q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) / math.sqrt(c)
+        x = self.pfa(q).mean((2, 3))
+        logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
+        probs = torch.softmax(logits, -1)
+        if self.circular_decoding:
+            angles = torch.atan2(probs @ torch.sin(self.bin_centers),
+                                 probs @ torch.cos(self.bin_centers))
+        else:
+            angles = probs @ self.bin_centers
+        c = x
+        for name in self.confidence[:-1]:
+            c = F.relu(getattr(self, name)(c))
+        c_logits = getattr(self, self.confidence[-1])(c)[:, 0] * self.logit_scale
+        return logits, _euler_to_matrix(angles), torch.sigmoid(c_logits)
+
+    def forward(self, images):
+        """Image sets `[B, N, 3, H, W]` -> (euler_logits `[B, P, 3, bins]`,
+        relative_rotations `[B, P, 3, 3]`, confidences `[B, P]`), pairs in
+        `pairs.pair_indices(N)` order."""
+        b, n = images.shape[:2]
+        feats = self.encode(images.flatten(0, 1))
+        feats = feats.reshape(b, n, *feats.shape[1:])
+        i, j = np.triu_indices(n, 1)
+        p = len(i)
+        logits, rel, conf = self.decode_pairs(feats[:, i].flatten(0, 1), feats[:, j].flatten(0, 1))
+        return logits.reshape(b, p, 3, -1), rel.reshape(b, p, 3, 3), conf.reshape(b, p)
+
+
+def build_torch_model(model_config, feature_positions):
+    """TorchEARNet with the settings of a model ConfigDict (`model.default_model_config()`)."""
+    cfg = model_config
+    return TorchEARNet(
+        feature_positions, num_bins=cfg.num_bins, widths=tuple(cfg.widths),
+        pfa_width=cfg.pfa_width, rotation_hidden=cfg.rotation_hidden,
+        confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
+        confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding)
+
+
+def feature_positions(variables):
+    """`(H/16) (W/16)` the variables were built for (the PFA's input channels)."""
+    return int(variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2])
+
+
+_FLAX_TO_TORCH_MODULE = {"downsample_conv": "downsample.0", "downsample_bn": "downsample.1"}
+_TORCH_TO_FLAX_MODULE = {v: k for k, v in _FLAX_TO_TORCH_MODULE.items()}
+_BN_PARAMS = {"scale": "weight", "bias": "bias"}
+_BN_STATS = {"mean": "running_mean", "var": "running_var"}
+
+
+def _torch_module_name(path):
+    """Flax module path (without "encoder"/"pair_head") -> torch module name."""
+    parts = []
+    for name in path:
+        if name.startswith("layer") and "_" in name:
+            parts.append(name.replace("_", "."))
+        else:
+            parts.append(_FLAX_TO_TORCH_MODULE.get(name, name))
+    return ".".join(parts)
+
+
+def _is_batch_norm(flax_module):
+    return flax_module.startswith("bn") or flax_module == "downsample_bn"
+
+
+def _torch_key(collection, module, leaf):
+    """Flax (collection, module path, leaf name) -> torch state_dict key."""
+    if collection == "batch_stats":
+        name = _BN_STATS[leaf]
+    elif _is_batch_norm(module[-1]):
+        name = _BN_PARAMS[leaf]
+    else:
+        name = "weight" if leaf == "kernel" else leaf
+    return f"{_torch_module_name(module)}.{name}"
+
+
+def jax_to_torch_state_dict(variables):
+    """`{"params", "batch_stats"}` of `model.EARNet` -> state_dict for `TorchEARNet`.
+
+    Includes `num_batches_tracked` (0), so a strict `load_state_dict` accepts it.
+    """
+    state = {}
+    for collection in ("params", "batch_stats"):
+        for path, value in jax.tree_util.tree_flatten_with_path(variables[collection])[0]:
+            names = [p.key for p in path]
+            module, leaf = names[1:-1], names[-1]  # drop "encoder" / "pair_head"
+            array = np.asarray(value, np.float32)
+            if leaf == "kernel":
+                array = array.transpose(3, 2, 0, 1) if array.ndim == 4 else array.T
+            state[_torch_key(collection, module, leaf)] = torch.from_numpy(
+                np.ascontiguousarray(array))
+            if collection == "batch_stats":
+                state[f"{_torch_module_name(module)}.num_batches_tracked"] = torch.tensor(0)
+    return state
+
+
+def _flax_location(key):
+    """torchvision encoder key -> (collection, flax path, is_conv_kernel), or None to skip."""
+    module, _, leaf = key.rpartition(".")
+    if leaf == "num_batches_tracked":
+        return None
+    parts = module.split(".")
+    if parts[0].startswith("layer") and len(parts) >= 3:
+        path = [f"{parts[0]}_{parts[1]}", _TORCH_TO_FLAX_MODULE.get(".".join(parts[2:]),
+                                                                    ".".join(parts[2:]))]
+    else:
+        path = [module]
+    if _is_batch_norm(path[-1]):
+        if leaf in _BN_STATS.values():
+            stat = {v: k for k, v in _BN_STATS.items()}[leaf]
+            return "batch_stats", (*path, stat), False
+        return "params", (*path, {v: k for k, v in _BN_PARAMS.items()}.get(leaf, leaf)), False
+    return "params", (*path, "kernel" if leaf == "weight" else leaf), leaf == "weight"
+
+
+def _abstract_encoder(widths):
+    encoder = model_lib.ResNetEncoder(tuple(widths))
+    return jax.eval_shape(lambda: encoder.init(jax.random.key(0, impl="rbg"),
+                                               np.zeros((1, 32, 32, 3), np.float32), False))
+
+
+def torchvision_resnet18_to_encoder(state_dict, variables=None, widths=(64, 128, 256)):
+    """Imports a torchvision ResNet18 state_dict (or a `.pth` path) into the encoder.
+
+    Keys of `layer4` and `fc` are ignored (the encoder stops at layer3), as
+    is `num_batches_tracked`. Any other key must match an encoder variable
+    of the same shape: unknown keys, missing keys and shape mismatches raise
+    a ValueError naming the key.
+
+    With `variables` (full EARNet `{"params", "batch_stats"}`), returns them
+    with the encoder replaced (shapes checked against theirs); without,
+    returns the encoder's own `{"params", "batch_stats"}` for `widths`.
+    """
+    if isinstance(state_dict, str | pathlib.Path):
+        state_dict = torch.load(state_dict, map_location="cpu", weights_only=True)
+    if variables is not None:
+        expected = {c: variables[c]["encoder"] for c in ("params", "batch_stats")}
+    else:
+        expected = _abstract_encoder(widths)
+    wanted = {(c, tuple(p.key for p in path)): leaf.shape
+              for c in ("params", "batch_stats")
+              for path, leaf in jax.tree_util.tree_flatten_with_path(expected[c])[0]}
+    found = {}
+    for key, value in state_dict.items():
+        if key.split(".")[0] in ("layer4", "fc"):
+            continue
+        location = _flax_location(key)
+        if location is None:
+            continue
+        collection, path, is_conv = location
+        if (collection, path) not in wanted:
+            raise ValueError(f"unknown key {key!r} for the ResNet18 encoder (layer1..layer3)")
+        array = np.asarray(value.detach().cpu().numpy() if torch.is_tensor(value) else value,
+                           np.float32)
+        if is_conv:
+            array = array.transpose(2, 3, 1, 0)
+        shape = tuple(wanted[collection, path])
+        if array.shape != shape:
+            need = tuple(shape[k] for k in (3, 2, 0, 1)) if is_conv else shape
+            raise ValueError(f"shape mismatch for {key!r}: got {tuple(value.shape)}, "
+                             f"the encoder needs {need}")
+        found[collection, path] = array
+    missing = [_torch_key(collection, path[:-1], path[-1])
+               for collection, path in wanted if (collection, path) not in found]
+    if missing:
+        raise ValueError(f"state_dict lacks encoder keys: {', '.join(sorted(missing))}")
+
+    encoder = {"params": {}, "batch_stats": {}}
+    for (collection, path), array in found.items():
+        node = encoder[collection]
+        for name in path[:-1]:
+            node = node.setdefault(name, {})
+        node[path[-1]] = array
+    if variables is None:
+        return encoder
+    out = dict(variables)
+    for collection in ("params", "batch_stats"):
+        out[collection] = {**variables[collection], "encoder": encoder[collection]}
+    return out

@@ -1,0 +1,166 @@
+"""Flax <-> PyTorch EAR-Net: converted weights give the same outputs; torchvision import."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from earnet_jax import averaging, convert, inference, torch_model  # noqa: E402
+from earnet_jax import model as model_lib  # noqa: E402
+
+N, SIZE, WIDTHS = 3, 32, (8, 16, 32)
+
+
+def tiny_config():
+    cfg = model_lib.default_model_config()
+    cfg.widths = WIDTHS
+    cfg.pfa_width = 32
+    cfg.rotation_hidden = 32
+    cfg.confidence_hidden = (32, 16)
+    cfg.confidence_init = "scaled"
+    cfg.confidence_scale = 4.0  # confidences visibly away from 0.5, so the comparison bites
+    return cfg
+
+
+def _randomised(variables, seed):
+    """Perturbed params (BN scale / bias and zero biases included); BatchNorm
+    statistics random: mean ~ N(0, 0.3^2), var in [0.5, 2]."""
+    rng = np.random.default_rng(seed)
+
+    def perturb(path, x):
+        x = np.asarray(x)
+        if path[-1].key == "var":
+            return rng.uniform(0.5, 2.0, x.shape).astype(np.float32)
+        if path[-1].key == "mean":
+            return rng.normal(0.0, 0.3, x.shape).astype(np.float32)
+        # Params keep their init scale, so logits stay O(1) and 1e-4 is a tight bound.
+        return (x * rng.uniform(0.8, 1.2, x.shape) + rng.normal(0.0, 0.02, x.shape)).astype(
+            np.float32)
+
+    return jax.tree_util.tree_map_with_path(perturb, variables)
+
+
+@pytest.fixture(scope="module")
+def converted():
+    """(model_config, JAX variables with non-trivial BN statistics, TorchEARNet in eval mode)."""
+    cfg = tiny_config()
+    net = model_lib.build_model(cfg)
+    variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (SIZE, SIZE))
+    variables = _randomised(variables, 0)
+    module = torch_model.build_torch_model(cfg, torch_model.feature_positions(variables))
+    module.load_state_dict(torch_model.jax_to_torch_state_dict(variables), strict=True)
+    return cfg, variables, module.eval()
+
+
+def _images(seed, shape):
+    return np.random.default_rng(seed).normal(size=shape).astype(np.float32)
+
+
+def test_torch_module_reproduces_jax_outputs(converted):
+    cfg, variables, module = converted
+    images = _images(1, (2, N, SIZE, SIZE, 3))
+    net = model_lib.build_model(cfg)
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
+    with torch.no_grad():
+        logits, rel, conf = module(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
+    np.testing.assert_allclose(logits.numpy(), out.euler_logits, atol=1e-4)
+    np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
+    np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
+    assert np.ptp(conf.numpy()) > 1e-3
+    # Absolute rotations: the torch module's rel / conf through the JAX CARA.
+    torch_rot = averaging.cara(jnp.asarray(rel.numpy()), jnp.asarray(conf.numpy()),
+                               num_iterations=cfg.num_iterations).rotations
+    np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
+
+
+def test_state_dict_names_follow_torchvision(converted):
+    _, variables, module = converted
+    state = torch_model.jax_to_torch_state_dict(variables)
+    for key in ("conv1.weight", "bn1.running_var", "bn1.num_batches_tracked",
+                "layer1.0.conv1.weight", "layer2.0.downsample.0.weight",
+                "layer3.1.bn2.bias", "pfa.downsample.1.running_mean", "confidence_fc3.weight"):
+        assert key in state
+    assert set(state) == set(module.state_dict())
+
+
+def _torchvision_layout(module):
+    """Encoder entries of `module.state_dict()` plus layer4 / fc, as in a full resnet18."""
+    state = {k: v.clone() for k, v in module.state_dict().items()
+             if k.split(".")[0] in ("conv1", "bn1", "layer1", "layer2", "layer3")}
+    state["layer4.0.conv1.weight"] = torch.zeros(64, WIDTHS[-1], 3, 3)
+    state["fc.weight"] = torch.zeros(1000, 64)
+    state["fc.bias"] = torch.zeros(1000)
+    return state
+
+
+def test_torchvision_state_dict_gives_same_encoder_features(converted):
+    _, _, module = converted
+    encoder = torch_model.torchvision_resnet18_to_encoder(_torchvision_layout(module),
+                                                          widths=WIDTHS)
+    images = _images(2, (4, SIZE * 2, SIZE * 2, 3))  # encoder params fit any image size
+    feats = jax.jit(model_lib.ResNetEncoder(WIDTHS).apply, static_argnums=2)(
+        encoder, images, False)
+    with torch.no_grad():
+        expected = module.encode(torch.from_numpy(images).permute(0, 3, 1, 2))
+    np.testing.assert_allclose(feats, expected.permute(0, 2, 3, 1).numpy(), atol=1e-4)
+
+
+def test_torchvision_import_into_full_variables(converted):
+    _, variables, module = converted
+    state = _torchvision_layout(module)
+    state["conv1.weight"] = state["conv1.weight"] + 1.0
+    out = torch_model.torchvision_resnet18_to_encoder(state, variables)
+    np.testing.assert_allclose(out["params"]["encoder"]["conv1"]["kernel"],
+                               state["conv1.weight"].numpy().transpose(2, 3, 1, 0))
+    assert out["params"]["pair_head"] is variables["params"]["pair_head"]
+
+
+def test_torchvision_import_errors_name_the_key(converted):
+    _, variables, module = converted
+    state = _torchvision_layout(module)
+    bad = dict(state, **{"layer3.0.conv1.weight": torch.zeros(5, 16, 3, 3)})
+    with pytest.raises(ValueError, match=r"shape mismatch for 'layer3.0.conv1.weight'"):
+        torch_model.torchvision_resnet18_to_encoder(bad, variables)
+    missing = {k: v for k, v in state.items() if k != "layer2.0.downsample.1.running_var"}
+    with pytest.raises(ValueError, match=r"layer2.0.downsample.1.running_var"):
+        torch_model.torchvision_resnet18_to_encoder(missing, variables)
+    with pytest.raises(ValueError, match=r"unknown key 'layer1.0.conv3.weight'"):
+        torch_model.torchvision_resnet18_to_encoder(
+            dict(state, **{"layer1.0.conv3.weight": torch.zeros(1)}), variables)
+
+
+def test_convert_export_and_import(converted, tmp_path):
+    cfg, variables, module = converted
+    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
+    reference = module.state_dict()
+    convert.export_state_dict(tmp_path / "model", tmp_path / "earnet.pth", "pth")
+    state = torch.load(tmp_path / "earnet.pth", weights_only=True)
+    assert set(state) == set(reference)
+    for key, value in reference.items():
+        torch.testing.assert_close(state[key], value, rtol=0, atol=0)
+    pth = tmp_path / "resnet18.pth"
+    torch.save(_torchvision_layout(module), pth)
+    convert.import_torchvision_resnet18(pth, tmp_path / "model", tmp_path / "imported")
+    loaded, _ = inference.load_variables_and_config(tmp_path / "imported")
+    jax.tree.map(np.testing.assert_array_equal, loaded, variables)
+
+
+def test_convert_cli_writes_safetensors(converted, tmp_path):
+    pytest.importorskip("safetensors")
+    from safetensors.torch import load_file
+
+    cfg, variables, module = converted
+    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
+    out = tmp_path / "earnet.safetensors"
+    subprocess.run([sys.executable, "-m", "earnet_jax.convert", "--checkpoint",
+                    str(tmp_path / "model"), "--out", str(out)], check=True, capture_output=True)
+    state = load_file(out)
+    reference = module.state_dict()
+    assert set(state) == set(reference)
+    for key, value in reference.items():
+        torch.testing.assert_close(state[key], value, rtol=0, atol=0)
