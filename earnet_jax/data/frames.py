@@ -117,3 +117,36 @@ def load_matrix(path, shape):
     if m.size != np.prod(shape):
         raise ValueError(f"{path}: expected {shape} values, got {m.shape}")
     return m.reshape(shape)
+
+
+def collect_frames(scan, candidates, intrinsics, frame_range=None):
+    """Fills `scan.frames` from `(frame_id, pose_file, image_path, depth_path)` candidates.
+
+    Frames outside `frame_range` (`(a, b)`: ids a <= k < b) are left out;
+    frames with an unreadable or invalid pose, or a missing/truncated image
+    or depth file, are skipped and counted. Rotations are projected onto SO(3).
+    """
+    ids, poses, images, depths = [], [], [], []
+    for k, pose_file, image, depth in candidates:
+        if frame_range is not None and not frame_range[0] <= k < frame_range[1]:
+            continue
+        try:
+            pose = load_matrix(pose_file, (4, 4))
+        except ValueError:
+            scan.skip("unreadable_pose", pose_file)
+            continue
+        if not valid_pose(pose):
+            scan.skip("invalid_pose", pose_file)
+            continue
+        problem = next(((p, f) for f in (image, depth) if (p := image_problem(f))), None)
+        if problem:
+            scan.skip(f"{problem[0]}_file", problem[1])
+            continue
+        ids.append(k)
+        poses.append(pose)
+        images.append(str(image))
+        depths.append(str(depth))
+    poses = project_rotations(poses)
+    scan.frames = [Frame(k, im, d, p, intrinsics)
+                   for k, im, d, p in zip(ids, images, depths, poses, strict=True)]
+    return scan

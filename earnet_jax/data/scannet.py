@@ -15,14 +15,7 @@ import pathlib
 
 import numpy as np
 
-from earnet_jax.data.frames import (
-    Frame,
-    Scan,
-    image_problem,
-    load_matrix,
-    project_rotations,
-    valid_pose,
-)
+from earnet_jax.data.frames import Scan, collect_frames
 
 log = logging.getLogger(__name__)
 
@@ -69,32 +62,9 @@ def read_scan(path, frame_range=None):
     pose_files = sorted((path / "pose").glob("*.txt"), key=lambda p: int(p.stem))
     if not pose_files:
         raise FileNotFoundError(f"no pose files in {path / 'pose'}")
-    ids, poses, images, depths = [], [], [], []
-    for pose_file in pose_files:
-        k = int(pose_file.stem)
-        if frame_range is not None and not frame_range[0] <= k < frame_range[1]:
-            continue
-        try:
-            pose = load_matrix(pose_file, (4, 4))
-        except ValueError:
-            scan.skip("unreadable_pose", pose_file)
-            continue
-        if not valid_pose(pose):
-            scan.skip("invalid_pose", pose_file)
-            continue
-        image, depth = path / "color" / f"{k}.jpg", path / "depth" / f"{k}.png"
-        problem = next(((p, f) for f in (image, depth) if (p := image_problem(f))), None)
-        if problem:
-            scan.skip(f"{problem[0]}_file", problem[1])
-            continue
-        ids.append(k)
-        poses.append(pose)
-        images.append(str(image))
-        depths.append(str(depth))
-    poses = project_rotations(poses)
-    scan.frames = [Frame(k, im, d, p, k_depth)
-                   for k, im, d, p in zip(ids, images, depths, poses, strict=True)]
-    return scan
+    candidates = ((int(f.stem), f, path / "color" / f"{f.stem}.jpg",
+                   path / "depth" / f"{f.stem}.png") for f in pose_files)
+    return collect_frames(scan, candidates, k_depth, frame_range)
 
 
 def read_split(root, split, frame_range=None):

@@ -16,14 +16,7 @@ import re
 
 import numpy as np
 
-from earnet_jax.data.frames import (
-    Frame,
-    Scan,
-    image_problem,
-    load_matrix,
-    project_rotations,
-    valid_pose,
-)
+from earnet_jax.data.frames import Scan, collect_frames, load_matrix
 
 log = logging.getLogger(__name__)
 
@@ -50,35 +43,15 @@ def read_scan(seq_dir, root=None, frame_range=None):
     pose_files = sorted(seq_dir.glob("frame-*.pose.txt"))
     if not pose_files:
         raise FileNotFoundError(f"no frame-*.pose.txt files in {seq_dir}")
-    ids, poses, images, depths = [], [], [], []
-    for pose_file in pose_files:
-        stem = pose_file.name[: -len(".pose.txt")]
-        fid = int(stem.split("-")[1])
-        if frame_range is not None and not frame_range[0] <= fid < frame_range[1]:
-            continue
-        try:
-            pose = load_matrix(pose_file, (4, 4))
-        except ValueError:
-            scan.skip("unreadable_pose", pose_file)
-            continue
-        if not valid_pose(pose):
-            scan.skip("invalid_pose", pose_file)
-            continue
-        image = next((p for p in (seq_dir / f"{stem}.color.png", seq_dir / f"{stem}.color.jpg")
-                      if p.exists()), seq_dir / f"{stem}.color.png")
-        depth = seq_dir / f"{stem}.depth.png"
-        problem = next(((p, f) for f in (image, depth) if (p := image_problem(f))), None)
-        if problem:
-            scan.skip(f"{problem[0]}_file", problem[1])
-            continue
-        ids.append(fid)
-        poses.append(pose)
-        images.append(str(image))
-        depths.append(str(depth))
-    poses = project_rotations(poses)
-    scan.frames = [Frame(f, im, d, p, k)
-                   for f, im, d, p in zip(ids, images, depths, poses, strict=True)]
-    return scan
+    return collect_frames(scan, (_frame_files(seq_dir, f) for f in pose_files), k, frame_range)
+
+
+def _frame_files(seq_dir, pose_file):
+    """`(frame_id, pose, colour (.png, else .jpg), depth)` paths of one 7-Scenes frame."""
+    stem = pose_file.name[: -len(".pose.txt")]
+    image = next((p for p in (seq_dir / f"{stem}.color.png", seq_dir / f"{stem}.color.jpg")
+                  if p.exists()), seq_dir / f"{stem}.color.png")
+    return int(stem.split("-")[1]), pose_file, image, seq_dir / f"{stem}.depth.png"
 
 
 def _split_sequences(scene_dir, split):
