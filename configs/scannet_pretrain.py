@@ -1,0 +1,29 @@
+"""ScanNet pair pretraining with the paper's settings (Sec. 4.1): 30 epochs, Adam, lr 5e-4,
+batch 20 pairs, 256x256 images, full-width ResNet18 encoder, 360 bins.
+
+    python train.py --config configs/scannet_pretrain.py \
+        --config.data.root=/path/to/scannet --workdir runs/scannet_pretrain
+
+Training sets: 150 per scan of the 1513 train + val scans; test: 15 per scan
+of the 100 test scans (paper: 1485 sets). One epoch draws one random pair
+from every training set. The exported model (workdir/models/pretrain) is
+what configs/scannet_e2e.py starts from. Add
+--config.init_resnet18=resnet18.pth for an ImageNet-initialised encoder.
+"""
+
+from earnet_jax import training
+
+
+def get_config():
+    config = training.default_config()
+    config.stages = "pretrain"
+    config.data.update(dataset="scannet", root="data/scannet", image_size=256,
+                       train_split="trainval", test_split="test", frame_step=10,
+                       train_sets_per_scan=150, test_sets_per_scan=15, num_workers=8)
+    config.pretrain.update(num_epochs=30, batch_size=20, learning_rate=5e-4, schedule="constant")
+    config.eval_batch_size = 8
+    config.eval_every_steps = 5000
+    config.eval_num_batches = 20
+    config.log_every_steps = 100
+    config.checkpoint_every_steps = 2000
+    return config

@@ -1,0 +1,644 @@
+"""EAR-Net training: pair pretraining (paper Eq. 8), then end-to-end through CARA (Eq. 10).
+
+`train_and_evaluate(config, workdir)` runs the stages named in
+`config.stages`, resuming from `workdir` where a previous run stopped, and
+ends with a test-set summary: identity prediction, the pretrained model with
+uniform-weight averaging, and the end-to-end model.
+
+Stages:
+  "pretrain"  encoder + PFA + rotation branch on image pairs, cross-entropy
+              over Euler bins; the confidence branch gets no gradient.
+  "e2e"       the whole model through CARA, gauge-aligned Frobenius loss;
+              starts from the previous stage's variables.
+
+Data parallel: one mesh axis 'data'; batches are split over it, the train
+state is replicated, and the step is one `jax.jit` whose BatchNorm
+statistics are those of the global batch.
+"""
+
+import json
+import math
+import pathlib
+import runpy
+import signal
+import sys
+import time
+from functools import partial
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from jax.experimental import multihost_utils
+
+from earnet_jax import averaging, checkpointing, losses, metrics
+from earnet_jax import model as model_lib
+from earnet_jax import sharding as sharding_lib
+from earnet_jax.data import make_sets, pipeline, prepare, synthetic
+
+PRETRAIN = "pretrain"
+E2E = "e2e"
+STAGES = (PRETRAIN, E2E)
+
+
+def default_config():
+    """Every key a training config may set, with defaults; configs/*.py override values.
+
+    Stage sub-configs (`pretrain`, `e2e`): num_steps, or num_epochs > 0 to
+    count passes over the training sets instead (a pretraining epoch draws
+    one random pair per set), batch_size (global, in
+    pairs for pretraining and sets for e2e), learning_rate, schedule
+    ("constant" as in the paper, or "cosine" with warmup_steps and
+    final_lr_fraction), grad_clip_norm (0 = off).
+    """
+    stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
+                 schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0)
+    return ml_collections.ConfigDict(dict(
+        seed=0,
+        stages="pretrain,e2e",  # comma-separated, run in order
+        pretrain=dict(stage, batch_size=20, learning_rate=5e-4),
+        e2e=dict(stage),
+        model=model_lib.default_model_config(),
+        data=dict(
+            dataset="synthetic",  # synthetic | scannet | 7scenes
+            # Dataset root; for "synthetic" generated there when absent ("" ->
+            # workdir/data/synthetic).
+            root="",
+            image_size=256,  # square, multiple of 16
+            set_size=7,
+            overlap_range=(0.4, 0.8),
+            train_split="train",
+            test_split="test",
+            train_sets_per_scan=100,
+            test_sets_per_scan=15,
+            # (first, last) frame ids, or None for all frames.
+            train_frame_range=ml_collections.FieldReference(None, field_type=tuple),
+            test_frame_range=ml_collections.FieldReference(None, field_type=tuple),
+            frame_step=1,  # keep every k-th frame (ScanNet at 30 fps: 10)
+            index_seed=0,
+            augment=True,
+            num_workers=0,  # Grain worker processes (0 = in the main process)
+            # Rendered when dataset == "synthetic" and root holds no dataset; the
+            # last num_scans // 5 scans are the test split.
+            synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),
+        ),
+        init_from="",  # exported model dir (workdir/models/<stage>) to start from
+        init_resnet18="",  # torchvision ResNet18 .pth for the encoder (needs torch)
+        eval_batch_size=8,  # sets, global
+        eval_every_steps=0,  # 0 = only after training
+        eval_num_batches=4,  # test batches per periodic evaluation
+        final_eval=True,  # test-set summary table after training
+        log_every_steps=20,
+        checkpoint_every_steps=200,
+        max_consecutive_nonfinite=10,
+        distributed=False,  # jax.distributed.initialize() (multi-host)
+    ))
+
+
+def config_keys(config, prefix=""):
+    """Dotted names of every leaf field of a ConfigDict, e.g. "e2e.learning_rate"."""
+    keys = []
+    for name, value in config.items():
+        if isinstance(value, ml_collections.ConfigDict):
+            keys.extend(config_keys(value, f"{prefix}{name}."))
+        else:
+            keys.append(prefix + name)
+    return keys
+
+
+def unknown_overrides_message(argv):
+    """Error text for the `--config.<key>=...` arguments of `argv` that the config file
+    given by `--config` lacks, listing the valid keys.
+
+    config_flags fails on such keys while parsing, before its config exists,
+    so the file (`path.py` or `path.py:arg`) is loaded here again.
+    """
+    spec = next(a.split("=", 1)[1] if "=" in a else argv[k + 1]
+                for k, a in enumerate(argv) if a.split("=", 1)[0] == "--config")
+    path, _, arg = spec.partition(":")
+    get_config = runpy.run_path(path)["get_config"]
+    valid = config_keys(get_config(arg) if arg else get_config())
+    given = [a.removeprefix("--config.").split("=")[0] for a in argv if a.startswith("--config.")]
+    unknown = [k for k in given if k not in valid]
+    return (f"unknown config key(s): {', '.join(unknown)}\nvalid keys:\n  "
+            + "\n  ".join(valid))
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a stage needs to resume: saved whole in each checkpoint."""
+
+    step: jax.Array  # int32 scalar, updates attempted in this stage
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array  # uint32 [2], raw PRNG key
+    nonfinite_total: jax.Array  # int32, skipped updates in this stage
+    nonfinite_run: jax.Array  # int32, consecutive skipped updates up to now
+
+
+def make_optimizer(stage_config, num_steps):
+    """Adam (paper) with optional warmup + cosine decay over `num_steps` and global-norm
+    clipping."""
+    lr = stage_config.learning_rate
+    if stage_config.schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(
+            0.0, lr, max(stage_config.warmup_steps, 1), max(num_steps, 2),
+            end_value=lr * stage_config.final_lr_fraction)
+    elif stage_config.schedule != "constant":
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {stage_config.schedule!r}")
+    parts = [optax.adam(lr)]
+    if stage_config.grad_clip_norm > 0:
+        parts.insert(0, optax.clip_by_global_norm(stage_config.grad_clip_norm))
+    return optax.chain(*parts)
+
+
+def init_state(variables, tx, seed):
+    """Fresh TrainState from model `variables` {"params", "batch_stats"}."""
+    def zero():  # a new buffer each: the state is donated, leaves must not alias
+        return jnp.zeros((), jnp.int32)
+
+    return TrainState(step=zero(), params=variables["params"],
+                      batch_stats=variables.get("batch_stats", {}),
+                      opt_state=tx.init(variables["params"]),
+                      rng=jax.random.PRNGKey(seed), nonfinite_total=zero(), nonfinite_run=zero())
+
+
+def stage_loss(model, stage, params, batch_stats, batch, rng):
+    """Training loss of one global batch and the new BatchNorm statistics.
+
+    batch: images `[B, N, H, W, 3]`, rotations `[B, N, 3, 3]` (N = 2 for pretraining).
+    """
+    out, updates = model.apply(
+        {"params": params, "batch_stats": batch_stats}, batch["images"], train=True,
+        use_averaging=stage == E2E, mutable=["batch_stats"], rngs={"dropout": rng})
+    if stage == PRETRAIN:
+        targets = losses.relative_targets(batch["rotations"])
+        loss = jnp.mean(losses.euler_cross_entropy(out.euler_logits, targets))
+    else:
+        loss = losses.masked_mean(losses.alignment_loss(out.rotations, batch["rotations"]), out.ok)
+    return loss, updates["batch_stats"]
+
+
+def _all_finite(tree):
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def train_step(model, tx, stage, state, batch):
+    """One Adam update; a non-finite loss or gradient leaves the state unchanged but counted.
+
+    Returns `(new_state, metrics)` with scalar loss, grad_norm and finite.
+    """
+    rng, step_rng = jax.random.split(state.rng)
+    grad_fn = jax.value_and_grad(partial(stage_loss, model, stage), has_aux=True)
+    (loss, batch_stats), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    finite = jnp.isfinite(loss) & _all_finite(grads)
+
+    def keep_if_finite(new, old):
+        return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+
+    skipped = (~finite).astype(jnp.int32)
+    new_state = TrainState(
+        step=state.step + 1,
+        params=keep_if_finite(params, state.params),
+        batch_stats=keep_if_finite(batch_stats, state.batch_stats),
+        opt_state=keep_if_finite(opt_state, state.opt_state),
+        rng=rng,
+        nonfinite_total=state.nonfinite_total + skipped,
+        nonfinite_run=jnp.where(finite, 0, state.nonfinite_run + 1))
+    return new_state, dict(loss=loss, grad_norm=optax.tree.norm(grads), finite=finite)
+
+
+def make_train_step(model, tx, stage, mesh):
+    """Jitted `train_step` for `mesh`: state replicated and donated, batch split on 'data'."""
+    replicated = sharding_lib.replicated_sharding(mesh)
+    return jax.jit(partial(train_step, model, tx, stage), donate_argnums=0,
+                   in_shardings=(replicated, sharding_lib.batch_sharding(mesh)),
+                   out_shardings=(replicated, replicated))
+
+
+def predict_rotations(model, weighting, variables, images):
+    """Absolute rotations `[B, N, 3, 3]` and ok `[B]` of image sets `[B, N, H, W, 3]`.
+
+    weighting "confidence": the full EAR-Net; "uniform": its relative
+    rotations averaged by CARA with all weights 1 (the pretrained model has
+    no trained confidences).
+    """
+    if weighting == "confidence":
+        out = model.apply(variables, images, train=False, use_averaging=True)
+        return out.rotations, out.ok
+    out = model.apply(variables, images, train=False, use_averaging=False)
+    result = averaging.cara(out.relative_rotations, out.confidences,
+                            num_iterations=model.num_iterations, weighting="uniform")
+    return result.rotations, result.ok
+
+
+def _eval_step(predict, variables, images, gt):
+    rotations, ok = predict(variables, images)
+    return metrics.rotation_errors_deg(rotations, gt), ok
+
+
+def make_eval_step(model, weighting, mesh):
+    """Jitted `(variables, images, gt) -> (errors_deg [B, N], ok [B])`, or the identity
+    prediction when `model` is None."""
+    if model is None:
+        def predict(_, images):
+            b, n = images.shape[:2]
+            return jnp.broadcast_to(jnp.eye(3), (b, n, 3, 3)), jnp.ones((b,), bool)
+    else:
+        predict = partial(predict_rotations, model, weighting)
+    batch = sharding_lib.batch_sharding(mesh)
+    return jax.jit(partial(_eval_step, predict),
+                   in_shardings=(sharding_lib.replicated_sharding(mesh), batch, batch),
+                   out_shardings=(batch, batch))
+
+
+def evaluate(eval_step, variables, batches, batch_size, mesh, max_batches=None):
+    """Errors of every set of `batches` (an iterable of local numpy batches, the last one
+    possibly short). Returns `metrics.ErrorAccumulator.summary()` (degrees).
+
+    Short batches are padded to `batch_size` (per process) so the step keeps
+    one shape; padded sets are dropped before accumulating.
+    """
+    acc = metrics.ErrorAccumulator()
+    for k, batch in enumerate(batches):
+        if max_batches is not None and k >= max_batches:
+            break
+        images, gt = np.asarray(batch["images"]), np.asarray(batch["rotations"])
+        valid = len(images)
+        if valid < batch_size:
+            pad = [(0, batch_size - valid)] + [(0, 0)] * (images.ndim - 1)
+            images = np.pad(images, pad, mode="edge")
+            gt = np.pad(gt, pad[:gt.ndim], mode="edge")
+        errors, ok = eval_step(variables, *sharding_lib.global_batch((images, gt), mesh))
+        errors, ok, valid = multihost_utils.process_allgather(
+            (errors, ok, np.arange(batch_size) < valid), tiled=True)
+        acc.add(np.asarray(errors)[valid], np.asarray(ok)[valid])
+    return acc.summary()
+
+
+class MetricWriter:
+    """JSON lines in `workdir/metrics.jsonl`, plus TensorBoard events if tensorboardX imports."""
+
+    def __init__(self, workdir):
+        self._active = jax.process_index() == 0
+        self._file = None
+        self._tb = None
+        if not self._active:
+            return
+        self._file = open(pathlib.Path(workdir) / "metrics.jsonl", "a")  # noqa: SIM115
+        try:
+            import tensorboardX
+        except ImportError:
+            return
+        self._tb = tensorboardX.SummaryWriter(str(pathlib.Path(workdir) / "tensorboard"))
+
+    def write(self, stage, step, values):
+        """Logs scalars (and one level of nested dicts, flattened with '/')."""
+        if not self._active:
+            return
+        record = dict(stage=stage, step=int(step), time=time.time(), **values)
+        self._file.write(json.dumps(record, default=float) + "\n")
+        self._file.flush()
+        if self._tb is not None:
+            for key, value in _flatten(values).items():
+                self._tb.add_scalar(f"{stage}/{key}", value, int(step))
+
+    def close(self):
+        if self._file is not None:
+            self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _flatten(values, prefix=""):
+    flat = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}/"))
+        elif isinstance(value, int | float | np.number):
+            flat[prefix + key] = float(value)
+    return flat
+
+
+def _format_duration(seconds):
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+class Progress:
+    """One stderr line per log interval: stage, step, loss, steps/s, ETA."""
+
+    def __init__(self, stage, first_step, num_steps):
+        self._stage, self._num_steps = stage, num_steps
+        self._mark_step, self._mark_time = first_step, None
+
+    def rate(self, step):
+        """Steps/s since the last call; the first call (after compile) only sets the mark."""
+        now = time.perf_counter()
+        rate = None
+        if self._mark_time is not None and step > self._mark_step:
+            rate = (step - self._mark_step) / (now - self._mark_time)
+        self._mark_step, self._mark_time = step, now
+        return rate
+
+    def line(self, step, loss, rate, skipped):
+        eta = _format_duration((self._num_steps - step) / rate) if rate else "?"
+        speed = f"{rate:.2f} steps/s" if rate else "compiling"
+        extra = f" skipped {skipped}" if skipped else ""
+        _log(f"[{self._stage}] step {step}/{self._num_steps} loss {loss:.4f} "
+             f"{speed} ETA {eta}{extra}")
+
+
+def _log(message):
+    if jax.process_index() == 0:
+        print(message, file=sys.stderr, flush=True)
+
+
+class StopRequested:
+    """Turns SIGTERM/SIGINT into a flag the loop polls, so it can checkpoint before exiting.
+
+    A second signal gets the default behaviour (immediate exit).
+    """
+
+    def __init__(self):
+        self.signum = None
+        self._previous = {}
+
+    def _handle(self, signum, _frame):
+        self.signum = signum
+        signal.signal(signum, self._previous[signum])
+
+    def __enter__(self):
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+
+def _abort_nonfinite(stage, step, count):
+    raise FloatingPointError(
+        f"[{stage}] step {step}: loss or gradient non-finite for {count} consecutive steps "
+        f"(config.max_consecutive_nonfinite); the updates were skipped and training stopped. "
+        f"Lower the learning rate, enable grad_clip_norm, or check the input data.")
+
+
+def _data_root(config, workdir):
+    return pathlib.Path(config.data.root or pathlib.Path(workdir) / "data" / "synthetic")
+
+
+def _index_dir(workdir, split):
+    return pathlib.Path(workdir) / "data" / split
+
+
+def _prepared_index(config, workdir, split):
+    return _index_dir(workdir, split) / f"prepared_{config.data.image_size}.npz"
+
+
+def prepare_data(config, workdir):
+    """Makes the prepared train and test indexes of `config.data` (once; rebuilt when the
+    data config changes): renders the synthetic dataset if it is the one asked for and
+    absent, samples image sets (make_sets) and decodes them at training size (prepare)."""
+    data = config.data
+    root = _data_root(config, workdir)
+    if jax.process_index() == 0:
+        if data.dataset == "synthetic" and not (root / "scannetv2_test.txt").is_file():
+            syn = data.synthetic
+            _log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames into {root}")
+            start = time.perf_counter()
+            synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
+                                       size=tuple(syn.render_size), seed=syn.seed)
+            _log(f"rendered in {time.perf_counter() - start:.0f} s")
+        for split, name, sets, frames in (
+                ("train", data.train_split, data.train_sets_per_scan, data.train_frame_range),
+                ("test", data.test_split, data.test_sets_per_scan, data.test_frame_range)):
+            out = _index_dir(workdir, split)
+            wanted = json.dumps(dict(data.to_dict(), root=str(root)), sort_keys=True)
+            stamp = out / "data_config.json"
+            if _prepared_index(config, workdir, split).is_file() and stamp.is_file() and \
+                    stamp.read_text() == wanted:
+                continue
+            start = time.perf_counter()
+            index = make_sets.build_index(
+                data.dataset, root, name, out / "sets.npz", sets_per_scan=sets,
+                set_size=data.set_size, overlap_range=tuple(data.overlap_range),
+                seed=data.index_seed + (split == "test"),
+                frame_range=tuple(frames) if frames else None, frame_step=data.frame_step)
+            prepare.prepare(index, out, data.image_size)
+            stamp.write_text(wanted)
+            num_sets = len(make_sets.load_index(index)["scan"])
+            _log(f"{split} split '{name}': {num_sets} sets of {data.set_size} images "
+                 f"({time.perf_counter() - start:.0f} s)")
+    multihost_utils.sync_global_devices("prepare_data")
+
+
+def stage_steps(config, workdir, stage):
+    """Number of updates of a stage: `num_steps`, or `num_epochs` passes over the train sets."""
+    stage_config = config[stage]
+    if stage_config.num_epochs <= 0:
+        return stage_config.num_steps
+    num_sets = len(make_sets.load_index(_prepared_index(config, workdir, "train"))["scan"])
+    return math.ceil(stage_config.num_epochs * num_sets / stage_config.batch_size)
+
+
+def train_dataset(config, workdir, stage, batch_size):
+    """Endless shuffled training batches of this process: pairs (pretrain) or whole sets."""
+    return pipeline.make_dataset(
+        _prepared_index(config, workdir, "train"), image_size=config.data.image_size,
+        batch_size=batch_size, seed=config.seed + STAGES.index(stage), train=True,
+        images_per_example=2 if stage == PRETRAIN else None,
+        num_workers=config.data.num_workers, augment=config.data.augment)
+
+
+def eval_dataset(config, workdir, batch_size):
+    """One pass over this process's share of the test sets, in index order."""
+    return pipeline.make_dataset(
+        _prepared_index(config, workdir, "test"), image_size=config.data.image_size,
+        batch_size=batch_size, seed=config.seed, train=False)
+
+
+def _stage_dirs(workdir, stage):
+    workdir = pathlib.Path(workdir)
+    return workdir / "checkpoints" / stage, workdir / "models" / stage
+
+
+def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn):
+    """Trains one stage from `variables` (or resumes it) and exports the result.
+
+    eval_fn: `(variables) -> summary dict`, run every `config.eval_every_steps`.
+    Returns the final `{"params", "batch_stats"}`.
+    """
+    stage_config = config[stage]
+    ckpt_dir, model_dir = _stage_dirs(workdir, stage)
+    num_steps = stage_steps(config, workdir, stage)
+    tx = make_optimizer(stage_config, num_steps)
+    # From host copies: the state is donated to the step, the caller keeps `variables`.
+    state = sharding_lib.replicate(
+        init_state(jax.device_get(variables), tx, config.seed + STAGES.index(stage)), mesh)
+    batch_size = sharding_lib.per_process_batch_size(stage_config.batch_size, mesh)
+    data_iter = iter(train_dataset(config, workdir, stage, batch_size))
+    manager = checkpointing.train_manager(ckpt_dir, config.checkpoint_every_steps)
+    restored, start = checkpointing.restore_train_state(
+        manager, checkpointing.abstract_like(state), data_iter)
+    if restored is not None:
+        state = restored
+        _log(f"[{stage}] resumed from {ckpt_dir} at step {start}")
+    start = start or 0
+    step_fn = make_train_step(model, tx, stage, mesh)
+    progress = Progress(stage, start, num_steps)
+    losses_since_log = []
+    step = start
+    with StopRequested() as stop:
+        while step < num_steps:
+            batch = sharding_lib.global_batch(
+                {k: v for k, v in next(data_iter).items() if k in ("images", "rotations")}, mesh)
+            state, step_metrics = step_fn(state, batch)
+            step += 1
+            step_metrics, run, total = jax.device_get(
+                (step_metrics, state.nonfinite_run, state.nonfinite_total))
+            if step_metrics["finite"]:
+                losses_since_log.append(float(step_metrics["loss"]))
+            else:
+                _log(f"[{stage}] step {step}: non-finite loss or gradient, update skipped "
+                     f"({total} skipped so far)")
+                writer.write(stage, step, dict(nonfinite=1, nonfinite_total=int(total)))
+                if run >= config.max_consecutive_nonfinite:
+                    checkpointing.save_train_state(manager, step, state, data_iter, force=True)
+                    manager.wait_until_finished()
+                    _abort_nonfinite(stage, step, int(run))
+            checkpointing.save_train_state(manager, step, state, data_iter)
+            if step == start + 1 or step % config.log_every_steps == 0 or step == num_steps:
+                rate = progress.rate(step)
+                loss = float(np.mean(losses_since_log)) if losses_since_log else float("nan")
+                losses_since_log = []
+                progress.line(step, loss, rate, int(total))
+                writer.write(stage, step, dict(loss=loss, steps_per_s=rate or 0.0,
+                                               grad_norm=float(step_metrics["grad_norm"]),
+                                               nonfinite_total=int(total)))
+            eval_due = config.eval_every_steps and step % config.eval_every_steps == 0
+            if eval_due and step < num_steps:  # the final model is evaluated after training
+                summary = eval_fn({"params": state.params, "batch_stats": state.batch_stats})
+                _log(f"[{stage}] step {step} eval: {format_summary(summary)}")
+                writer.write(stage, step, dict(eval=summary))
+                progress.rate(step)  # evaluation time is not training speed
+            if stop.signum is not None:
+                checkpointing.save_train_state(manager, step, state, data_iter, force=True)
+                manager.wait_until_finished()
+                _log(f"[{stage}] received signal {stop.signum}: checkpoint saved at step {step} "
+                     f"in {ckpt_dir}; rerun the same command to resume")
+                raise SystemExit(128 + stop.signum)
+    checkpointing.save_train_state(manager, step, state, data_iter, force=True)
+    manager.wait_until_finished()
+    manager.close()
+    final = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+    checkpointing.export_variables(model_dir, final, config, step)
+    _log(f"[{stage}] done: {step} steps, model exported to {model_dir}")
+    return final
+
+
+def format_summary(summary):
+    return (f"mean {summary['mean']:.2f} deg, median {summary['median']:.2f} deg, "
+            f"Acc@10 {100 * summary['acc10']:.1f}%, NS/NT {summary['ns']}/{summary['nt']}")
+
+
+def summary_table(rows):
+    """Printable table of `[(name, summary dict)]`."""
+    header = f"{'test set':<32} {'mean':>8} {'median':>8} {'Acc@10':>8} {'NS/NT':>11}"
+    lines = [header, "-" * len(header)]
+    for name, s in rows:
+        lines.append(f"{name:<32} {s['mean']:>8.2f} {s['median']:>8.2f} "
+                     f"{100 * s['acc10']:>7.1f}% {str(s['ns']) + '/' + str(s['nt']):>11}")
+    return "\n".join(lines)
+
+
+def initial_variables(config, model, workdir):
+    """Variables the first stage starts from: `config.init_from` (an exported model dir),
+    else random init, with the encoder from `config.init_resnet18` if set."""
+    image_size = (config.data.image_size, config.data.image_size)
+    variables = model_lib.init_variables(
+        model, jax.random.PRNGKey(config.seed), config.data.set_size, image_size)
+    if config.init_from:
+        return checkpointing.load_variables(config.init_from, variables)
+    if config.init_resnet18:
+        from earnet_jax import torch_model  # needs torch: only imported when asked for
+
+        variables = torch_model.torchvision_resnet18_to_encoder(config.init_resnet18, variables)
+    return variables
+
+
+def train_and_evaluate(config, workdir):
+    """Runs (or resumes) every stage of `config.stages` in `workdir`, then prints and writes
+    (`workdir/summary.json`) the test-set summary table. Returns the table rows."""
+    sharding_lib.initialize_distributed(config.distributed)
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    checkpointing.write_config(workdir, config)
+    stages = [s.strip() for s in config.stages.split(",") if s.strip()]
+    unknown = set(stages) - set(STAGES)
+    if unknown:
+        raise ValueError(f"unknown stages {sorted(unknown)}; valid: {STAGES}")
+    mesh = sharding_lib.make_mesh()
+    _log(f"devices: {jax.device_count()} ({jax.devices()[0].platform}), "
+         f"processes: {jax.process_count()}")
+    prepare_data(config, workdir)
+    model = model_lib.build_model(config.model)
+    eval_batch = sharding_lib.per_process_batch_size(config.eval_batch_size, mesh)
+
+    eval_steps = {}  # one jitted step per kind, reused by every evaluation
+
+    def run_eval(weighting, variables, max_batches=None):
+        kind = weighting if variables is not None else "identity"
+        if kind not in eval_steps:
+            eval_steps[kind] = make_eval_step(
+                model if variables is not None else None, weighting, mesh)
+        step = eval_steps[kind]
+        if variables is not None:
+            variables = sharding_lib.replicate(variables, mesh)
+        return evaluate(step, variables, eval_dataset(config, workdir, eval_batch),
+                        eval_batch, mesh, max_batches)
+
+    writer = MetricWriter(workdir)
+    variables = None  # made only when needed: initialising traces the whole model
+    trained = {}
+    for stage in stages:
+        model_dir = _stage_dirs(workdir, stage)[1]
+        if checkpointing.is_exported(model_dir):
+            _log(f"[{stage}] already trained: loading {model_dir}")
+            variables = checkpointing.load_variables(model_dir)
+        else:
+            if variables is None:
+                variables = initial_variables(config, model, workdir)
+            weighting = "uniform" if stage == PRETRAIN else "confidence"
+            variables = train_stage(
+                config, workdir, stage, model, variables, mesh, writer,
+                partial(run_eval, weighting, max_batches=config.eval_num_batches))
+        trained[stage] = variables
+
+    if not config.final_eval:
+        writer.close()
+        return []
+    rows = [("identity", run_eval("uniform", None))]
+    pretrained = trained.get(PRETRAIN)
+    if pretrained is None and config.init_from:
+        pretrained = checkpointing.load_variables(config.init_from)
+    if pretrained is not None:
+        rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained)))
+    if E2E in trained:
+        rows.append(("end-to-end (EAR-Net)", run_eval("confidence", trained[E2E])))
+    table = summary_table(rows)
+    _log("\n" + table)
+    writer.write("test", 0, {name: s for name, s in rows})
+    writer.close()
+    if jax.process_index() == 0:
+        (workdir / "summary.json").write_text(json.dumps(dict(rows), indent=2, default=float))
+    return rows

@@ -1,0 +1,201 @@
+"""Evaluation protocol and setups on a tiny checkpoint and tiny synthetic scans."""
+
+import dataclasses
+import importlib.util
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from earnet_jax import evaluation, geometry, pairs, training
+from earnet_jax import model as model_lib
+from earnet_jax.data import synthetic
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+IMAGE_SIZE = 32
+SET_SIZE = 4
+
+
+def _tiny_config(data_root):
+    """configs/tiny_test.py on our data: only the end-to-end stage, 2 steps."""
+    spec = importlib.util.spec_from_file_location("tiny_test", REPO / "configs" / "tiny_test.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config = module.get_config()
+    config.stages = "e2e"
+    config.e2e.num_steps = 2
+    config.data.update(root=str(data_root), train_sets_per_scan=1, test_sets_per_scan=2)
+    return config
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A training workdir of a tiny model (configs/tiny_test.py, 2 end-to-end steps) on
+    10 synthetic scans (the last 2 are the test split)."""
+    base = tmp_path_factory.mktemp("run")
+    data = synthetic.generate_dataset(base / "data", num_scans=10, num_frames=30,
+                                      size=(64, 48), num_workers=1)
+    config = _tiny_config(data)
+    assert config.data.image_size == IMAGE_SIZE and config.data.set_size == SET_SIZE
+    training.train_and_evaluate(config, base / "workdir")
+    return base / "workdir"
+
+
+@pytest.fixture(scope="module")
+def context(checkpoint):
+    """One context for all setups, so that compiled functions are shared."""
+    options = evaluation.EvalOptions(num_seeds=2, classical_max_sets=1, corruption_levels=(0, 2))
+    return evaluation.make_context(checkpoint, checkpoint / "eval", options)
+
+
+def _with(ctx, **options):
+    return dataclasses.replace(ctx, options=dataclasses.replace(ctx.options, **options))
+
+
+def _check_written(directory, names=("results.json", "results.md")):
+    for name in names:
+        path = pathlib.Path(directory) / name
+        assert path.is_file() and path.stat().st_size > 0, path
+    return json.loads((pathlib.Path(directory) / "results.json").read_text())
+
+
+def test_resolve_checkpoint(checkpoint):
+    assert evaluation.resolve_checkpoint(checkpoint) == (checkpoint / "models" / "e2e", checkpoint)
+    assert evaluation.resolve_checkpoint(checkpoint / "models" / "e2e")[1] == checkpoint
+    with pytest.raises(FileNotFoundError):
+        evaluation.resolve_checkpoint(checkpoint / "data")
+
+
+def test_basic_setup(context):
+    results = evaluation.run_basic(context)
+    written = _check_written(context.out_dir / "basic",
+                             ("results.json", "results.md", "error_vs_confidence.png",
+                              "set_matrices.png"))
+    rows = written["rows"]
+    assert list(rows) == [*evaluation.VARIANTS, evaluation.CLASSICAL_NAME]
+    assert written["num_sets"] == results["num_sets"] > 0
+    for name in evaluation.VARIANTS:
+        r = rows[name]
+        assert r["nt"] == written["num_sets"]
+        assert 0 <= r["mean"] <= 180 and 0 <= r["acc10"] <= 1
+        assert r["model_s"] > 0 and r["averaging_s"] > 0
+        assert r["total_s"] == pytest.approx(r["model_s"] + r["averaging_s"])
+    assert rows["w/o CAI"]["seeds"] == 2 and len(rows["w/o CAI"]["mean_per_seed"]) == 2
+    # The l2 variant (uniform weights, no robust loss) is the w/o-confidence variant.
+    assert rows["EAR-Net-l2"]["mean"] == pytest.approx(rows["w/o confidence"]["mean"], abs=1e-3)
+    assert rows[evaluation.CLASSICAL_NAME]["nt"] == 1
+    assert sum(written["confidence_bins"]["count"]) == written["num_sets"] * 6
+    md = (context.out_dir / "basic" / "results.md").read_text()
+    assert "| EAR-Net |" in md and "NS/NT" in md and "Averaging (s)" in md
+
+
+def test_lowoverlap_setup(context):
+    results = evaluation.run_lowoverlap(_with(context, classical_max_sets=0,
+                                              variants=("EAR-Net",)))
+    written = _check_written(context.out_dir / "lowoverlap")
+    assert written["overlap_range"] == [0.1, 0.2]
+    assert written["rows"]["EAR-Net"]["nt"] == results["num_sets"]
+
+
+def test_corrupted_setup(context):
+    evaluation.run_corrupted(context)
+    written = _check_written(context.out_dir / "corrupted", ("results.json", "results.md",
+                                                             "curve.png"))
+    assert written["levels"] == [0, 2]
+    curves = written["curves"]
+    assert set(curves) == {*evaluation.CORRUPTION_VARIANTS, evaluation.CLASSICAL_NAME}
+    nts = {c["nt"] for name in evaluation.CORRUPTION_VARIANTS for c in curves[name]}
+    assert len(nts) == 1 and nts.pop() > 0  # the same sets at every level
+    assert (context.out_dir / "corrupted" / "k2" / "set_matrices.png").is_file()
+
+
+def test_cross_setup(context, seven_scenes_root):
+    ctx = _with(context, sevenscenes_root=str(seven_scenes_root), cross_sets_per_scan=2,
+                cross_frame_step=10, variants=("EAR-Net", "w/o confidence"))
+    evaluation.run_cross(ctx)
+    written = _check_written(context.out_dir / "cross")
+    rows = written["datasets"]["7scenes"]["rows"]
+    assert rows["EAR-Net"]["nt"] == 2
+    classical_row = rows[evaluation.CLASSICAL_NAME]
+    assert classical_row["nt"] == 1 and classical_row["total_pairs"] == 6
+    assert (context.out_dir / "cross" / "7scenes" / "set_matrices.png").is_file()
+
+
+class _FixedOutputs:
+    """Stands in for the network: returns fixed relative rotations and confidences."""
+
+    num_iterations = 3
+
+    def apply(self, variables, images, train, use_averaging):
+        del images, train, use_averaging
+        return model_lib.ModelOutput(None, variables["rel"], variables["conf"], None, None)
+
+
+def test_disconnected_set_counts_as_failed():
+    """A set whose confidences cut image 3 off fails (NS < NT) under confidence weighting."""
+    gt = geometry.random_rotations(jax.random.PRNGKey(1), (2, SET_SIZE))
+    i, j = pairs.pair_indices(SET_SIZE)
+    rel = geometry.relative_rotations(gt, i, j)
+    conf = jnp.full((2, len(i)), 0.9).at[1].set(jnp.where((i == 3) | (j == 3), 0.0, 0.9))
+    runner = evaluation.ModelRunner(_FixedOutputs(), dict(rel=rel, conf=conf), 3)
+    batch = dict(images=np.zeros((2, SET_SIZE, 8, 8, 3), np.float32), rotations=np.asarray(gt))
+    tables, _ = evaluation.evaluate_model(runner, [batch], ("EAR-Net", "w/o confidence"),
+                                          num_seeds=1)
+    full, uniform = tables["EAR-Net"].summary(), tables["w/o confidence"].summary()
+    assert (full["ns"], full["nt"]) == (1, 2)
+    assert (uniform["ns"], uniform["nt"]) == (2, 2)
+    assert full["mean"] < 1e-2  # exact relative rotations: the surviving set is exact
+
+
+def test_markdown_table_formats_rows():
+    row = dict(mean=4.031, median=2.06, acc10=0.9418, ns=1485, nt=1485, model_s=0.072,
+               averaging_s=0.004, total_s=0.076)
+    md = evaluation.markdown_table([("EAR-Net", row)])
+    assert "| EAR-Net | 4.03 | 2.06 | 94.18 | 1485/1485 | 0.0720 | 0.0040 | 0.0760 |" in md
+
+
+def _large_config(tmp_path, checkpoint, data_root, num_frames):
+    path = tmp_path / f"large_{num_frames}.py"
+    path.write_text(
+        "import json\nimport ml_collections\n\n\ndef get_config():\n"
+        f"    c = ml_collections.ConfigDict(json.loads(open({str(checkpoint / 'config.json')!r})"
+        ".read()))\n"
+        f"    c.data.root = {str(data_root)!r}\n"
+        "    c.data.test_split = 'train'\n"
+        f"    c.data.test_frame_range = (0, {num_frames})\n"
+        "    return c\n")
+    return path
+
+
+def test_large_setup_memory_does_not_grow(checkpoint, tmp_path):
+    """The CLI's large setup on 40 and 160 frames of one scan: files, and peak memory."""
+    data = synthetic.generate_dataset(tmp_path / "large", num_scans=1, num_frames=160,
+                                      size=(64, 48), num_workers=1)
+    # Both runs share a compilation cache: the encoder and pair head compile once.
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    peaks = {}
+    for frames in (40, 160):
+        out = tmp_path / f"eval_{frames}"
+        cmd = [sys.executable, str(REPO / "evaluate.py"), "--checkpoint", str(checkpoint),
+               "--config", str(_large_config(tmp_path, checkpoint, data, frames)),
+               "--setup", "large", "--out", str(out), "--large_min_frames", "30"]
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
+                              env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        written = _check_written(out / "large")
+        (row,) = written["scans"].values()
+        row = row["EAR-Net"]
+        assert row["num_cameras"] == frames and row["nt"] == 1
+        assert row["num_edges"] >= frames - 1 and row["time_s"] > 0
+        assert (out / "large" / "frustums_scene0000_00.png").is_file()
+        assert "| scene0000_00 EAR-Net |" in proc.stdout
+        peaks[frames] = row["peak_rss_mb"]
+    # 4x the frames: the peak may move by noise, not by the frame count.
+    assert peaks[160] < 1.25 * peaks[40] + 64, peaks

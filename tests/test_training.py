@@ -1,0 +1,247 @@
+"""Training loop: sharding, resume after SIGKILL / SIGTERM, overfitting, non-finite skips,
+config errors.
+
+All runs use configs/tiny_test.py on one tiny synthetic dataset (rendered once).
+Each check runs in its own process (functions of this file, run through
+`__main__`): the 8-device test needs that, and all of them then share a
+persistent compilation cache and cheap XLA flags without touching the rest
+of the test session.
+"""
+
+import os
+import pathlib
+import runpy
+import shutil
+import signal
+import subprocess
+import sys
+
+import grain
+import jax
+import numpy as np
+import pytest
+from absl import flags
+from jax.sharding import Mesh
+
+from earnet_jax import checkpointing, geometry, sharding, training
+from earnet_jax import model as model_lib
+from earnet_jax.data import pipeline, synthetic
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TINY = REPO / "configs" / "tiny_test.py"
+
+
+def tiny_config(root, **overrides):
+    config = runpy.run_path(str(TINY))["get_config"]()
+    config.data.root = str(root)
+    config.update(overrides)
+    return config
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory):
+    """Synthetic scans in the layout of configs/tiny_test.py (2 scans: 1 train, 1 test)."""
+    syn = tiny_config("").data.synthetic
+    root = tmp_path_factory.mktemp("synthetic")
+    synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
+                               size=tuple(syn.render_size), seed=syn.seed, num_workers=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def subprocess_env(tmp_path_factory):
+    """Environment of the test subprocesses: a shared persistent compilation cache, and
+    XLA's cheapest CPU backend optimisation (compiling dominates these tiny runs; every
+    run that a test compares uses the same flags)."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                          + " --xla_backend_optimization_level=0").strip())
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    return env
+
+
+def run_python(args, env, check=True):
+    result = subprocess.run([sys.executable, *map(str, args)], cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=300)
+    if check and result.returncode != 0:
+        raise AssertionError(f"{args} exited {result.returncode}:\n{result.stderr[-4000:]}")
+    return result
+
+
+def run_here(function, *args, env):
+    """Runs `function(*args)` of this file in a fresh Python process (see `__main__`)."""
+    return run_python([__file__, function.__name__, *args], env)
+
+
+def test_unknown_config_key_is_rejected_with_valid_keys(tmp_path, subprocess_env):
+    result = run_python(["train.py", "--config", TINY, "--config.data.imag_size=64",
+                         "--workdir", tmp_path / "w"], subprocess_env, check=False)
+    assert result.returncode != 0
+    assert "unknown config key(s): data.imag_size" in result.stderr
+    assert "data.image_size" in result.stderr and "e2e.learning_rate" in result.stderr
+    assert not (tmp_path / "w").exists()
+
+
+def sharded_step_check():
+    """One pretraining step on 1 and on 8 devices from the same state and batch."""
+    assert jax.device_count() == 8, jax.devices()
+    config = tiny_config("")
+    model = model_lib.build_model(config.model)
+    size = config.data.image_size
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (size, size))
+    rng = np.random.default_rng(0)
+    batch = dict(images=rng.normal(size=(8, 2, size, size, 3)).astype(np.float32),
+                 rotations=np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (8, 2))))
+    tx = training.make_optimizer(config.pretrain, config.pretrain.num_steps)
+    results = []
+    for devices in (jax.devices()[:1], jax.devices()):
+        mesh = Mesh(np.asarray(devices), (sharding.DATA_AXIS,))
+        state = sharding.replicate(training.init_state(jax.device_get(variables), tx, 0), mesh)
+        step = training.make_train_step(model, tx, training.PRETRAIN, mesh)
+        state, _ = step(state, jax.device_put(batch, sharding.batch_sharding(mesh)))
+        assert len(state.params["encoder"]["conv1"]["kernel"].devices()) == len(devices)
+        results.append(jax.device_get((state.params, state.batch_stats)))
+    moved = _max_abs_diff(results[0][0], variables["params"])
+    assert moved > 1e-4, moved  # the step did update the parameters
+    diff = _max_abs_diff(*results)
+    assert diff < 1e-5, diff
+
+
+def _max_abs_diff(a, b):
+    return max(jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(x - y))), a, b)))
+
+
+def test_sharded_step_on_8_devices_matches_1_device(subprocess_env):
+    run_here(sharded_step_check, env=dict(subprocess_env, JAX_NUM_CPU_DEVICES="8"))
+
+
+def interrupted_run(signal_name, at_step, *argv):
+    """train.py, sent `signal_name` by itself right after its e2e checkpoint of `at_step`
+    is on disk."""
+    save = checkpointing.save_train_state
+
+    def save_then_signal(manager, step, *args, **kwargs):
+        saved = save(manager, step, *args, **kwargs)
+        if saved and step == int(at_step) and training.E2E in str(manager.directory):
+            manager.wait_until_finished()
+            os.kill(os.getpid(), getattr(signal, signal_name))
+        return saved
+
+    checkpointing.save_train_state = save_then_signal
+    sys.argv = ["train.py", *argv]
+    runpy.run_path(str(REPO / "train.py"), run_name="__main__")
+
+
+def test_resume_after_kill_and_sigterm_matches_uninterrupted_run(tmp_path, dataset_root,
+                                                                  subprocess_env):
+    args = ["--config", TINY, f"--config.data.root={dataset_root}", "--config.final_eval=False",
+            "--workdir", tmp_path / "b"]
+    run_python(["train.py", *args[:-1], tmp_path / "a"], subprocess_env)
+    # b starts where a finished pretraining (saves tracing it again): the signals hit e2e.
+    for sub in ("data", "models/pretrain"):
+        shutil.copytree(tmp_path / "a" / sub, tmp_path / "b" / sub)
+    killed = run_python([__file__, "interrupted_run", "SIGKILL", 2, *args], subprocess_env,
+                        check=False)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    assert not checkpointing.is_exported(tmp_path / "b" / "models" / "e2e")
+    # Resumes at 2; SIGTERM after step 4 is saved: a clean exit, then resume again.
+    stopped = run_python([__file__, "interrupted_run", "SIGTERM", 4, *args], subprocess_env,
+                         check=False)
+    assert stopped.returncode == 128 + signal.SIGTERM, stopped.stderr[-3000:]
+    assert "[pretrain] already trained" in stopped.stderr
+    assert "[e2e] resumed" in stopped.stderr and "at step 2" in stopped.stderr
+    assert "checkpoint saved at step 4" in stopped.stderr
+    resumed = run_python(["train.py", *args], subprocess_env)
+    assert "[e2e] resumed" in resumed.stderr and "at step 4" in resumed.stderr
+    final_a = checkpointing.load_variables(tmp_path / "a" / "models" / "e2e")
+    final_b = checkpointing.load_variables(tmp_path / "b" / "models" / "e2e")
+    jax.tree.map(np.testing.assert_array_equal, final_a, final_b)
+
+
+def overfit_check(root, workdir):
+    """The tiny model, trained end to end on one batch of 4 sets, fits them to < 2 deg."""
+    config = tiny_config(root)
+    training.prepare_data(config, workdir)
+    index = training._prepared_index(config, workdir, "train")
+    batch = next(iter(pipeline.make_dataset(index, image_size=config.data.image_size,
+                                            batch_size=4, seed=0, train=False)))
+    assert batch["images"].shape[:2] == (4, config.data.set_size)
+    mesh = sharding.make_mesh()
+    model = model_lib.build_model(config.model)
+    size = config.data.image_size
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), config.data.set_size,
+                                         (size, size))
+    tx = training.make_optimizer(config.e2e, config.e2e.num_steps)
+    state = sharding.replicate(training.init_state(variables, tx, 0), mesh)
+    step = training.make_train_step(model, tx, training.E2E, mesh)
+    batch = sharding.global_batch({k: batch[k] for k in ("images", "rotations")}, mesh)
+    for _ in range(120):
+        state, _ = step(state, batch)
+    errors, ok = training.make_eval_step(model, "confidence", mesh)(
+        {"params": state.params, "batch_stats": state.batch_stats}, batch["images"],
+        batch["rotations"])
+    assert np.all(ok)
+    assert float(np.mean(errors)) < 2.0, np.asarray(errors)
+
+
+def test_tiny_model_overfits_four_sets(tmp_path, dataset_root, subprocess_env):
+    run_here(overfit_check, dataset_root, tmp_path, env=subprocess_env)
+
+
+class _ListSource(grain.sources.RandomAccessDataSource):
+    def __init__(self, items):
+        self._items = items
+
+    def __len__(self):
+        return len(self._items)
+
+    def __getitem__(self, i):
+        return self._items[i]
+
+
+def _restore_state(directory, step):
+    with checkpointing.train_manager(directory, 1) as manager:
+        return manager.restore(step, args=checkpointing.ocp.args.Composite(
+            state=checkpointing.ocp.args.StandardRestore()))["state"]
+
+
+def nonfinite_check(root, workdir):
+    """Pair batches good, NaN, good, NaN, NaN: three skips counted, abort on the second in
+    a row (max_consecutive_nonfinite=2), parameters untouched by the skipped steps."""
+    workdir = pathlib.Path(workdir)
+    config = tiny_config(root, max_consecutive_nonfinite=2, checkpoint_every_steps=1)
+    mesh = sharding.make_mesh()
+    model = model_lib.build_model(config.model)
+    size = config.data.image_size
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (size, size))
+    rng = np.random.default_rng(0)
+    good = dict(images=rng.normal(size=(2, size, size, 3)).astype(np.float32),
+                rotations=np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (2,))))
+    bad = dict(good, images=np.where(rng.random(good["images"].shape) < 0.01, np.nan,
+                                     good["images"]).astype(np.float32))
+    batches = grain.MapDataset.source(_ListSource([good, bad, good, bad, bad, good])).batch(
+        1).to_iter_dataset()
+    training.train_dataset = lambda *args: batches
+    writer = training.MetricWriter(workdir)
+    with pytest.raises(FloatingPointError, match="non-finite for 2 consecutive steps"):
+        training.train_stage(config, workdir, training.PRETRAIN, model, variables, mesh,
+                             writer, eval_fn=None)
+    writer.close()
+    ckpt_dir = workdir / "checkpoints" / training.PRETRAIN
+    last, before = _restore_state(ckpt_dir, 5), _restore_state(ckpt_dir, 4)
+    assert int(last["nonfinite_total"]) == 3 and int(last["nonfinite_run"]) == 2
+    assert int(before["nonfinite_total"]) == 2 and int(before["nonfinite_run"]) == 1
+    jax.tree.map(np.testing.assert_array_equal, last["params"], before["params"])
+    assert _max_abs_diff(last["params"], variables["params"]) > 0  # good steps did update
+    assert (workdir / "metrics.jsonl").read_text().count('"nonfinite": 1') == 3
+
+
+def test_nonfinite_batches_are_skipped_counted_and_abort(tmp_path, dataset_root, subprocess_env):
+    run_here(nonfinite_check, dataset_root, tmp_path, env=subprocess_env)
+
+
+if __name__ == "__main__":
+    flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
+    globals()[sys.argv[1]](*sys.argv[2:])

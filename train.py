@@ -1,0 +1,36 @@
+"""Trains EAR-Net: pair pretraining, then end-to-end; resumes from an existing workdir.
+
+    python train.py --config configs/synthetic.py --workdir runs/synthetic
+    python train.py --config configs/synthetic.py --config.e2e.num_steps=100 --workdir runs/x
+"""
+
+import sys
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from earnet_jax import training
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Training config file (configs/*.py); override fields with --config.key=value.")
+_WORKDIR = flags.DEFINE_string("workdir", None, "Checkpoints, metrics and exported models.")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def parse_flags(argv):
+    """absl flag parsing; an unknown `--config.<key>` exits with the list of valid keys."""
+    try:
+        return flags.FLAGS(argv)
+    except (AttributeError, KeyError):  # config_flags' error for a key the config lacks
+        sys.exit(training.unknown_overrides_message(argv))
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    logging.set_verbosity(logging.WARNING)  # progress goes to stderr; orbax's INFO is noise
+    training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+
+
+if __name__ == "__main__":
+    app.run(main, flags_parser=parse_flags)
