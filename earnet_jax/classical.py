@@ -131,7 +131,8 @@ def relative_rotation(points_i, points_j, k_i, k_j, *, threshold_px=1.0, confide
     """5-point RANSAC rotation of one pair from matched pixels `[M, 2]` x 2 and K `[3, 3]` x 2.
 
     Returns `(R_ij [3, 3], inliers)`; `(identity, 0)` when the pair fails
-    (fewer than 5 matches, no model, or fewer than `min_inliers` inliers).
+    (fewer than 5 matches, no model or a degenerate sample, or fewer than
+    `min_inliers` inliers).
     The RANSAC threshold is `threshold_px` divided by the mean focal length.
     """
     eye = np.eye(3)
@@ -140,7 +141,13 @@ def relative_rotation(points_i, points_j, k_i, k_j, *, threshold_px=1.0, confide
     x_i = normalize_points(points_i, k_i)
     x_j = normalize_points(points_j, k_j)
     focal = np.mean([k_i[0, 0], k_i[1, 1], k_j[0, 0], k_j[1, 1]])
-    e, mask = cv2.findEssentialMat(x_i, x_j, eye, cv2.RANSAC, confidence, threshold_px / focal)
+    try:
+        e, mask = cv2.findEssentialMat(x_i, x_j, eye, cv2.RANSAC, confidence,
+                                       threshold_px / focal)
+    except cv2.error:
+        # Degenerate samples (e.g. near-duplicate matches) make the 5-point
+        # polynomial solver assert; the pair then has no model.
+        return eye, 0
     if e is None or e.shape != (3, 3):
         # No model, or several stacked 3x3 solutions without a RANSAC winner.
         return eye, 0

@@ -89,3 +89,12 @@ def test_disconnected_set_is_not_ok(scene):
     assert not result.ok
     assert result.num_failed_pairs >= 3
     assert np.all(result.confidences[result.edge_j == 3] == 0)
+
+
+def test_degenerate_matches_fail_the_pair_instead_of_raising():
+    # All matches on one pixel: OpenCV's 5-point solver asserts (cv2.error).
+    k = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
+    same = np.tile([[10.0, 10.0]], (20, 1))
+    r, inliers = classical.relative_rotation(same, same + 1.0, k, k)
+    np.testing.assert_array_equal(r, np.eye(3))
+    assert inliers == 0
