@@ -263,13 +263,26 @@ class TableAccumulator:
         return out
 
 
+def num_inliers(sets, n, row=0):
+    """How many leading images of set `row` (of `n` used) are not appended outliers.
+
+    Corrupted sets append their outlier images after the original ones;
+    errors are scored (and gauge-aligned) on the original images only, since
+    an outlier's ground truth lives in another scan's world frame.
+    """
+    if "outlier" not in sets:
+        return n
+    return int(np.sum(~np.asarray(sets["outlier"])[row, :n]))
+
+
 def evaluate_model(runner, batches, variants, *, num_seeds=5, seed=0, max_sets=0,
                    num_images=None):
     """Runs the model once per batch and every variant's averaging on its outputs.
 
     batches: iterable of pipeline batches (dict with images `[B, N, H, W, 3]`
     normalised float32, rotations `[B, N, 3, 3]`). num_images: use only the
-    first n images of each set (corruption levels). Returns `(tables, extras)`:
+    first n images of each set (corruption levels); errors are scored on the
+    images that are not appended outliers (`num_inliers`). Returns `(tables, extras)`:
     tables: variant -> TableAccumulator; extras: dict of numpy arrays for the
     figures: `rel_errors [M]`, `confidences [M]` (all pairs of all sets), and
     `first_set` (dense `[N, N]` confidence and error matrices of set 0, and
@@ -289,12 +302,14 @@ def evaluate_model(runner, batches, variants, *, num_seeds=5, seed=0, max_sets=0
         b, n = images.shape[:2]
         rel, conf, model_s = runner.pairs(images)
         gt = jnp.asarray(gt)
+        scored = num_inliers(batch, n)
         for name in variants:
             seeds = len(tables[name].errors)
             for s in range(seeds):
                 result, avg_s = runner.average(name, rel, conf,
                                                jax.random.fold_in(key, done * 1000 + s))
-                errors = metrics.rotation_errors_deg(result.rotations, gt)
+                errors = metrics.rotation_errors_deg(result.rotations[:, :scored],
+                                                     gt[:, :scored])
                 tables[name].add(np.asarray(errors), np.asarray(result.ok), s)
                 if s == 0:
                     tables[name].add_time(model_s, avg_s, b)
@@ -400,8 +415,9 @@ def evaluate_classical(index, lookup, *, max_sets, num_features, num_images=None
         images, ks = zip(*(lookup.load(p) for p in paths), strict=True)
         result = classical.classical_image_set(list(images), np.stack(ks),
                                                num_features=num_features)
-        errors = metrics.rotation_errors_deg(jnp.asarray(result.rotations, jnp.float32),
-                                             jnp.asarray(gt, jnp.float32))
+        scored = num_inliers(index, len(gt), s)
+        errors = metrics.rotation_errors_deg(jnp.asarray(result.rotations[:scored], jnp.float32),
+                                             jnp.asarray(gt[:scored], jnp.float32))
         table.add(np.asarray(errors)[None], np.array([result.ok]))
         table.add_time(result.model_seconds, result.averaging_seconds, 1)
         failed += result.num_failed_pairs

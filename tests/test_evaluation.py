@@ -153,6 +153,23 @@ def test_disconnected_set_counts_as_failed():
     assert full["mean"] < 1e-2  # exact relative rotations: the surviving set is exact
 
 
+def test_appended_outliers_are_not_scored():
+    """Exact rotations for the 7 originals, garbage for 2 appended outliers: zero error."""
+    n = SET_SIZE + 2
+    gt = geometry.random_rotations(jax.random.PRNGKey(2), (1, n))
+    i, j = pairs.pair_indices(n)
+    rel = geometry.relative_rotations(gt, i, j)
+    conf = jnp.where(j >= SET_SIZE, 0.0, 0.9)[None]  # outliers hang on zero-weight edges
+    other_world = geometry.random_rotations(jax.random.PRNGKey(3), (1, 2))
+    batch = dict(images=np.zeros((1, n, 8, 8, 3), np.float32),
+                 rotations=np.asarray(gt.at[:, SET_SIZE:].set(other_world)),
+                 outlier=np.arange(n)[None] >= SET_SIZE)
+    runner = evaluation.ModelRunner(_FixedOutputs(), dict(rel=rel, conf=conf), 3)
+    tables, _ = evaluation.evaluate_model(runner, [batch], ("w/o confidence",), num_seeds=1)
+    summary = tables["w/o confidence"].summary()
+    assert summary["ns"] == 1 and summary["mean"] < 1e-2
+
+
 def test_markdown_table_formats_rows():
     row = dict(mean=4.031, median=2.06, acc10=0.9418, ns=1485, nt=1485, model_s=0.072,
                averaging_s=0.004, total_s=0.076)
