@@ -32,6 +32,10 @@ _CLASSICAL = flags.DEFINE_integer("classical_max_sets", 20,
 _FEATURES = flags.DEFINE_integer("classical_features", 2000, "SIFT keypoints per image.")
 _LEVELS = flags.DEFINE_list("corruption_levels", ["0", "2", "4", "6", "8", "10"],
                             "Outlier images appended (corrupted setup).")
+_OUTLIER_ROOT = flags.DEFINE_string(
+    "outlier_root", "", "Corrupted setup: another dataset whose scans also supply outliers.")
+_OUTLIER_DATASET = flags.DEFINE_string("outlier_dataset", "synthetic", "Its reader.")
+_OUTLIER_SPLIT = flags.DEFINE_string("outlier_split", "test", "Its split.")
 _SEVEN = flags.DEFINE_string("sevenscenes_root", "", "7-Scenes root (cross setup).")
 _DTU = flags.DEFINE_string("dtu_root", "", "DTU root, MVSNet layout (cross setup).")
 _CROSS_SETS = flags.DEFINE_integer("cross_sets_per_scan", 20, "Sets per cross-dataset scan.")
@@ -53,6 +57,8 @@ def main(argv):
         batch_size=_BATCH.value, num_seeds=_SEEDS.value, variants=tuple(_VARIANTS.value),
         classical_max_sets=_CLASSICAL.value, classical_features=_FEATURES.value,
         corruption_levels=tuple(int(k) for k in _LEVELS.value),
+        outlier_dataset=_OUTLIER_DATASET.value, outlier_root=_OUTLIER_ROOT.value,
+        outlier_split=_OUTLIER_SPLIT.value,
         sevenscenes_root=_SEVEN.value, dtu_root=_DTU.value,
         cross_sets_per_scan=_CROSS_SETS.value, cross_frame_step=_CROSS_STEP.value,
         lowoverlap_range=tuple(float(v) for v in _LOW.value),

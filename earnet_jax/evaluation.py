@@ -79,6 +79,9 @@ class EvalOptions:
         (0 = none, -1 = all).
     classical_features: SIFT keypoints per image.
     corruption_levels: numbers of outlier images k.
+    outlier_dataset, outlier_root, outlier_split: another dataset whose scans
+        also supply outlier images ("" = only the config's own scans; needed
+        for a single-scan dataset such as the 7-Scenes sample).
     sevenscenes_root, dtu_root: cross-dataset roots ("" = skip that dataset).
     cross_sets_per_scan: sets sampled per cross-dataset scan (paper: 20 / 100).
     cross_frame_step: keep every s-th frame of a cross-dataset scan.
@@ -97,6 +100,9 @@ class EvalOptions:
     classical_max_sets: int = 20
     classical_features: int = 2000
     corruption_levels: tuple = (0, 2, 4, 6, 8, 10)
+    outlier_dataset: str = "synthetic"
+    outlier_root: str = ""
+    outlier_split: str = "test"
     sevenscenes_root: str = ""
     dtu_root: str = ""
     cross_sets_per_scan: int = 20
@@ -489,14 +495,15 @@ class Context:
 
 
 def _index(ctx, name, dataset, root, split, *, sets_per_scan, overlap_range, frame_range=None,
-           num_outliers=0, frame_step=1):
+           num_outliers=0, frame_step=1, outlier_source=None):
     """Builds (once; reused when present) an index file under `out_dir/indices`."""
     path = ctx.out_dir / "indices" / f"{name}.npz"
     if not path.is_file():
         make_sets.build_index(dataset, root, split, path, sets_per_scan=sets_per_scan,
                               set_size=ctx.config.data.set_size, overlap_range=overlap_range,
                               seed=ctx.config.data.index_seed, frame_range=frame_range,
-                              num_outliers=num_outliers, frame_step=frame_step)
+                              num_outliers=num_outliers, frame_step=frame_step,
+                              outlier_source=outlier_source)
     return path
 
 
@@ -604,7 +611,9 @@ def run_corrupted(ctx):
     levels = tuple(opts.corruption_levels)
     index = _index(ctx, "corrupted", cfg.dataset, root, cfg.test_split,
                    sets_per_scan=cfg.test_sets_per_scan, overlap_range=tuple(cfg.overlap_range),
-                   frame_range=_test_frame_range(ctx.config), num_outliers=max(levels))
+                   frame_range=_test_frame_range(ctx.config), num_outliers=max(levels),
+                   outlier_source=((opts.outlier_dataset, opts.outlier_root, opts.outlier_split)
+                                   if opts.outlier_root else None))
     lookup = _test_lookup(ctx, root) if opts.classical_max_sets else None
     curves = {}
     md_rows = []

@@ -61,6 +61,25 @@ def test_corrupted_sets_and_view_graph(broken_scannet, tmp_path):
     assert np.all(o[far] >= 0.1)
 
 
+def test_outliers_from_another_dataset(broken_scannet, tmp_path):
+    """A single-scan dataset draws its outlier images from the given outlier source."""
+    single = tmp_path / "single"
+    (single / "scans").mkdir(parents=True)
+    (single / "scans" / "scene0001_00").symlink_to(broken_scannet / "scans" / "scene0001_00")
+    (single / "scannetv2_test.txt").write_text("scene0001_00\n")
+    with pytest.raises(ValueError, match="at least two scans"):
+        make_sets.build_index("scannet", single, "test", tmp_path / "a.npz", sets_per_scan=1,
+                              set_size=3, overlap_range=(0.3, 0.95), num_outliers=2)
+    out = make_sets.build_index("scannet", single, "test", tmp_path / "b.npz", sets_per_scan=2,
+                                set_size=3, overlap_range=(0.3, 0.95), num_outliers=2,
+                                outlier_source=("scannet", broken_scannet, "train"))
+    index = make_sets.load_index(out)
+    assert index["image_paths"].shape == (2, 5)
+    for paths in index["image_paths"]:
+        assert all("scene0001_00" in p for p in paths[:3])
+        assert all("scene0000_00" in p for p in paths[3:])  # the only other scan
+
+
 def _project(m):
     u, _, vt = np.linalg.svd(m)
     return u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt

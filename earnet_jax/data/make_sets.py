@@ -49,13 +49,17 @@ def _scan_seed(seed, scan_id):
 
 
 def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap_range=(0.4, 0.8),
-                seed=0, frame_range=None, frame_step=1, num_outliers=0, grid_width=40,
-                rel_tol=0.1):
+                seed=0, frame_range=None, frame_step=1, num_outliers=0, outlier_source=None,
+                grid_width=40, rel_tol=0.1):
     """Samples `sets_per_scan` sets per scan and writes the index. Returns `out`.
 
     frame_range: `(a, b)`, frame numbers a <= k < b; frame_step: keep every
     k-th readable frame (ScanNet at 30 fps is very redundant: 10 is typical).
     num_outliers: images appended from other scans (corrupted sets, 0..10).
+    outlier_source: optional `(dataset, root, split)` whose scans are added to
+        the outlier pool (needed when the dataset itself has a single scan,
+        like the 7-Scenes sample), except scans with the id of one of ours;
+        sets are still drawn from `root` only.
     Deterministic from `seed`.
     """
     start = time.perf_counter()
@@ -77,7 +81,11 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
             log.warning("%s: only %d of %d sets found", scan.scan_id, len(chosen), sets_per_scan)
         for row in chosen:
             sets.append((scan_idx, row, matrix[np.ix_(row, row)]))
-    sizes = [len(s.frames) for s in scans]
+    pool = list(scans)
+    if outlier_source is not None:
+        own = {scan.scan_id for scan in scans}
+        pool += [scan for scan in read_split(*outlier_source)[0] if scan.scan_id not in own]
+    sizes = [len(s.frames) for s in pool]
     n = set_size + num_outliers
     num = len(sets)
     scan_col = np.array([scans[s].scan_id for s, _, _ in sets], dtype=str)
@@ -94,14 +102,16 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
             members += [tuple(p) for p in picks]
             outlier[k, set_size:] = True
         for m, (s, r) in enumerate(members):
-            fr = scans[s].frames[r]
+            fr = pool[s].frames[r]
             frame_ids[k, m] = fr.frame_id
             paths[k, m] = str(pathlib.Path(fr.image_path).resolve())
             rotations[k, m] = fr.rotation
         overlaps[k] = ov
     meta = {
         "dataset": dataset, "root": str(root), "split": split, "set_size": set_size,
-        "num_outliers": num_outliers, "overlap_range": list(overlap_range), "seed": seed,
+        "num_outliers": num_outliers,
+        "outlier_source": list(map(str, outlier_source)) if outlier_source else None,
+        "overlap_range": list(overlap_range), "seed": seed,
         "frame_range": list(frame_range) if frame_range else None, "frame_step": frame_step,
         "rel_tol": rel_tol, "grid_width": grid_width, "sets_per_scan": per_scan,
         "skipped_frames": {s.scan_id: s.skip_counts() for s in scans if s.skipped},
