@@ -15,15 +15,7 @@ from earnet_jax import training
 
 
 def get_config():
-    config = training.default_config()
+    config = training.scannet_config()
     config.stages = "pretrain"
-    config.data.update(dataset="scannet", root="data/scannet", image_size=256,
-                       train_split="trainval", test_split="test", frame_step=10,
-                       train_sets_per_scan=150, test_sets_per_scan=15, num_workers=8)
     config.pretrain.update(num_epochs=30, batch_size=20, learning_rate=5e-4, schedule="constant")
-    config.eval_batch_size = 8
-    config.eval_every_steps = 5000
-    config.eval_num_batches = 20
-    config.log_every_steps = 100
-    config.checkpoint_every_steps = 2000
     return config

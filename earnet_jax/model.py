@@ -249,21 +249,12 @@ class EARNet(nn.Module):
 
 
 def build_model(model_config):
-    """EARNet from a ConfigDict with the keys of `default_model_config()`."""
-    cfg = model_config
-    return EARNet(
-        num_bins=cfg.num_bins,
-        widths=tuple(cfg.widths),
-        pfa_width=cfg.pfa_width,
-        rotation_hidden=cfg.rotation_hidden,
-        confidence_hidden=tuple(cfg.confidence_hidden),
-        confidence_init=cfg.confidence_init,
-        confidence_scale=cfg.confidence_scale,
-        circular_decoding=cfg.circular_decoding,
-        num_iterations=cfg.num_iterations,
-        dtype=jnp.dtype(cfg.dtype),
-    )
-
+    """EARNet from a ConfigDict with the keys of `default_model_config()` (its fields)."""
+    kwargs = model_config.to_dict()
+    kwargs.update(widths=tuple(kwargs["widths"]),
+                  confidence_hidden=tuple(kwargs["confidence_hidden"]),
+                  dtype=jnp.dtype(kwargs["dtype"]))
+    return EARNet(**kwargs)
 
 def init_variables(model, key, num_images, image_size):
     """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.

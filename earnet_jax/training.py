@@ -98,6 +98,24 @@ def default_config():
     ))
 
 
+
+def scannet_config():
+    """`default_config()` with the paper's ScanNet data and a cluster-sized cadence.
+
+    Shared by configs/scannet_pretrain.py and configs/scannet_e2e.py, which
+    set the stage and its optimiser (paper Sec. 4.1).
+    """
+    config = default_config()
+    config.data.update(dataset="scannet", root="data/scannet", image_size=256,
+                       train_split="trainval", test_split="test", frame_step=10,
+                       train_sets_per_scan=150, test_sets_per_scan=15, num_workers=8)
+    config.eval_batch_size = 8
+    config.eval_every_steps = 5000
+    config.eval_num_batches = 20
+    config.log_every_steps = 100
+    config.checkpoint_every_steps = 2000
+    return config
+
 def config_keys(config, prefix=""):
     """Dotted names of every leaf field of a ConfigDict, e.g. "e2e.learning_rate"."""
     keys = []
