@@ -1,14 +1,16 @@
 """Evaluates a trained EAR-Net checkpoint with the paper's protocol.
 
     python evaluate.py --checkpoint runs/synthetic [--config configs/synthetic.py] \
-        [--setup basic|large|cross|corrupted|lowoverlap] [--out DIR] \
+        [--setup basic|large|cross|corrupted|lowoverlap|pairs] [--out DIR] \
         [--config.data.root=...] [--sevenscenes_root DIR] [--dtu_root DIR] ...
+    python evaluate.py --checkpoint CKPT --setup pairs --pairs_file FILE --pairs_root DIR
 
 --checkpoint: a training workdir (its models/e2e is used) or an exported
 model dir. --config: the data keys to evaluate on (default: the checkpoint's
 own config.json); the model keys always come from the checkpoint. Writes
 `OUT/<setup>/results.json` and `results.md` (also printed) plus figures;
-OUT defaults to `<checkpoint>/eval`. See `earnet_jax/evaluation.py`.
+OUT defaults to `<checkpoint>/eval`. The pairs setup reads a SuperGlue-format
+pairs list (`earnet_jax/pair_protocol.py`). See `earnet_jax/evaluation.py`.
 """
 
 import pathlib
@@ -48,6 +50,10 @@ _LARGE_CLASSICAL = flags.DEFINE_bool("large_classical", False,
                                      "Large setup: also the SIFT baseline on the view graph.")
 _MAX_SETS = flags.DEFINE_integer("max_sets", 0, "At most this many sets per table (0: all).")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the random-init variant.")
+_PAIRS_FILE = flags.DEFINE_string(
+    "pairs_file", "", "Pairs setup: list of name0 name1 rot0 rot1 K0 K1 T_0to1 lines.")
+_PAIRS_ROOT = flags.DEFINE_string("pairs_root", "",
+                                  "Pairs setup: folder the image names are relative to.")
 
 
 def main(argv):
@@ -64,11 +70,14 @@ def main(argv):
         lowoverlap_range=tuple(float(v) for v in _LOW.value),
         large_min_frames=_LARGE_MIN.value, large_frame_step=_LARGE_STEP.value,
         large_max_scans=_LARGE_MAX.value, large_classical=_LARGE_CLASSICAL.value,
-        max_sets=_MAX_SETS.value, seed=_SEED.value)
+        max_sets=_MAX_SETS.value, seed=_SEED.value,
+        pairs_file=_PAIRS_FILE.value, pairs_root=_PAIRS_ROOT.value)
     unknown = set(options.variants) - set(evaluation.VARIANTS)
     if unknown:
         raise app.UsageError(f"unknown variants {sorted(unknown)}; valid: "
                              f"{list(evaluation.VARIANTS)}")
+    if _SETUP.value == "pairs" and not (_PAIRS_FILE.value and _PAIRS_ROOT.value):
+        raise app.UsageError("--setup pairs needs --pairs_file and --pairs_root")
     out = _OUT.value or str(pathlib.Path(_CHECKPOINT.value) / "eval")
     evaluation.run_setup(_SETUP.value, _CHECKPOINT.value, out, options, _CONFIG.value)
 

@@ -69,6 +69,7 @@ def _model_config(widths):
 
     cfg = model_lib.default_model_config()
     cfg.widths = tuple(int(w) for w in widths)
+    cfg.image_size = (FLAGS.image_size, FLAGS.image_size)  # the predictor does not resize
     if cfg.widths != (64, 128, 256):  # shrink the heads with the encoder
         cfg.pfa_width = cfg.rotation_hidden = 2 * cfg.widths[-1]
         cfg.confidence_hidden = (2 * cfg.widths[-1], cfg.widths[-1])
@@ -95,14 +96,13 @@ def jax_worker(batch):
 
     from earnet_jax import averaging, inference
     from earnet_jax import model as model_lib
-    from earnet_jax.normalization import normalize_images
     from earnet_jax.pairs import pair_indices
 
     n, size = FLAGS.num_images, FLAGS.image_size
     cfg = _model_config(FLAGS.widths)
     net, variables = _variables(cfg, n, size)
     images = _images(batch, n, size)
-    x = jax.device_put(normalize_images(images))
+    x = jax.device_put(images.astype(np.float32))  # the model normalises inside
     model = jax.jit(lambda v, x: net.apply(v, x, train=False, use_averaging=False))
     out = model(variables, x)
     cara = jax.jit(lambda r, c: averaging.cara(r, c, num_iterations=cfg.num_iterations))
@@ -129,13 +129,12 @@ def torch_worker(batch):
     import torch
 
     from earnet_jax import averaging, torch_model
-    from earnet_jax.normalization import normalize_images
 
     torch.set_num_threads(os.cpu_count())
     n, size = FLAGS.num_images, FLAGS.image_size
     cfg = _model_config(FLAGS.widths)
     module = torch_model.build_torch_model(cfg, (size // 16) ** 2).eval()
-    x = torch.from_numpy(normalize_images(_images(batch, n, size))).permute(0, 1, 4, 2, 3)
+    x = torch.from_numpy(_images(batch, n, size).astype(np.float32)).permute(0, 1, 4, 2, 3)
     x = x.contiguous()
     flat = x.flatten(0, 1)
     i, j = np.triu_indices(n, 1)
@@ -172,6 +171,7 @@ def scene_worker(k):
 
     size = FLAGS.scene_image_size
     cfg = _model_config(FLAGS.scene_widths)
+    cfg.image_size = (size, size)
     _, variables = _variables(cfg, 2, size)
     edges = _scene_edges(k, 10 * k, np.random.default_rng(0))
 

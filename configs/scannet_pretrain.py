@@ -8,7 +8,7 @@ Training sets: 150 per scan of the 1513 train + val scans; test: 15 per scan
 of the 100 test scans (paper: 1485 sets). One epoch draws one random pair
 from every training set. The exported model (workdir/models/pretrain) is
 what configs/scannet_e2e.py starts from. Add
---config.init_resnet18=resnet18.pth for an ImageNet-initialised encoder.
+--config.init_encoder=resnet18.pth (a torchvision state_dict) for an ImageNet-initialised encoder.
 """
 
 from earnet_jax import training

@@ -16,7 +16,7 @@ def get_config():
     config = training.default_config()
     config.model.update(widths=(16, 32, 64), pfa_width=128, rotation_hidden=128,
                         confidence_hidden=(64, 32), num_bins=72)
-    config.data.update(dataset="7scenes", root="../shared/data/7scenes-sample", image_size=96,
+    config.data.update(dataset="7scenes", root="../shared/data/7scenes-sample", image_size=(96, 96),
                        train_split="all", test_split="all", train_frame_range=(0, 400),
                        test_frame_range=(400, 500), frame_step=2, train_sets_per_scan=400,
                        test_sets_per_scan=15)

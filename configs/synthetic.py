@@ -20,7 +20,7 @@ def get_config():
     config = training.default_config()
     config.model.update(widths=(16, 32, 64), pfa_width=128, rotation_hidden=128,
                         confidence_hidden=(64, 32), num_bins=72, confidence_init="zero")
-    config.data.update(image_size=80, train_sets_per_scan=60, test_sets_per_scan=15,
+    config.data.update(image_size=(80, 80), train_sets_per_scan=60, test_sets_per_scan=15,
                        num_workers=0)
     config.data.synthetic.update(num_scans=120, num_frames=50, render_size=(96, 72))
     config.pretrain.update(num_steps=2400, batch_size=20, learning_rate=1e-3,

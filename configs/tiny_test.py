@@ -10,7 +10,7 @@ def get_config():
     config = training.default_config()
     config.model.update(widths=(8, 8, 16), pfa_width=16, rotation_hidden=32,
                         confidence_hidden=(16, 8), num_bins=36)
-    config.data.update(image_size=32, set_size=4, train_sets_per_scan=4, test_sets_per_scan=2,
+    config.data.update(image_size=(32, 32), set_size=4, train_sets_per_scan=4, test_sets_per_scan=2,
                        num_workers=0)
     config.data.synthetic.update(num_scans=2, num_frames=24, render_size=(48, 36))
     config.pretrain.update(num_steps=6, batch_size=8, learning_rate=1e-3)

@@ -55,19 +55,74 @@ def save_train_state(manager, step, state, data_iterator, force=False):
     return manager.save(step, args=args, force=force)
 
 
-def restore_train_state(manager, abstract_state, data_iterator):
-    """Restores the latest checkpoint into the shapes and shardings of `abstract_state`
-    (a pytree of `jax.ShapeDtypeStruct`) and moves `data_iterator` to the saved position.
+def restore_train_state(manager, abstract_state, data_iterator, log=print):
+    """Restores the newest readable checkpoint into the shapes and shardings of
+    `abstract_state` (a pytree of `jax.ShapeDtypeStruct`) and moves `data_iterator` to
+    the saved position.
 
-    Returns `(state, step)`, or `(None, None)` when there is no checkpoint.
+    A checkpoint that fails to restore (truncated or half-written files) is
+    reported through `log` and the next older one is tried; once one restores,
+    the unreadable newer ones are deleted (so that training saves those steps
+    again). Returns
+    `(state, step)`, or `(None, None)` when there is no checkpoint; raises
+    RuntimeError when checkpoints exist but none can be read.
     """
-    step = manager.latest_step()
-    if step is None:
-        return None, None
-    restored = manager.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract_state),
-        data=grain.checkpoint.CheckpointRestore(data_iterator)))
-    return restored["state"], step
+    steps = sorted(manager.all_steps(), reverse=True)
+    failures, unreadable = [], []
+    for step in steps:
+        try:
+            data_position = _resharded_data_position(pathlib.Path(manager.directory) / str(step))
+            if data_position is None:
+                restored = manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract_state),
+                    data=grain.checkpoint.CheckpointRestore(data_iterator)))
+            else:
+                restored = manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract_state)))
+                data_iterator.set_state({"next_index": data_position})
+                log(f"checkpoint at step {step} was written by another number of processes: "
+                    f"this process's data position is now {data_position}")
+        except Exception as error:  # noqa: BLE001 - any unreadable file means: try older
+            failures.append(f"step {step}: {type(error).__name__}: {str(error)[:200]}")
+            log(f"checkpoint at step {step} in {manager.directory} cannot be restored "
+                f"({failures[-1]}); falling back to an older one")
+            unreadable.append(step)
+            continue
+        for bad in unreadable:
+            manager.delete(bad)
+        if failures:
+            log(f"resuming from step {step}, the newest complete checkpoint; deleted the "
+                f"unreadable step(s) {unreadable}")
+        return restored["state"], step
+    if failures:
+        raise RuntimeError(f"no checkpoint in {manager.directory} can be restored:\n  "
+                           + "\n  ".join(failures))
+    return None, None
+
+
+def _resharded_data_position(step_dir):
+    """This process's data position when the checkpoint in `step_dir` was written by
+    another number of processes, else None.
+
+    Process p of P reads the shard `[p::P]` of one global stream in batches
+    of B / P (`data.pipeline`), so after k batches each, the P processes have
+    consumed the first k global batches of B examples, whatever P is: every
+    process of the new run continues at batch k. Only plain iterator states
+    `{"next_index": k}` (no worker processes) are converted.
+    """
+    files = sorted((step_dir / "data").glob("process_*-of-*.json"))
+    if not files:
+        return None
+    written_by = int(files[0].stem.rsplit("-of-", 1)[1])
+    if written_by == jax.process_count():
+        return None
+    states = [json.loads(f.read_text()) for f in files]
+    positions = {state.get("next_index") for state in states}
+    if len(files) != written_by or any(set(st) != {"next_index"} for st in states) or \
+            len(positions) != 1:
+        raise ValueError(f"cannot reshard the data iterator states in {step_dir / 'data'} "
+                         f"(written by {written_by} processes) to {jax.process_count()}")
+    return positions.pop()
 
 
 def abstract_like(tree):

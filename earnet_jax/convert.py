@@ -3,9 +3,14 @@
 Export a trained model as a `torch_model.TorchEARNet` state_dict:
     python -m earnet_jax.convert --checkpoint DIR --out earnet.safetensors
     python -m earnet_jax.convert --checkpoint DIR --out earnet.pth --format pth
-Import a torchvision ResNet18 state_dict into the encoder of a checkpoint,
-writing a new checkpoint (same layout, same config):
-    python -m earnet_jax.convert --torchvision_resnet18 resnet18.pth --checkpoint DIR --out DIR2
+Export works for either encoder (model config key `encoder`). Import
+pretrained encoder weights into a checkpoint, writing a new checkpoint (same
+layout, same config): a `.pth` state_dict (torchvision ResNet18 or
+EfficientNet-PyTorch Lite0 keys, matching the checkpoint's encoder) or
+"imagenet" (see `torch_model.load_pretrained_encoder`):
+    python -m earnet_jax.convert --encoder_weights imagenet --checkpoint DIR --out DIR2
+    python -m earnet_jax.convert --encoder_weights resnet18.pth --checkpoint DIR --out DIR2
+(`--torchvision_resnet18 resnet18.pth` is the older spelling of the latter.)
 
 DIR is what `load_predictor` reads (e.g. `workdir/models/e2e`). To build the
 matching module: `torch_model.build_torch_model(model_config,
@@ -23,8 +28,11 @@ FLAGS = flags.FLAGS
 flags.DEFINE_string("checkpoint", None, "Checkpoint directory (as read by load_predictor).")
 flags.DEFINE_string("out", None, "Output file (export) or checkpoint directory (import).")
 flags.DEFINE_enum("format", "safetensors", ["safetensors", "pth"], "Export file format.")
+flags.DEFINE_string("encoder_weights", None,
+                    "Encoder weights to import into --checkpoint: a .pth state_dict for the "
+                    "checkpoint's encoder, or 'imagenet'.")
 flags.DEFINE_string("torchvision_resnet18", None,
-                    "torchvision resnet18 .pth to import into the encoder of --checkpoint.")
+                    "torchvision resnet18 .pth to import (same as --encoder_weights).")
 
 
 def export_state_dict(checkpoint_dir, out, fmt="safetensors"):
@@ -39,11 +47,11 @@ def export_state_dict(checkpoint_dir, out, fmt="safetensors"):
         torch.save(state, out)
 
 
-def import_torchvision_resnet18(pth, checkpoint_dir, out_dir):
-    """Checkpoint `checkpoint_dir` with its encoder taken from a torchvision resnet18 `pth`,
-    written to `out_dir`."""
+def import_encoder_weights(spec, checkpoint_dir, out_dir):
+    """Checkpoint `checkpoint_dir` with its encoder taken from `spec` (a `.pth` path or
+    "imagenet", as `torch_model.load_pretrained_encoder`), written to `out_dir`."""
     variables, model_config = inference.load_variables_and_config(checkpoint_dir)
-    variables = torch_model.torchvision_resnet18_to_encoder(pth, variables)
+    variables = torch_model.load_pretrained_encoder(spec, variables, model_config.encoder)
     inference.save_inference_checkpoint(out_dir, variables, model_config)
 
 
@@ -51,8 +59,11 @@ def main(argv):
     del argv
     if not FLAGS.checkpoint or not FLAGS.out:
         raise app.UsageError("--checkpoint and --out are required")
-    if FLAGS.torchvision_resnet18:
-        import_torchvision_resnet18(FLAGS.torchvision_resnet18, FLAGS.checkpoint, FLAGS.out)
+    if FLAGS.encoder_weights and FLAGS.torchvision_resnet18:
+        raise app.UsageError("give --encoder_weights or --torchvision_resnet18, not both")
+    weights = FLAGS.encoder_weights or FLAGS.torchvision_resnet18
+    if weights:
+        import_encoder_weights(weights, FLAGS.checkpoint, FLAGS.out)
     else:
         export_state_dict(FLAGS.checkpoint, FLAGS.out, FLAGS.format)
     print(f"wrote {FLAGS.out}", file=sys.stderr)

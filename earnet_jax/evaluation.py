@@ -32,7 +32,13 @@ confidences with other options (paper Tables 5 and 6):
                   instead of the learned confidences.
 The classical baseline (`classical.py`: SIFT+MNN+5-point, then
 Chatterjee-Govindu L1 + IRLS-GM) is evaluated on the same sets with the
-original-resolution images.
+original-resolution images. Every table also has an `identity` row (every
+absolute rotation I, scored with the same alignment and accumulator on the
+same sets as the model): the floor a learned model must beat.
+
+The `pairs` setup is the ScanNet pair protocol of SuperGlue / LoFTR /
+LightGlue (relative rotation of each listed pair: EAR-Net, SIFT+MNN+5-point,
+identity; `pair_protocol.py`).
 """
 
 import collections.abc
@@ -49,11 +55,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from earnet_jax import averaging, checkpointing, classical, figures, geometry, metrics, pairs
+from earnet_jax import (
+    averaging,
+    checkpointing,
+    classical,
+    figures,
+    geometry,
+    metrics,
+    pair_protocol,
+    pairs,
+)
 from earnet_jax import model as model_lib
 from earnet_jax.data import make_sets, pipeline
 
-SETUPS = ("basic", "large", "cross", "corrupted", "lowoverlap")
+SETUPS = ("basic", "large", "cross", "corrupted", "lowoverlap", "pairs")
 
 # name -> cara keyword arguments ("init": "random" variants are run with several seeds).
 VARIANTS = {
@@ -66,6 +81,9 @@ VARIANTS = {
 }
 CORRUPTION_VARIANTS = ("EAR-Net", "w/o confidence", "w/o CAI")
 CLASSICAL_NAME = "SIFT+MNN+IRLS-GM"
+IDENTITY_NAME = "identity"
+PAIR_MODEL_NAME = "EAR-Net"
+PAIR_CLASSICAL_NAME = "SIFT+MNN+5-point"
 
 
 @dataclasses.dataclass
@@ -92,6 +110,8 @@ class EvalOptions:
     large_classical: also run the classical baseline on the view graph.
     frustum_every: draw every k-th camera in the large-scene figure.
     max_sets: evaluate at most this many sets per table (0 = all).
+    pairs_file, pairs_root: pairs setup's list (SuperGlue format) and the
+        folder its image names are relative to.
     """
 
     batch_size: int = 1
@@ -115,6 +135,8 @@ class EvalOptions:
     frustum_every: int = 5
     max_sets: int = 0
     seed: int = 0
+    pairs_file: str = ""
+    pairs_root: str = ""
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -337,6 +359,33 @@ def evaluate_model(runner, batches, variants, *, num_seeds=5, seed=0, max_sets=0
     return tables, extras
 
 
+# ----------------------------------------------------------------------------- identity
+
+
+def identity_errors_deg(gt):
+    """Per-camera errors of the identity prediction (every `R_i = I`) after gauge
+    alignment, degrees. `[..., N, 3, 3] -> [..., N]`."""
+    gt = jnp.asarray(gt, jnp.float32)
+    return metrics.rotation_errors_deg(jnp.broadcast_to(jnp.eye(3), gt.shape), gt)
+
+
+def evaluate_identity(index, *, max_sets=0, num_images=None):
+    """The identity reference row on the sets of an index (`make_sets.load_index` dict).
+
+    The same sets as `evaluate_model` with the same `max_sets` (first sets in
+    index order, 0 = all) and `num_images`; scored on the images that are not
+    appended outliers (`num_inliers`). Returns an `ErrorAccumulator`.
+    """
+    gt = np.asarray(index["rotations"])
+    gt = gt[:max_sets or len(gt), :num_images]
+    scored = np.array([num_inliers(index, gt.shape[1], s) for s in range(len(gt))])
+    acc = metrics.ErrorAccumulator()
+    for n in np.unique(scored):  # one call per inlier count (one for every index we build)
+        rows = gt[scored == n, :n]
+        acc.add(np.asarray(identity_errors_deg(rows)), np.ones(len(rows), bool))
+    return acc
+
+
 # ----------------------------------------------------------------------------- classical
 
 
@@ -435,12 +484,15 @@ def evaluate_classical(index, lookup, *, max_sets, num_features, num_images=None
 
 
 def markdown_table(rows, columns=None):
-    """Markdown table of `[(name, summary dict)]`. Columns: Mn, Med, Acc@10 (%), NS/NT, times."""
+    """Markdown table of `[(name, summary dict)]`. Columns: Mn, Med, Acc@10 (%), NS/NT, times
+    (a missing value is "-"); `acc<t>` / `auc<t>` columns are printed in percent."""
     columns = columns or ("mean", "median", "acc10", "nsnt", "model_s", "averaging_s", "total_s")
-    titles = dict(mean="Mn (deg)", median="Med (deg)", acc10="Acc@10 (%)", nsnt="NS/NT",
+    titles = dict(mean="Mn (deg)", median="Med (deg)", nsnt="NS/NT",
                   model_s="Model (s)", averaging_s="Averaging (s)", total_s="Total (s)",
                   num_cameras="#Cam.", time_s="t (s)", peak_rss_mb="peak RSS (MB)",
                   device_peak_mb="device peak (MB)", num_edges="#Edges", k="k")
+    for t in (5, 10, 20):
+        titles.update({f"acc{t}": f"Acc@{t} (%)", f"auc{t}": f"AUC@{t} (%)"})
     lines = ["| Method | " + " | ".join(titles[c] for c in columns) + " |",
              "|---|" + "---:|" * len(columns)]
 
@@ -450,7 +502,7 @@ def markdown_table(rows, columns=None):
         v = s.get(c)
         if v is None:
             return "-"
-        if c == "acc10":
+        if c.startswith(("acc", "auc")):
             return f"{100 * v:.2f}"
         if isinstance(v, (int, np.integer)):
             return str(v)
@@ -484,7 +536,11 @@ def write_results(out_dir, results, markdown):
 
 @dataclasses.dataclass
 class Context:
-    """Everything a setup needs: the model, its config, where data and outputs go."""
+    """Everything a setup needs: the model, its config, where data and outputs go.
+
+    config: the evaluation config (data keys possibly overridden);
+    checkpoint_config: the checkpoint's own config.json (None: the same as config).
+    """
 
     runner: ModelRunner
     variables: dict
@@ -492,6 +548,7 @@ class Context:
     workdir: pathlib.Path | None
     out_dir: pathlib.Path
     options: EvalOptions
+    checkpoint_config: object = None
 
 
 def _index(ctx, name, dataset, root, split, *, sets_per_scan, overlap_range, frame_range=None,
@@ -509,6 +566,7 @@ def _index(ctx, name, dataset, root, split, *, sets_per_scan, overlap_range, fra
 
 def _batches(ctx, index_file):
     return pipeline.make_dataset(str(index_file), image_size=ctx.config.data.image_size,
+                                 keep_aspect_ratio=ctx.config.data.get("keep_aspect_ratio", False),
                                  batch_size=ctx.options.batch_size, seed=0, train=False)
 
 
@@ -523,7 +581,7 @@ def _test_lookup(ctx, root):
 
 
 def evaluate_index(ctx, index_file, lookup, title, figure_dir, variants=None, num_images=None):
-    """One table: every variant plus the classical baseline on the sets of an index.
+    """One table: every variant, the identity and the classical baseline on the sets of an index.
 
     Returns `(rows [(name, summary)], extras)`; writes the error-vs-confidence
     and first-set matrix figures into figure_dir.
@@ -534,8 +592,10 @@ def evaluate_index(ctx, index_file, lookup, title, figure_dir, variants=None, nu
                                     num_seeds=opts.num_seeds, seed=opts.seed,
                                     max_sets=opts.max_sets, num_images=num_images)
     rows = [(name, tables[name].summary()) for name in variants]
+    index = make_sets.load_index(index_file)
+    rows.append((IDENTITY_NAME, evaluate_identity(index, max_sets=opts.max_sets,
+                                                  num_images=num_images).summary()))
     if opts.classical_max_sets and lookup is not None:
-        index = make_sets.load_index(index_file)
         table, failed, total = evaluate_classical(
             index, lookup, max_sets=opts.classical_max_sets, num_features=opts.classical_features,
             num_images=num_images)
@@ -654,7 +714,8 @@ def evaluate_large_scan(ctx, scan, figure_path=None):
     sparse CARA; compilation included, as it is paid once per scene);
     averaging_s is a second, warm `sparse_cara` on its outputs.
     Returns dict of rows: name -> dict(mean, median, acc10, ns, nt,
-    num_cameras, num_edges, time_s, averaging_s, peak_rss_mb, device_peak_mb).
+    num_cameras, num_edges, time_s, averaging_s, peak_rss_mb, device_peak_mb);
+    the identity row has no timings.
     """
     from earnet_jax import inference, sparse_averaging
     from earnet_jax.data import overlap as overlap_lib
@@ -668,9 +729,10 @@ def evaluate_large_scan(ctx, scan, figure_path=None):
     gt = np.stack([f.rotation for f in scan.frames]).astype(np.float32)
     paths = [f.image_path for f in scan.frames]
     size = ctx.config.data.image_size
+    keep_aspect = ctx.config.data.get("keep_aspect_ratio", False)
     start = time.perf_counter()
     rotations, rel, conf, ok = inference.predict_scene(
-        ctx.variables, ctx.config.model, lambda k: load_image(paths[k], size), edges,
+        ctx.variables, ctx.config.model, lambda k: load_image(paths[k], size, keep_aspect), edges,
         num_images=len(paths))
     total_s = time.perf_counter() - start
     start = time.perf_counter()
@@ -682,7 +744,11 @@ def evaluate_large_scan(ctx, scan, figure_path=None):
     acc.add(errors[None], np.array([ok]))
     row = dict(acc.summary(), num_cameras=len(paths), num_edges=len(edges), time_s=total_s,
                averaging_s=averaging_s, peak_rss_mb=peak_rss_mb(), device_peak_mb=device_peak_mb())
-    rows = {"EAR-Net": row}
+    identity = metrics.ErrorAccumulator()
+    identity.add(np.asarray(identity_errors_deg(gt))[None], np.array([True]))
+    rows = {"EAR-Net": row,
+            IDENTITY_NAME: dict(identity.summary(), num_cameras=len(paths),
+                                num_edges=len(edges))}
     if figure_path is not None:
         centers = np.stack([f.pose[:3, 3] for f in scan.frames])
         figures.plot_frustums(rotations, gt, centers, figure_path, every=opts.frustum_every,
@@ -739,8 +805,42 @@ def run_large(ctx):
     return results
 
 
+def run_pairs(ctx):
+    """ScanNet pair protocol (SuperGlue / LoFTR / LightGlue): relative-rotation error of
+    EAR-Net, SIFT+MNN+5-point and identity on every pair of `options.pairs_file`."""
+    opts = ctx.options
+    if not (opts.pairs_file and opts.pairs_root):
+        raise ValueError("pairs setup needs pairs_file and pairs_root")
+    pairs_list = pair_protocol.read_pairs(opts.pairs_file)
+    config = ctx.config if ctx.checkpoint_config is None else ctx.checkpoint_config
+    methods = {
+        PAIR_MODEL_NAME: pair_protocol.model_method(ctx.variables, config),
+        PAIR_CLASSICAL_NAME: pair_protocol.sift_method(opts.classical_features),
+        IDENTITY_NAME: pair_protocol.identity_method,
+    }
+    result = pair_protocol.evaluate_pairs(pairs_list, opts.pairs_root, methods)
+    rows = result.summaries()
+    records = [dict(r, errors_deg={name: (float(e[k]) if np.isfinite(e[k]) else None)
+                                   for name, e in result.errors.items()})
+               for k, r in enumerate(result.records)]
+    results = dict(setup="pairs", pairs_file=str(opts.pairs_file),
+                   pairs_root=str(opts.pairs_root), num_pairs=len(pairs_list),
+                   num_scored=len(records), num_skipped=len(result.skipped),
+                   thresholds_deg=list(pair_protocol.THRESHOLDS_DEG), rows=rows,
+                   skipped=result.skipped, pairs=records)
+    md = (f"## pairs: {opts.pairs_file}, {len(records)} pairs scored, "
+          f"{len(result.skipped)} skipped\n\n")
+    md += markdown_table(list(rows.items()), ("mean", "median", "acc5", "acc10", "acc20", "auc5",
+                                              "auc10", "auc20", "nsnt", "time_s"))
+    if result.skipped:
+        md += "\n\nSkipped:\n" + "\n".join(f"- line {s['line']}: {s['reason']}"
+                                             for s in result.skipped)
+    write_results(ctx.out_dir / "pairs", results, md)
+    return results
+
+
 RUNNERS = dict(basic=run_basic, large=run_large, cross=run_cross, corrupted=run_corrupted,
-               lowoverlap=run_lowoverlap)
+               lowoverlap=run_lowoverlap, pairs=run_pairs)
 
 
 def make_context(checkpoint, out_dir, options=None, config=None):
@@ -757,7 +857,8 @@ def make_context(checkpoint, out_dir, options=None, config=None):
         config = ckpt_config
     options = options or EvalOptions()
     runner = ModelRunner(model, variables, config.model.num_iterations)
-    return Context(runner, variables, config, workdir, pathlib.Path(out_dir), options)
+    return Context(runner, variables, config, workdir, pathlib.Path(out_dir), options,
+                   ckpt_config)
 
 
 def run_setup(setup, checkpoint, out_dir, options=None, config=None):

@@ -18,8 +18,9 @@ import numpy as np
 
 from earnet_jax import checkpointing
 from earnet_jax import model as model_lib
-from earnet_jax.normalization import normalize_images
+from earnet_jax.data.prepare import image_hw
 from earnet_jax.pairs import pairs_to_dense
+from earnet_jax.resize import resize_images
 from earnet_jax.sparse_averaging import sparse_cara
 
 
@@ -43,15 +44,42 @@ def _transpose(r):
     return jnp.swapaxes(r, -1, -2)
 
 
+def model_input_size(model_config):
+    """`((H, W), keep_aspect_ratio)` the model was trained at (from its config)."""
+    return image_hw(model_config.image_size), bool(model_config.keep_aspect_ratio)
+
+
+def to_model_size(images, model_config):
+    """Resizes uint8 images `[..., h, w, 3]` to the model's `[..., H, W, 3]` (float32, 0-255)."""
+    size, keep_aspect_ratio = model_input_size(model_config)
+    return resize_images(images, size, keep_aspect_ratio)
+
+
+def check_images(images, *, min_images=2):
+    """Raises ValueError unless `images` is uint8 `[B, N, H, W, 3]` with N >= min_images."""
+    shape, dtype = getattr(images, "shape", None), getattr(images, "dtype", None)
+    if shape is None or len(shape) != 5 or shape[-1] != 3:
+        raise ValueError(f"expected uint8 RGB image sets [B, N, H, W, 3] (one size within a "
+                         f"call), got shape {shape}")
+    if dtype != np.uint8:
+        raise ValueError(f"expected uint8 images (0-255 RGB), got dtype {dtype}")
+    if shape[1] < min_images:
+        raise ValueError(f"expected at least {min_images} images per set (N), got N = {shape[1]}")
+    if shape[0] < 1 or min(shape[2:4]) < 1:
+        raise ValueError(f"expected non-empty image sets, got shape {shape}")
+
+
 @functools.lru_cache(maxsize=16)
 def _jitted_predict(model_config_json):
-    """One jitted predictor per model config, so that loading again does not recompile."""
-    net = model_lib.build_model(_model_config_from(json.loads(model_config_json)))
+    """One jitted predictor per model config, so that loading again does not recompile
+    (jit compiles once more for each new input shape)."""
+    model_config = _model_config_from(json.loads(model_config_json))
+    net = model_lib.build_model(model_config)
 
     @jax.jit
     def predict(variables, images_uint8):
         n = images_uint8.shape[1]
-        out = net.apply(variables, normalize_images(images_uint8), train=False)
+        out = net.apply(variables, to_model_size(images_uint8, model_config), train=False)
         rel = pairs_to_dense(out.relative_rotations, n, feature_ndim=2, transpose_fn=_transpose)
         rel = rel + jnp.eye(n)[:, :, None, None] * jnp.eye(3)  # diagonal was zero
         conf = pairs_to_dense(out.confidences, n)
@@ -63,22 +91,34 @@ def _jitted_predict(model_config_json):
 def make_predict_fn(variables, model_config):
     """`predict(images_uint8 [B, N, H, W, 3]) -> Prediction`, jitted.
 
-    H, W must be the image size the variables were trained at (the PFA's
-    input width is (H/16)(W/16)). The variables are passed as a jit argument,
-    not baked in as constants, so compilation stays fast for large models.
+    Images may have any size (one size within a call): they are resized
+    inside to the model's `image_size`, squashed or scaled and centre-cropped
+    as `keep_aspect_ratio` says (`resize`). Wrong rank, dtype or N < 2 raise
+    ValueError. The variables are passed as a jit argument, not baked in as
+    constants, so compilation stays fast for large models.
     """
     predict = _jitted_predict(model_config.to_json(sort_keys=True))
-    return functools.partial(predict, jax.device_put(variables))
+    variables = jax.device_put(variables)
+
+    def checked_predict(images_uint8):
+        check_images(images_uint8)
+        return predict(variables, images_uint8)
+
+    return checked_predict
 
 
 def _model_config_from(config):
     """Model ConfigDict from a run config (key "model") or a bare model config,
-    defaults filled in; JSON lists become tuples again."""
+    defaults filled in; JSON lists become tuples again. A run config whose
+    model lacks `image_size` (written before the model recorded it) takes the
+    data's."""
     data = config.to_dict() if isinstance(config, ml_collections.ConfigDict) else dict(config)
-    data = data.get("model", data)
+    model = data.get("model", data)
     cfg = model_lib.default_model_config()
-    for key, value in data.items():
+    for key, value in model.items():
         cfg[key] = tuple(value) if isinstance(value, list) else value
+    if "image_size" not in model and "image_size" in data.get("data", {}):
+        cfg.image_size = image_hw(data["data"]["image_size"])
     return cfg
 
 
@@ -122,13 +162,16 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     """Absolute rotations of a large scene from its view graph (paper Sec. 3.5).
 
     images: uint8 `[K, H, W, 3]` array, or a callable `k -> [H, W, 3]` uint8
-        (then `num_images=K` is required), so that images can stay on disk.
+        (then `num_images=K` is required), so that images can stay on disk;
+        any one size, resized inside as in `make_predict_fn`.
     edges: int `[E, 2]`, edge (i, j) predicts `R_ij = R_j R_i^T`.
     Features of all K images are computed in batches of `image_batch` and
     kept on the host (numpy, or a memory-mapped `.npy` at `feature_file`);
     the pair head runs over `edge_batch` edges at a time. Last batches are
     padded, so each part compiles once and device memory does not grow with
-    K or E. `averaging_kwargs` go to `sparse_cara`.
+    K or E. `averaging_kwargs` go to `sparse_cara`; its number of CAO
+    iterations defaults to the model's own `num_iterations` (T), as in the
+    dense path.
 
     Returns numpy `(rotations [K, 3, 3], relative_rotations [E, 3, 3],
     confidences [E], ok)`.
@@ -145,7 +188,8 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
 
     @jax.jit
     def encode(variables, images_uint8):
-        return net.apply(variables, normalize_images(images_uint8), method=model_lib.EARNet.encode)
+        return net.apply(variables, to_model_size(images_uint8, model_config),
+                         method=model_lib.EARNet.encode)
 
     @jax.jit
     def decode(variables, f_i, f_j):
@@ -172,5 +216,6 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         rel[start:stop] = np.asarray(r)[:stop - start]
         conf[start:stop] = np.asarray(c)[:stop - start]
 
+    averaging_kwargs.setdefault("num_iterations", model_config.num_iterations)
     result = sparse_cara(edges[:, 0], edges[:, 1], rel, conf, k, **averaging_kwargs)
     return np.asarray(result.rotations), rel, conf, bool(result.ok)

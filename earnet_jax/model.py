@@ -1,12 +1,19 @@
-"""EAR-Net in Flax linen: ResNet18 encoder, PFA unit, dual-branch decoder, CARA.
+"""EAR-Net in Flax linen: encoder, PFA unit, dual-branch decoder, CARA.
 
-Layout is NHWC. Module and parameter names mirror torchvision's ResNet
-(`conv1`, `bn1`, `layer2_0/downsample_conv`, ...) so that `torch_model` can
-map them one to one onto `conv1`, `bn1`, `layer2.0.downsample.0`, ...
+Layout is NHWC. Images enter as RGB in [0, 255] (uint8 or float32); each
+encoder normalises them its own way (`normalization.normalize_images`). The
+encoder (submodule "encoder") is ResNet18's stem + layer1..3 (config
+`encoder="resnet18"`) or EfficientNet-Lite0's stem + blocks 0..10
+(`"efficientnet_lite0"`, `efficientnet.py`); both end at stride 16 with
+ceil(H/16) x ceil(W/16) features. ResNet parameter names mirror
+torchvision's (`conv1`, `bn1`, `layer2_0/downsample_conv`, ...) so that
+`torch_model` can map them one to one onto `conv1`, `bn1`,
+`layer2.0.downsample.0`, ...
 
 Pieces for large scenes, applied on their own with `model.apply(variables,
 ..., method=...)`:
-  `EARNet.encode`        images `[M, H, W, 3]` -> features `[M, H/16, W/16, C]`
+  `EARNet.encode`        images `[M, H, W, 3]` -> features `[M, h, w, C]`,
+                         h, w = ceil(H/16), ceil(W/16)
   `EARNet.decode_pairs`  features `(F_i, F_j)` `[M, h, w, C]` x 2 -> logits,
                          relative rotations, confidences of the M pairs.
 """
@@ -21,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from earnet_jax import averaging, geometry
+from earnet_jax import averaging, efficientnet, geometry
+from earnet_jax.normalization import normalize_images
 from earnet_jax.pairs import pair_indices
 
 # PyTorch's BatchNorm momentum 0.1 (weight of the new batch) is Flax's 0.9.
@@ -33,13 +41,22 @@ _BN_EPSILON = 1e-5
 _conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 _dense_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
+ENCODERS = ("resnet18", "efficientnet_lite0")
+# Config keys that describe the model's input, not EARNet fields.
+INPUT_KEYS = ("image_size", "keep_aspect_ratio")
+
 
 def default_model_config():
     """Full-size EAR-Net (paper): ResNet18 widths, 360 bins, T = 3 CAO iterations."""
     return ml_collections.ConfigDict(
         dict(
+            encoder="resnet18",  # or "efficientnet_lite0" (fixed widths: 112 channels)
+            # Units of the encoder whose BatchNorms use running averages and which get
+            # no gradient: ResNet18 has 7 (stem, layer1_0, ..., layer3_1), Lite0 12
+            # (stem, blocks_0..blocks_10).
+            frozen_blocks=0,
             num_bins=360,
-            widths=(64, 128, 256),  # stem/layer1, layer2, layer3
+            widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
             rotation_hidden=512,
             confidence_hidden=(512, 256),
@@ -51,6 +68,11 @@ def default_model_config():
             circular_decoding=False,
             num_iterations=3,
             dtype="float32",  # compute dtype; params stay float32
+            # Input side (read by data / inference code, not EARNet fields): (H, W) the
+            # model is trained at (the PFA's size: params fit one image size), and
+            # whether images are resized keeping their aspect ratio.
+            image_size=(256, 256),
+            keep_aspect_ratio=False,
         )
     )
 
@@ -107,23 +129,40 @@ class BasicBlock(nn.Module):
 
 
 class ResNetEncoder(nn.Module):
-    """ResNet18 stem + layer1..layer3 (two BasicBlocks each): stride 16."""
+    """ResNet18 stem + layer1..layer3 (two BasicBlocks each): stride 16.
+
+    frozen_blocks: the first k of the 7 units (stem, layer1_0, layer1_1, ...,
+        layer3_1) run their BatchNorms on running averages even in training,
+        and no gradient flows back through them (output stop_gradient-ed).
+    """
 
     widths: Sequence[int] = (64, 128, 256)
+    frozen_blocks: int = 0
     dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, images, train):
-        """Normalised images `[M, H, W, 3]` -> features `[M, H/16, W/16, widths[-1]]`."""
-        x = images.astype(self.dtype)
+        """RGB images `[M, H, W, 3]` in [0, 255] -> features
+        `[M, ceil(H/16), ceil(W/16), widths[-1]]` (stride-2 steps with symmetric
+        padding give ceil(n / 2) each)."""
+        if not 0 <= self.frozen_blocks <= 7:
+            raise ValueError(f"frozen_blocks must be in [0, 7] for resnet18, "
+                             f"got {self.frozen_blocks}")
+        x = normalize_images(images, "resnet18").astype(self.dtype)
+        frozen = self.frozen_blocks > 0
         x = nn.Conv(self.widths[0], (7, 7), strides=2, padding=((3, 3), (3, 3)), use_bias=False,
                     dtype=self.dtype, kernel_init=_conv_init, name="conv1")(x)
-        x = nn.relu(_batch_norm(train, self.dtype, "bn1")(x))
+        x = nn.relu(_batch_norm(train and not frozen, self.dtype, "bn1")(x))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # pads with -inf
+        x = jax.lax.stop_gradient(x) if frozen else x
+        unit = 1
         for layer, (width, stride) in enumerate(zip(self.widths, (1, 2, 2), strict=True), 1):
             for block in range(2):
+                frozen = unit < self.frozen_blocks
                 x = BasicBlock(width, stride if block == 0 else 1, self.dtype,
-                               name=f"layer{layer}_{block}")(x, train)
+                               name=f"layer{layer}_{block}")(x, train and not frozen)
+                x = jax.lax.stop_gradient(x) if frozen else x
+                unit += 1
         return x
 
 
@@ -186,8 +225,15 @@ class PairHead(nn.Module):
 
 
 class EARNet(nn.Module):
-    """End-to-end absolute rotations from image sets (paper Fig. 2)."""
+    """End-to-end absolute rotations from image sets (paper Fig. 2).
 
+    encoder_name: "resnet18" (`widths` apply) or "efficientnet_lite0" (fixed
+    widths, 112 channels; `widths` unused). Config key `encoder` (a field
+    cannot share the submodule's name "encoder").
+    """
+
+    encoder_name: str = "resnet18"
+    frozen_blocks: int = 0
     num_bins: int = 360
     widths: Sequence[int] = (64, 128, 256)
     pfa_width: int = 512
@@ -200,7 +246,13 @@ class EARNet(nn.Module):
     dtype: Any = jnp.float32
 
     def setup(self):
-        self.encoder = ResNetEncoder(tuple(self.widths), self.dtype)
+        if self.encoder_name == "resnet18":
+            self.encoder = ResNetEncoder(tuple(self.widths), self.frozen_blocks, self.dtype)
+        elif self.encoder_name == "efficientnet_lite0":
+            self.encoder = efficientnet.EfficientNetLite0(frozen_blocks=self.frozen_blocks,
+                                                          dtype=self.dtype)
+        else:
+            raise ValueError(f"unknown encoder {self.encoder_name!r}; valid: {ENCODERS}")
         self.pair_head = PairHead(
             num_bins=self.num_bins,
             pfa_width=self.pfa_width,
@@ -213,7 +265,8 @@ class EARNet(nn.Module):
         )
 
     def encode(self, images, train=False):
-        """Normalised images `[M, H, W, 3]` -> features `[M, H/16, W/16, widths[-1]]`."""
+        """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/16), ceil(W/16), C]`,
+        C = widths[-1] (resnet18) or 112 (efficientnet_lite0)."""
         return self.encoder(images, train)
 
     def decode_pairs(self, f_i, f_j, train=False):
@@ -222,16 +275,16 @@ class EARNet(nn.Module):
         return self.pair_head(f_i, f_j, train)
 
     def __call__(self, images, train, use_averaging=True):
-        """Image sets `[B, N, H, W, 3]` (normalised float32, H, W multiples of 16) -> ModelOutput.
+        """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.
 
-        The encoder sees each image once (as one `[B*N, ...]` batch); the P
-        pairs of every set are gathered from the features and go through the
-        pair head as one `[B*P, ...]` batch. `use_averaging=False` (pair
-        pretraining) skips CARA: `rotations` and `ok` are None.
+        Any H, W: the features are ceil(H/16) x ceil(W/16), and the pair head's
+        parameters fit the size they were built for. The encoder sees each
+        image once (as one `[B*N, ...]` batch); the P pairs of every set are
+        gathered from the features and go through the pair head as one
+        `[B*P, ...]` batch. `use_averaging=False` (pair pretraining) skips
+        CARA: `rotations` and `ok` are None.
         """
         b, n, h, w, _ = images.shape
-        if h % 16 or w % 16:
-            raise ValueError(f"image size must be a multiple of 16, got {h}x{w}")
         feats = self.encode(images.reshape(b * n, h, w, 3), train)
         feats = feats.reshape(b, n, *feats.shape[1:])
         i, j = pair_indices(n)
@@ -249,18 +302,23 @@ class EARNet(nn.Module):
 
 
 def build_model(model_config):
-    """EARNet from a ConfigDict with the keys of `default_model_config()` (its fields)."""
-    kwargs = model_config.to_dict()
-    kwargs.update(widths=tuple(kwargs["widths"]),
+    """EARNet from a ConfigDict with the keys of `default_model_config()`: its fields, with
+    `encoder` as `encoder_name`; the input-side keys (`INPUT_KEYS`) are ignored."""
+    kwargs = {k: v for k, v in model_config.to_dict().items() if k not in INPUT_KEYS}
+    kwargs.update(encoder_name=kwargs.pop("encoder"),
+                  widths=tuple(kwargs["widths"]),
                   confidence_hidden=tuple(kwargs["confidence_hidden"]),
                   dtype=jnp.dtype(kwargs["dtype"]))
     return EARNet(**kwargs)
 
+
 def init_variables(model, key, num_images, image_size):
     """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.
 
-    `image_size` is `(H, W)`: the PFA's input channels are `(H/16) (W/16)`, so
-    the parameters fit one image size. Averaging is skipped (no parameters).
+    `image_size` is `(H, W)`: the PFA's input channels are
+    `ceil(H/16) ceil(W/16)`, so the parameters fit one image size. Averaging
+    is skipped (no parameters).
     """
     images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)
     return jax.jit(partial(model.init, train=False, use_averaging=False))(key, images)
+

@@ -8,13 +8,24 @@ from jax.sharding import PartitionSpec as P
 DATA_AXIS = "data"
 
 
-def initialize_distributed(enabled):
-    """`jax.distributed.initialize()` (cluster auto-detection) for multi-host runs.
+def initialize_distributed(enabled, coordinator_address="", num_processes=0, process_id=-1):
+    """`jax.distributed.initialize` for multi-host runs; a no-op when `enabled` is False.
 
-    Must run before anything touches a device. A no-op when `enabled` is False.
+    With the defaults the cluster is detected (SLURM, Open MPI, Kubernetes,
+    Cloud TPU pods); `coordinator_address` ("host:port" of process 0),
+    `num_processes` and `process_id` set it by hand (e.g. several processes on
+    one machine). Must run before anything touches a device.
     """
-    if enabled:
-        jax.distributed.initialize()
+    if not enabled:
+        return
+    kwargs = {}
+    if coordinator_address:
+        kwargs["coordinator_address"] = coordinator_address
+    if num_processes > 0:
+        kwargs["num_processes"] = num_processes
+    if process_id >= 0:
+        kwargs["process_id"] = process_id
+    jax.distributed.initialize(**kwargs)
 
 
 def make_mesh():

@@ -52,10 +52,19 @@ def default_config():
     one random pair per set), batch_size (global, in
     pairs for pretraining and sets for e2e), learning_rate, schedule
     ("constant" as in the paper, or "cosine" with warmup_steps and
-    final_lr_fraction), grad_clip_norm (0 = off).
+    final_lr_fraction), grad_clip_norm (0 = off), encoder_lr_scale (the
+    encoder's learning rate relative to the rest: below 1 keeps pretrained
+    features close to where they started).
+
+    Data: one dataset by the flat keys (dataset, root, train_split, ...), or
+    several by `train_sources` / `test_sources`, each a dict name ->
+    dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
+    overlap_range, weight) (`source_defaults()`); training draws from the train sources in
+    proportion to their weights, and every test source gets its own table.
     """
     stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
-                 schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0)
+                 schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0,
+                 encoder_lr_scale=1.0)
     return ml_collections.ConfigDict(dict(
         seed=0,
         stages="pretrain,e2e",  # comma-separated, run in order
@@ -67,7 +76,10 @@ def default_config():
             # Dataset root; for "synthetic" generated there when absent ("" ->
             # workdir/data/synthetic).
             root="",
-            image_size=256,  # square, multiple of 16
+            image_size=(256, 256),  # (H, W); recorded as model.image_size
+            # Scale and centre-crop to image_size instead of squashing (also
+            # what the exported predictor does with camera images).
+            keep_aspect_ratio=False,
             set_size=7,
             overlap_range=(0.4, 0.8),
             train_split="train",
@@ -84,17 +96,26 @@ def default_config():
             # Rendered when dataset == "synthetic" and root holds no dataset; the
             # last num_scans // 5 scans are the test split.
             synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),
+            train_sources={},  # name -> source_defaults() fields; {} = the flat keys above
+            test_sources={},
         ),
         init_from="",  # exported model dir (workdir/models/<stage>) to start from
-        init_resnet18="",  # torchvision ResNet18 .pth for the encoder (needs torch)
+        # Encoder weights (needs torch): a .pth state_dict of the encoder's
+        # PyTorch layout, or "imagenet" (Lite0: the weights package's file).
+        init_encoder="",
         eval_batch_size=8,  # sets, global
         eval_every_steps=0,  # 0 = only after training
         eval_num_batches=4,  # test batches per periodic evaluation
         final_eval=True,  # test-set summary table after training
+        final_eval_classical_sets=0,  # SIFT baseline row on this many test sets (-1 all)
         log_every_steps=20,
         checkpoint_every_steps=200,
         max_consecutive_nonfinite=10,
         distributed=False,  # jax.distributed.initialize() (multi-host)
+        # Set by hand when the cluster is not detected (sharding.initialize_distributed).
+        coordinator_address="",  # "host:port" of process 0
+        num_processes=0,
+        process_id=-1,
     ))
 
 
@@ -106,7 +127,7 @@ def scannet_config():
     set the stage and its optimiser (paper Sec. 4.1).
     """
     config = default_config()
-    config.data.update(dataset="scannet", root="data/scannet", image_size=256,
+    config.data.update(dataset="scannet", root="data/scannet", image_size=(256, 256),
                        train_split="trainval", test_split="test", frame_step=10,
                        train_sets_per_scan=150, test_sets_per_scan=15, num_workers=8)
     config.eval_batch_size = 8
@@ -115,6 +136,13 @@ def scannet_config():
     config.log_every_steps = 100
     config.checkpoint_every_steps = 2000
     return config
+
+def source_defaults():
+    """Fields of one entry of `data.train_sources` / `data.test_sources` (overlap_range
+    None: `data.overlap_range`; weight: train sources only)."""
+    return dict(dataset="synthetic", root="", split="train", frame_range=None, frame_step=1,
+                sets_per_scan=100, overlap_range=None, weight=1.0)
+
 
 def config_keys(config, prefix=""):
     """Dotted names of every leaf field of a ConfigDict, e.g. "e2e.learning_rate"."""
@@ -169,6 +197,12 @@ def make_optimizer(stage_config, num_steps):
     elif stage_config.schedule != "constant":
         raise ValueError(f"schedule must be 'constant' or 'cosine', got {stage_config.schedule!r}")
     parts = [optax.adam(lr)]
+    if stage_config.encoder_lr_scale != 1.0:
+        scaled = optax.scale(stage_config.encoder_lr_scale)
+        parts.append(optax.multi_transform(
+            {"encoder": scaled, "rest": optax.identity()},
+            lambda params: {k: jax.tree.map(lambda _, k=k: "encoder" if k == "encoder" else
+                                            "rest", v) for k, v in params.items()}))
     if stage_config.grad_clip_norm > 0:
         parts.insert(0, optax.clip_by_global_norm(stage_config.grad_clip_norm))
     return optax.chain(*parts)
@@ -380,6 +414,10 @@ def _log(message):
         print(message, file=sys.stderr, flush=True)
 
 
+def _stage_log(stage, message):
+    _log(f"[{stage}] {message}")
+
+
 class StopRequested:
     """Turns SIGTERM/SIGINT into a flag the loop polls, so it can checkpoint before exiting.
 
@@ -415,48 +453,87 @@ def _data_root(config, workdir):
     return pathlib.Path(config.data.root or pathlib.Path(workdir) / "data" / "synthetic")
 
 
-def _index_dir(workdir, split):
-    return pathlib.Path(workdir) / "data" / split
+def data_sources(config, workdir, split):
+    """`[(name, source dict)]` of a split ("train" / "test"), roots resolved: the
+    `data.<split>_sources` entries, or the one dataset of the flat data keys."""
+    data = config.data
+    entries = data[f"{split}_sources"].to_dict()
+    if not entries:
+        entries = {data.dataset: dict(
+            dataset=data.dataset, root=data.root, split=data[f"{split}_split"],
+            frame_range=data[f"{split}_frame_range"], frame_step=data.frame_step,
+            sets_per_scan=data[f"{split}_sets_per_scan"])}
+    sources = []
+    for name, entry in entries.items():
+        unknown = set(entry) - set(source_defaults())
+        if unknown:
+            raise ValueError(f"data.{split}_sources.{name}: unknown keys {sorted(unknown)}; "
+                             f"valid: {sorted(source_defaults())}")
+        source = dict(source_defaults(), **entry)
+        if source["dataset"] == "synthetic" and not source["root"]:
+            source["root"] = str(pathlib.Path(workdir) / "data" / "synthetic")
+        if not source["root"]:
+            raise ValueError(f"data.{split}_sources.{name}: root is empty")
+        for key in ("frame_range", "overlap_range"):
+            if source[key] is not None:
+                source[key] = tuple(source[key])
+        source["overlap_range"] = source["overlap_range"] or tuple(data.overlap_range)
+        sources.append((name, source))
+    return sources
 
 
-def _prepared_index(config, workdir, split):
-    return _index_dir(workdir, split) / f"prepared_{config.data.image_size}.npz"
+def _index_dir(workdir, split, name):
+    return pathlib.Path(workdir) / "data" / split / name
+
+
+def _prepared_index(config, workdir, split, name=None):
+    """Prepared index of source `name` of a split (default: its first source)."""
+    name = name or data_sources(config, workdir, split)[0][0]
+    tag = prepare.size_tag(config.data.image_size, config.data.keep_aspect_ratio)
+    return _index_dir(workdir, split, name) / f"prepared_{tag}.npz"
+
+
+def _render_synthetic(config, root):
+    syn = config.data.synthetic
+    _log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames into {root}")
+    start = time.perf_counter()
+    synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
+                               size=tuple(syn.render_size), seed=syn.seed)
+    _log(f"rendered in {time.perf_counter() - start:.0f} s")
 
 
 def prepare_data(config, workdir):
-    """Makes the prepared train and test indexes of `config.data` (once; rebuilt when the
-    data config changes): renders the synthetic dataset if it is the one asked for and
+    """Makes the prepared index of every train and test source (once; rebuilt when its
+    data config changes): renders synthetic data if a source asks for it and it is
     absent, samples image sets (make_sets) and decodes them at training size (prepare)."""
     data = config.data
-    root = _data_root(config, workdir)
     if jax.process_index() == 0:
-        if data.dataset == "synthetic" and not (root / "scannetv2_test.txt").is_file():
-            syn = data.synthetic
-            _log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames into {root}")
-            start = time.perf_counter()
-            synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
-                                       size=tuple(syn.render_size), seed=syn.seed)
-            _log(f"rendered in {time.perf_counter() - start:.0f} s")
-        for split, name, sets, frames in (
-                ("train", data.train_split, data.train_sets_per_scan, data.train_frame_range),
-                ("test", data.test_split, data.test_sets_per_scan, data.test_frame_range)):
-            out = _index_dir(workdir, split)
-            wanted = json.dumps(dict(data.to_dict(), root=str(root)), sort_keys=True)
-            stamp = out / "data_config.json"
-            if _prepared_index(config, workdir, split).is_file() and stamp.is_file() and \
-                    stamp.read_text() == wanted:
-                continue
-            start = time.perf_counter()
-            index = make_sets.build_index(
-                data.dataset, root, name, out / "sets.npz", sets_per_scan=sets,
-                set_size=data.set_size, overlap_range=tuple(data.overlap_range),
-                seed=data.index_seed + (split == "test"),
-                frame_range=tuple(frames) if frames else None, frame_step=data.frame_step)
-            prepare.prepare(index, out, data.image_size)
-            stamp.write_text(wanted)
-            num_sets = len(make_sets.load_index(index)["scan"])
-            _log(f"{split} split '{name}': {num_sets} sets of {data.set_size} images "
-                 f"({time.perf_counter() - start:.0f} s)")
+        for split in ("train", "test"):
+            for name, source in data_sources(config, workdir, split):
+                root = pathlib.Path(source["root"])
+                if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
+                    _render_synthetic(config, root)
+                out = _index_dir(workdir, split, name)
+                shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
+                                               "index_seed")}
+                wanted = json.dumps(dict(source, **shared), sort_keys=True, default=list)
+                stamp = out / "data_config.json"
+                if _prepared_index(config, workdir, split, name).is_file() and \
+                        stamp.is_file() and stamp.read_text() == wanted:
+                    continue
+                start = time.perf_counter()
+                index = make_sets.build_index(
+                    source["dataset"], root, source["split"], out / "sets.npz",
+                    sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
+                    overlap_range=source["overlap_range"],
+                    seed=data.index_seed + (split == "test"),
+                    frame_range=source["frame_range"], frame_step=source["frame_step"])
+                prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
+                stamp.write_text(wanted)
+                num_sets = len(make_sets.load_index(index)["scan"])
+                _log(f"{split} source '{name}' ({source['dataset']} {source['split']}): "
+                     f"{num_sets} sets of {data.set_size} images "
+                     f"({time.perf_counter() - start:.0f} s)")
     multihost_utils.sync_global_devices("prepare_data")
 
 
@@ -465,24 +542,32 @@ def stage_steps(config, workdir, stage):
     stage_config = config[stage]
     if stage_config.num_epochs <= 0:
         return stage_config.num_steps
-    num_sets = len(make_sets.load_index(_prepared_index(config, workdir, "train"))["scan"])
+    num_sets = sum(
+        len(make_sets.load_index(_prepared_index(config, workdir, "train", name))["scan"])
+        for name, _ in data_sources(config, workdir, "train"))
     return math.ceil(stage_config.num_epochs * num_sets / stage_config.batch_size)
 
 
 def train_dataset(config, workdir, stage, batch_size):
-    """Endless shuffled training batches of this process: pairs (pretrain) or whole sets."""
+    """Endless shuffled training batches of this process (pairs for pretraining, whole sets
+    end to end), drawn from the train sources in proportion to their weights."""
+    sources = data_sources(config, workdir, "train")
     return pipeline.make_dataset(
-        _prepared_index(config, workdir, "train"), image_size=config.data.image_size,
+        [_prepared_index(config, workdir, "train", name) for name, _ in sources],
+        weights=[float(source["weight"]) for _, source in sources],
+        image_size=config.data.image_size, keep_aspect_ratio=config.data.keep_aspect_ratio,
         batch_size=batch_size, seed=config.seed + STAGES.index(stage), train=True,
         images_per_example=2 if stage == PRETRAIN else None,
         num_workers=config.data.num_workers, augment=config.data.augment)
 
 
-def eval_dataset(config, workdir, batch_size):
-    """One pass over this process's share of the test sets, in index order."""
+def eval_dataset(config, workdir, batch_size, name=None):
+    """One pass over this process's share of a test source's sets (default: the first),
+    in index order."""
     return pipeline.make_dataset(
-        _prepared_index(config, workdir, "test"), image_size=config.data.image_size,
-        batch_size=batch_size, seed=config.seed, train=False)
+        _prepared_index(config, workdir, "test", name), image_size=config.data.image_size,
+        keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
+        seed=config.seed, train=False)
 
 
 def _stage_dirs(workdir, stage):
@@ -507,7 +592,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
     data_iter = iter(train_dataset(config, workdir, stage, batch_size))
     manager = checkpointing.train_manager(ckpt_dir, config.checkpoint_every_steps)
     restored, start = checkpointing.restore_train_state(
-        manager, checkpointing.abstract_like(state), data_iter)
+        manager, checkpointing.abstract_like(state), data_iter, log=partial(_stage_log, stage))
     if restored is not None:
         state = restored
         _log(f"[{stage}] resumed from {ckpt_dir} at step {start}")
@@ -550,6 +635,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
                 writer.write(stage, step, dict(eval=summary))
                 progress.rate(step)  # evaluation time is not training speed
             if stop.signum is not None:
+                manager.wait_until_finished()  # a save in flight when the signal came
                 checkpointing.save_train_state(manager, step, state, data_iter, force=True)
                 manager.wait_until_finished()
                 _log(f"[{stage}] received signal {stop.signum}: checkpoint saved at step {step} "
@@ -581,25 +667,79 @@ def summary_table(rows):
 
 def initial_variables(config, model, workdir):
     """Variables the first stage starts from: `config.init_from` (an exported model dir),
-    else random init, with the encoder from `config.init_resnet18` if set."""
-    image_size = (config.data.image_size, config.data.image_size)
+    else random init, with the encoder from `config.init_encoder` if set."""
     variables = model_lib.init_variables(
-        model, jax.random.PRNGKey(config.seed), config.data.set_size, image_size)
+        model, jax.random.PRNGKey(config.seed), config.data.set_size,
+        prepare.image_hw(config.data.image_size))
     if config.init_from:
         return checkpointing.load_variables(config.init_from, variables)
-    if config.init_resnet18:
+    if config.init_encoder:
         from earnet_jax import torch_model  # needs torch: only imported when asked for
 
-        variables = torch_model.torchvision_resnet18_to_encoder(config.init_resnet18, variables)
+        variables = torch_model.load_pretrained_encoder(
+            config.init_encoder, variables, config.model.encoder)
+        _log(f"encoder ({config.model.encoder}) initialised from {config.init_encoder}")
     return variables
+
+
+def classical_summary(config, workdir, source, name, max_sets):
+    """SIFT + 5-point + IRLS baseline on the first `max_sets` sets of a test source, at
+    the original resolution (`evaluation.evaluate_classical`)."""
+    from earnet_jax import evaluation  # the evaluation module imports this one's users
+
+    index = make_sets.load_index(_index_dir(workdir, "test", name) / "sets.npz")
+    lookup = evaluation.FrameLookup.from_split(source["dataset"], source["root"],
+                                               source["split"], source["frame_range"])
+    table, _, _ = evaluation.evaluate_classical(index, lookup, max_sets=max_sets,
+                                                num_features=2000)
+    return table.summary()
+
+
+def _leaves(tree, prefix=""):
+    """Dotted leaf names -> values of nested dicts (lists and tuples compare equal)."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def check_resumable(workdir, config):
+    """Raises ValueError naming the keys when `workdir` holds a run whose model config
+    differs from `config.model` (its checkpoints would not fit the new model)."""
+    path = pathlib.Path(workdir) / checkpointing.CONFIG_FILE
+    if not path.is_file():
+        return
+    old = _leaves(json.loads(path.read_text()).get("model", {}))
+    new = _leaves(json.loads(config.model.to_json()))
+    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+    if changed:
+        details = "\n  ".join(f"model.{k}: {old.get(k, '(absent)')!r} -> "
+                               f"{new.get(k, '(absent)')!r}" for k in changed)
+        raise ValueError(f"{workdir} holds a run with another model config; its checkpoints "
+                         f"would not fit. Differing keys:\n  {details}\nUse a new --workdir, "
+                         f"or the old values to resume.")
+
+
+def record_input_size(config):
+    """Writes the data's input size into the model config, which exports carry, so that
+    predictors resize camera images the way training saw them."""
+    config.model.image_size = prepare.image_hw(config.data.image_size)
+    config.model.keep_aspect_ratio = bool(config.data.keep_aspect_ratio)
 
 
 def train_and_evaluate(config, workdir):
     """Runs (or resumes) every stage of `config.stages` in `workdir`, then prints and writes
-    (`workdir/summary.json`) the test-set summary table. Returns the table rows."""
-    sharding_lib.initialize_distributed(config.distributed)
+    (`workdir/summary.json`, `{test source: {row: summary}}`) one test table per test
+    source. Returns `{test source: [(row, summary)]}`."""
+    sharding_lib.initialize_distributed(config.distributed, config.coordinator_address,
+                                        config.num_processes, config.process_id)
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    record_input_size(config)
+    check_resumable(workdir, config)
     checkpointing.write_config(workdir, config)
     stages = [s.strip() for s in config.stages.split(",") if s.strip()]
     unknown = set(stages) - set(STAGES)
@@ -614,7 +754,7 @@ def train_and_evaluate(config, workdir):
 
     eval_steps = {}  # one jitted step per kind, reused by every evaluation
 
-    def run_eval(weighting, variables, max_batches=None):
+    def run_eval(weighting, variables, source=None, max_batches=None):
         kind = weighting if variables is not None else "identity"
         if kind not in eval_steps:
             eval_steps[kind] = make_eval_step(
@@ -622,7 +762,7 @@ def train_and_evaluate(config, workdir):
         step = eval_steps[kind]
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
-        return evaluate(step, variables, eval_dataset(config, workdir, eval_batch),
+        return evaluate(step, variables, eval_dataset(config, workdir, eval_batch, source),
                         eval_batch, mesh, max_batches)
 
     writer = MetricWriter(workdir)
@@ -644,19 +784,28 @@ def train_and_evaluate(config, workdir):
 
     if not config.final_eval:
         writer.close()
-        return []
-    rows = [("identity", run_eval("uniform", None))]
+        return {}
     pretrained = trained.get(PRETRAIN)
     if pretrained is None and config.init_from:
         pretrained = checkpointing.load_variables(config.init_from)
-    if pretrained is not None:
-        rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained)))
-    if E2E in trained:
-        rows.append(("end-to-end (EAR-Net)", run_eval("confidence", trained[E2E])))
-    table = summary_table(rows)
-    _log("\n" + table)
-    writer.write("test", 0, {name: s for name, s in rows})
+    tables = {}
+    for name, source in data_sources(config, workdir, "test"):
+        rows = [("identity", run_eval("uniform", None, name))]
+        if pretrained is not None:
+            rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained, name)))
+        if E2E in trained:
+            rows.append(("end-to-end (EAR-Net)", run_eval("confidence", trained[E2E], name)))
+        if config.final_eval_classical_sets and jax.process_index() == 0:
+            rows.append(("SIFT+5pt+IRLS (classical)", classical_summary(
+                config, workdir, source, name, config.final_eval_classical_sets)))
+        tables[name] = rows
+        frames = source["frame_range"]
+        frames = f", frames {frames[0]}-{frames[1]}" if frames else ""
+        _log(f"\ntest source '{name}' ({source['dataset']} {source['split']}{frames}):\n"
+             + summary_table(rows))
+        writer.write("test", 0, {f"{name}/{row}": s for row, s in rows})
     writer.close()
     if jax.process_index() == 0:
-        (workdir / "summary.json").write_text(json.dumps(dict(rows), indent=2, default=float))
-    return rows
+        (workdir / "summary.json").write_text(json.dumps(
+            {name: dict(rows) for name, rows in tables.items()}, indent=2, default=float))
+    return tables

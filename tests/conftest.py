@@ -3,7 +3,9 @@
 Grain workers read absl flags, so flags are parsed before any test runs.
 """
 
+import os
 import pathlib
+import runpy
 import sys
 
 import pytest
@@ -13,6 +15,7 @@ flags.FLAGS(sys.argv[:1], known_only=True)
 
 SHARED_DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 SEVEN_SCENES = SHARED_DATA / "7scenes-sample"
+TINY_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "configs" / "tiny_test.py"
 
 
 @pytest.fixture(scope="session")
@@ -21,3 +24,29 @@ def seven_scenes_root():
     if not (SEVEN_SCENES / "seq-01").is_dir():
         pytest.skip(f"7-Scenes sample not found at {SEVEN_SCENES}")
     return SEVEN_SCENES
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset_root(tmp_path_factory):
+    """Synthetic scans in the layout of configs/tiny_test.py (2 scans: 1 train, 1 test)."""
+    from earnet_jax.data import synthetic
+
+    syn = runpy.run_path(str(TINY_CONFIG))["get_config"]().data.synthetic
+    root = tmp_path_factory.mktemp("synthetic")
+    synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
+                               size=tuple(syn.render_size), seed=syn.seed, num_workers=1)
+    return root
+
+
+@pytest.fixture(scope="session")
+def subprocess_env(tmp_path_factory):
+    """Environment of test subprocesses: a shared persistent compilation cache, and XLA's
+    cheapest CPU backend optimisation (compiling dominates tiny runs; every run that a
+    test compares uses the same flags)."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                          + " --xla_backend_optimization_level=0").strip())
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    return env

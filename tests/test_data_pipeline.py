@@ -1,5 +1,7 @@
-"""Grain pipeline: shapes, determinism, exact resume, eval pass, pairs, workers."""
+"""Grain pipeline: shapes, determinism, exact resume, eval pass, pairs, workers, mixtures,
+aspect-ratio-keeping preparation."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -77,3 +79,65 @@ def test_pairs_and_workers(prepared):
     for a, b in zip(serial, parallel, strict=True):
         np.testing.assert_array_equal(a["images"], b["images"])
         np.testing.assert_array_equal(a["rotations"], b["rotations"])
+
+
+@pytest.fixture(scope="module")
+def other_prepared(tmp_path_factory):
+    """A second dataset (other scans, so its rotations differ from the first's)."""
+    root = tmp_path_factory.mktemp("pipeline_other")
+    synthetic.generate_dataset(root, num_scans=2, num_frames=40, size=(64, 48), seed=8,
+                               num_workers=1)
+    index = make_sets.build_index("scannet", root, "train", root / "sets.npz", sets_per_scan=4,
+                                  overlap_range=(0.3, 0.9), seed=0)
+    return prepare.prepare(index, root / "prepared", 32)
+
+
+def _source_of(batch, rotation_sets):
+    """Which index each set of a batch comes from, by its exact ground-truth rotations."""
+    found = []
+    for rotations in batch["rotations"]:
+        hits = [k for k, sets in enumerate(rotation_sets)
+                if np.any(np.all(sets == rotations[None], axis=(1, 2, 3)))]
+        assert len(hits) == 1
+        found.append(hits[0])
+    return found
+
+
+def test_weighted_mixture_proportions_and_resume(prepared, other_prepared):
+    sets = [make_sets.load_index(f)["rotations"].astype(np.float32)
+            for f in (prepared, other_prepared)]
+    make = lambda: pipeline.make_dataset(  # noqa: E731
+        [prepared, other_prepared], weights=[3.0, 1.0], image_size=32, batch_size=4, seed=0,
+        train=True, augment=False)
+    batches = _take(iter(make()), 100)
+    origin = np.concatenate([_source_of(b, sets) for b in batches])
+    assert abs(np.mean(origin == 0) - 0.75) < 0.05, np.mean(origin == 0)
+    it = iter(make())
+    _take(it, 5)
+    state = it.get_state()
+    resumed = iter(make())
+    resumed.set_state(state)
+    for a, b in zip(_take(it, 3), _take(resumed, 3), strict=True):
+        np.testing.assert_array_equal(a["images"], b["images"])
+        np.testing.assert_array_equal(a["rotations"], b["rotations"])
+
+
+def test_mixture_misuse_is_rejected(prepared, other_prepared):
+    with pytest.raises(ValueError, match="2 indexes"):
+        pipeline.make_dataset([prepared, other_prepared], weights=[1.0], image_size=32,
+                              batch_size=2, seed=0, train=True)
+    with pytest.raises(ValueError, match="for training"):
+        pipeline.make_dataset([prepared, other_prepared], image_size=32, batch_size=2, seed=0,
+                              train=False)
+    with pytest.raises(ValueError, match="prepared at"):
+        pipeline.make_dataset(prepared, image_size=(32, 48), batch_size=2, seed=0, train=False)
+
+
+def test_prepare_keeps_aspect_ratio(index_file, tmp_path):
+    prepared_file = prepare.prepare(index_file, tmp_path, (24, 24), keep_aspect_ratio=True)
+    batch = next(iter(pipeline.make_dataset(prepared_file, image_size=(24, 24), batch_size=1,
+                                            seed=0, train=False, keep_aspect_ratio=True)))
+    path = make_sets.load_index(index_file)["image_paths"][0, 0]
+    rgb = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)  # 48x64
+    expected = cv2.resize(rgb, (32, 24), interpolation=cv2.INTER_AREA)[:, 4:28]
+    np.testing.assert_array_equal(batch["images"][0, 0], expected)

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from earnet_jax import evaluation, geometry, pairs, training
 from earnet_jax import model as model_lib
@@ -42,7 +43,8 @@ def checkpoint(tmp_path_factory):
     data = synthetic.generate_dataset(base / "data", num_scans=10, num_frames=30,
                                       size=(64, 48), num_workers=1)
     config = _tiny_config(data)
-    assert config.data.image_size == IMAGE_SIZE and config.data.set_size == SET_SIZE
+    assert tuple(np.broadcast_to(config.data.image_size, 2)) == (IMAGE_SIZE, IMAGE_SIZE)
+    assert config.data.set_size == SET_SIZE
     training.train_and_evaluate(config, base / "workdir")
     return base / "workdir"
 
@@ -78,7 +80,10 @@ def test_basic_setup(context):
                              ("results.json", "results.md", "error_vs_confidence.png",
                               "set_matrices.png"))
     rows = written["rows"]
-    assert list(rows) == [*evaluation.VARIANTS, evaluation.CLASSICAL_NAME]
+    assert list(rows) == [*evaluation.VARIANTS, evaluation.IDENTITY_NAME,
+                          evaluation.CLASSICAL_NAME]
+    identity = rows[evaluation.IDENTITY_NAME]
+    assert identity["nt"] == identity["ns"] == written["num_sets"] and identity["mean"] > 0
     assert written["num_sets"] == results["num_sets"] > 0
     for name in evaluation.VARIANTS:
         r = rows[name]
@@ -109,7 +114,10 @@ def test_corrupted_setup(context):
                                                              "curve.png"))
     assert written["levels"] == [0, 2]
     curves = written["curves"]
-    assert set(curves) == {*evaluation.CORRUPTION_VARIANTS, evaluation.CLASSICAL_NAME}
+    assert set(curves) == {*evaluation.CORRUPTION_VARIANTS, evaluation.IDENTITY_NAME,
+                           evaluation.CLASSICAL_NAME}
+    # The identity is scored on the original images only: the same at every level.
+    assert len({c["mean"] for c in curves[evaluation.IDENTITY_NAME]}) == 1
     nts = {c["nt"] for name in evaluation.CORRUPTION_VARIANTS for c in curves[name]}
     assert len(nts) == 1 and nts.pop() > 0  # the same sets at every level
     assert (context.out_dir / "corrupted" / "k2" / "set_matrices.png").is_file()
@@ -121,7 +129,7 @@ def test_cross_setup(context, seven_scenes_root):
     evaluation.run_cross(ctx)
     written = _check_written(context.out_dir / "cross")
     rows = written["datasets"]["7scenes"]["rows"]
-    assert rows["EAR-Net"]["nt"] == 2
+    assert rows["EAR-Net"]["nt"] == rows[evaluation.IDENTITY_NAME]["nt"] == 2
     classical_row = rows[evaluation.CLASSICAL_NAME]
     assert classical_row["nt"] == 1 and classical_row["total_pairs"] == 6
     assert (context.out_dir / "cross" / "7scenes" / "set_matrices.png").is_file()
@@ -170,11 +178,41 @@ def test_appended_outliers_are_not_scored():
     assert summary["ns"] == 1 and summary["mean"] < 1e-2
 
 
+def test_identity_row_matches_closed_forms():
+    """Two cameras: the alignment puts I halfway, each error is half the relative angle.
+    Five cameras: the aligned identity is scipy's (chordal) mean of the ground truth."""
+    gt2 = Rotation.random(6, random_state=0).as_matrix().reshape(3, 2, 3, 3)
+    half = np.degrees(Rotation.from_matrix(gt2[:, 0] @ np.swapaxes(gt2[:, 1], -1, -2))
+                      .magnitude()) / 2
+    summary = evaluation.evaluate_identity(dict(rotations=gt2)).summary()
+    assert (summary["ns"], summary["nt"]) == (3, 3)
+    assert summary["mean"] == pytest.approx(half.mean(), abs=1e-3)
+    assert summary["median"] == pytest.approx(np.median(half), abs=1e-3)
+
+    gt5 = Rotation.random(5, random_state=1)
+    errors = np.degrees((gt5.mean().inv() * gt5).magnitude())
+    np.testing.assert_allclose(evaluation.identity_errors_deg(gt5.as_matrix()), errors,
+                               atol=1e-3)
+    # Appended outliers are neither aligned nor scored; max_sets / num_images cut the sets.
+    other = Rotation.random(2, random_state=2).as_matrix()
+    index = dict(rotations=np.stack([np.concatenate([gt5.as_matrix(), other])] * 2),
+                 outlier=np.stack([np.arange(7) >= 5] * 2))
+    summary = evaluation.evaluate_identity(index, max_sets=1).summary()
+    assert summary["nt"] == 1 and summary["mean"] == pytest.approx(errors.mean(), abs=1e-3)
+    summary = evaluation.evaluate_identity(index, num_images=3).summary()
+    assert summary["nt"] == 2
+    expected = np.degrees((gt5[:3].mean().inv() * gt5[:3]).magnitude())
+    assert summary["mean"] == pytest.approx(expected.mean(), abs=1e-3)
+
+
 def test_markdown_table_formats_rows():
     row = dict(mean=4.031, median=2.06, acc10=0.9418, ns=1485, nt=1485, model_s=0.072,
                averaging_s=0.004, total_s=0.076)
     md = evaluation.markdown_table([("EAR-Net", row)])
     assert "| EAR-Net | 4.03 | 2.06 | 94.18 | 1485/1485 | 0.0720 | 0.0040 | 0.0760 |" in md
+    md = evaluation.markdown_table([("identity", dict(row, auc5=0.1946, model_s=None))],
+                                   ("acc10", "auc5", "model_s"))
+    assert "AUC@5 (%)" in md and "| identity | 94.18 | 19.46 | - |" in md
 
 
 def _large_config(tmp_path, checkpoint, data_root, num_frames):
@@ -207,12 +245,14 @@ def test_large_setup_memory_does_not_grow(checkpoint, tmp_path):
                               env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]
         written = _check_written(out / "large")
-        (row,) = written["scans"].values()
-        row = row["EAR-Net"]
+        (rows,) = written["scans"].values()
+        row = rows["EAR-Net"]
+        assert rows["identity"]["nt"] == 1 and rows["identity"]["num_cameras"] == frames
         assert row["num_cameras"] == frames and row["nt"] == 1
         assert row["num_edges"] >= frames - 1 and row["time_s"] > 0
         assert (out / "large" / "frustums_scene0000_00.png").is_file()
         assert "| scene0000_00 EAR-Net |" in proc.stdout
+        assert "| scene0000_00 identity |" in proc.stdout
         peaks[frames] = row["peak_rss_mb"]
     # 4x the frames: the peak may move by noise, not by the frame count.
     assert peaks[160] < 1.25 * peaks[40] + 64, peaks

@@ -1,5 +1,6 @@
 """Inference API: jitted predictor, checkpoint roundtrip, large-scene predict_scene."""
 
+import cv2
 import jax
 import numpy as np
 import pytest
@@ -7,7 +8,6 @@ import pytest
 import earnet_jax
 from earnet_jax import inference
 from earnet_jax import model as model_lib
-from earnet_jax.normalization import normalize_images
 
 N, SIZE = 3, 32
 
@@ -18,6 +18,7 @@ def tiny_config():
     cfg.pfa_width = 32
     cfg.rotation_hidden = 32
     cfg.confidence_hidden = (32, 16)
+    cfg.image_size = (SIZE, SIZE)
     return cfg
 
 
@@ -46,12 +47,47 @@ def test_predict_shapes_and_dense_layout(tiny):
     conf = np.asarray(pred.confidences)
     np.testing.assert_array_equal(conf, np.swapaxes(conf, 1, 2))
     np.testing.assert_array_equal(conf[:, [0, 1, 2], [0, 1, 2]], 0)
-    # Same numbers as the model applied to the normalised images.
+    # Same numbers as the model applied to the images (it normalises them itself).
     net = model_lib.build_model(cfg)
-    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(
-        variables, normalize_images(images))
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
     np.testing.assert_allclose(rel[:, 0, 2], out.relative_rotations[:, 1], atol=1e-5)
     np.testing.assert_allclose(pred.rotations, out.rotations, atol=1e-5)
+
+
+@pytest.mark.parametrize("keep_aspect_ratio", [False, True])
+def test_predictor_resizes_camera_images(tiny, keep_aspect_ratio):
+    """480x640 camera images give what the network gives on OpenCV's INTER_AREA resize."""
+    cfg, variables, _ = tiny
+    cfg = cfg.copy_and_resolve_references()
+    cfg.image_size, cfg.keep_aspect_ratio = (SIZE, 2 * SIZE), keep_aspect_ratio
+    net = model_lib.build_model(cfg)
+    variables = model_lib.init_variables(net, jax.random.key(1, impl="rbg"), N, (SIZE, 2 * SIZE))
+    camera = np.random.default_rng(2).integers(0, 256, (1, N, 480, 640, 3), dtype=np.uint8)
+    pred = earnet_jax.make_predict_fn(variables, cfg)(camera)
+    # 480x640 -> 32x64: squashed directly, or scaled to 48x64 and centre-cropped.
+    target = (64, 48) if keep_aspect_ratio else (64, 32)
+    small = np.stack([cv2.resize(im.astype(np.float32), target, interpolation=cv2.INTER_AREA)
+                      for im in camera[0]])
+    if keep_aspect_ratio:
+        small = small[:, 8:40]
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, small[None])
+    np.testing.assert_allclose(pred.relative_rotations[0, 0, 1], out.relative_rotations[0, 0],
+                               atol=1e-4)
+    np.testing.assert_allclose(pred.confidences[0, 0, 1], out.confidences[0, 0], atol=1e-5)
+    assert np.all(np.isfinite(np.asarray(pred.rotations)))
+
+
+def test_predictor_rejects_bad_inputs(tiny):
+    cfg, variables, images = tiny
+    predict = earnet_jax.make_predict_fn(variables, cfg)
+    with pytest.raises(ValueError, match=r"\[B, N, H, W, 3\].*shape \(3, 32, 32, 3\)"):
+        predict(images[0])
+    with pytest.raises(ValueError, match="uint8.*float32"):
+        predict(images.astype(np.float32))
+    with pytest.raises(ValueError, match="at least 2 images.*N = 1"):
+        predict(images[:, :1])
+    with pytest.raises(ValueError, match=r"\[B, N, H, W, 3\]"):
+        predict(images[..., :1])
 
 
 def test_load_predictor_roundtrip(tiny, tmp_path):
@@ -83,9 +119,10 @@ def test_predict_scene_matches_set_predictor(tiny):
     scene = np.random.default_rng(1).integers(0, 256, (k, SIZE, SIZE, 3), dtype=np.uint8)
     i, j = np.triu_indices(k, 1)
     edges = np.stack([i, j], 1)  # 21 edges: batches of 8 exercise the padded last batch
+    # No CARA options given: the scene path must take T from the model config.
     rot, rel, conf, ok = earnet_jax.predict_scene(variables, cfg, lambda index: scene[index],
                                                   edges, num_images=k, image_batch=4,
-                                                  edge_batch=8, num_iterations=cfg.num_iterations)
+                                                  edge_batch=8)
     assert ok and rot.shape == (k, 3, 3) and rel.shape == (21, 3, 3) and conf.shape == (21,)
     pred = earnet_jax.make_predict_fn(variables, cfg)(scene[None])
     np.testing.assert_allclose(rel, np.asarray(pred.relative_rotations)[0, i, j], atol=1e-5)
@@ -94,6 +131,19 @@ def test_predict_scene_matches_set_predictor(tiny):
     dense = np.asarray(pred.rotations[0])
     gauge = rot[0].T @ dense[0]
     np.testing.assert_allclose(rot @ gauge, dense, atol=2e-3)
+
+
+def test_predict_scene_takes_the_models_number_of_iterations(tiny):
+    cfg, variables, _ = tiny
+    cfg = cfg.copy_and_resolve_references()
+    cfg.num_iterations = 1
+    scene = np.random.default_rng(3).integers(0, 256, (6, SIZE, SIZE, 3), dtype=np.uint8)
+    edges = np.stack(np.triu_indices(6, 1), 1)
+    default, *_ = earnet_jax.predict_scene(variables, cfg, scene, edges)
+    one, *_ = earnet_jax.predict_scene(variables, cfg, scene, edges, num_iterations=1)
+    ten, *_ = earnet_jax.predict_scene(variables, cfg, scene, edges, num_iterations=10)
+    np.testing.assert_array_equal(default, one)
+    assert np.abs(ten - one).max() > 1e-3
 
 
 def test_predict_scene_callable_needs_num_images(tiny):

@@ -1,4 +1,7 @@
-"""EAR-Net Flax model: shapes, dtypes, one encoder pass per image, gradients everywhere."""
+"""EAR-Net Flax model: shapes, dtypes, one encoder pass per image, gradients everywhere,
+feature sizes, frozen encoder units."""
+
+import dataclasses
 
 import flax.linen as nn
 import jax
@@ -6,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from earnet_jax import efficientnet
 from earnet_jax import model as model_lib
+from earnet_jax.normalization import normalize_images
 
 N, SIZE = 3, 32
 
@@ -26,12 +31,17 @@ def rbg_key(seed):
     return jax.random.key(seed, impl="rbg")
 
 
+def random_images(seed, shape):
+    """RGB float32 in [0, 255], the model's input convention."""
+    return jax.random.uniform(rbg_key(seed), shape, maxval=255.0)
+
+
 @pytest.fixture(scope="module")
 def tiny():
-    """(net, variables, images [2, N, SIZE, SIZE, 3]) for the tiny default config."""
+    """(net, variables, images [2, N, SIZE, SIZE, 3] in [0, 255]) for the tiny default config."""
     net = model_lib.build_model(tiny_config())
     variables = model_lib.init_variables(net, rbg_key(0), N, (SIZE, SIZE))
-    images = jax.random.normal(rbg_key(1), (2, N, SIZE, SIZE, 3))
+    images = random_images(1, (2, N, SIZE, SIZE, 3))
     return net, variables, images
 
 
@@ -72,13 +82,14 @@ def test_variable_collections_and_bn_momentum(tiny):
     assert enc["conv1"]["kernel"].shape == (7, 7, 3, 8)
     # PFA input channels are the (h/16)(w/16) positions of the second image.
     assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape == (3, 3, 4, 32)
-    # One train step from zero statistics: new mean = 0.9 * 0 + 0.1 * batch mean.
-    images = jnp.ones((1, N, SIZE, SIZE, 3))
+    # One train step from zero statistics: new mean = 0.9 * 0 + 0.1 * batch mean,
+    # of the conv on ImageNet-normalised pixels (the encoder normalises inside).
+    images = random_images(5, (1, N, SIZE, SIZE, 3))
     step = _apply(net, train=True, use_averaging=False, mutable=["batch_stats"])
     _, upd = step(variables, images)
     new = upd["batch_stats"]["encoder"]["bn1"]["mean"]
     feats = nn.Conv(8, (7, 7), 2, ((3, 3), (3, 3)), use_bias=False).apply(
-        {"params": variables["params"]["encoder"]["conv1"]}, images[0])
+        {"params": variables["params"]["encoder"]["conv1"]}, normalize_images(images[0]))
     np.testing.assert_allclose(new, 0.1 * feats.mean((0, 1, 2)), rtol=1e-5, atol=1e-6)
 
 
@@ -159,8 +170,88 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs(tiny):
     np.testing.assert_allclose(out.euler_logits, out32.euler_logits, atol=0.03 * scale)
 
 
-def test_image_size_must_be_multiple_of_16(tiny):
-    net, variables, _ = tiny
-    with pytest.raises(ValueError, match="multiple of 16"):
-        jax.eval_shape(lambda v, x: net.apply(v, x, train=False), variables,
-                       jnp.zeros((1, N, 40, 40, 3)))
+def test_uint8_and_float_images_agree(tiny):
+    net, variables, images = tiny
+    pixels = jnp.round(images).astype(jnp.uint8)
+    a = _apply(net, train=False, use_averaging=False)(variables, pixels)
+    b = _apply(net, train=False, use_averaging=False)(variables, pixels.astype(jnp.float32))
+    # Same values; XLA fuses the two graphs differently, hence not bit-equal.
+    np.testing.assert_allclose(a.euler_logits, b.euler_logits, rtol=1e-5, atol=1e-5)
+
+
+def test_build_model_reads_encoder_and_ignores_input_keys():
+    cfg = tiny_config(encoder="efficientnet_lite0", frozen_blocks=2, image_size=(48, 80),
+                      keep_aspect_ratio=True)
+    # Every other key is an EARNet field (`encoder` as `encoder_name`).
+    fields = {f.name for f in dataclasses.fields(model_lib.EARNet)} - {"parent", "name"}
+    assert fields == set(cfg) - set(model_lib.INPUT_KEYS) - {"encoder"} | {"encoder_name"}
+    net = model_lib.build_model(cfg)
+    encoder = net.bind({}).encoder  # setup runs on access
+    assert isinstance(encoder, efficientnet.EfficientNetLite0) and encoder.frozen_blocks == 2
+    with pytest.raises(ValueError, match="unknown encoder 'vgg'"):
+        jax.eval_shape(lambda: model_lib.init_variables(
+            model_lib.build_model(tiny_config(encoder="vgg")), rbg_key(0), N, (SIZE, SIZE)))
+
+
+@pytest.mark.parametrize("encoder, channels", [("resnet18", 32), ("efficientnet_lite0", 112)])
+def test_features_are_ceil_of_size_over_16(encoder, channels):
+    """Any image size works: stride-2 steps give ceil(n / 2) (symmetric padding for the
+    ResNet, TF-SAME for Lite0), so 40 x 72 -> 3 x 5 features, and 120 x 160 -> 8 x 10."""
+    net = model_lib.build_model(tiny_config(encoder=encoder))
+    for size, feature_size in (((40, 72), (3, 5)), ((120, 160), (8, 10))):
+        variables = jax.eval_shape(lambda s=size: model_lib.init_variables(net, rbg_key(0), 2, s))
+        assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == (
+            feature_size[0] * feature_size[1])
+        feats = jax.eval_shape(lambda v, x: net.apply(v, x, method=model_lib.EARNet.encode),
+                               variables, jnp.zeros((4, *size, 3), jnp.uint8))
+        assert feats.shape == (4, *feature_size, channels)
+        out = jax.eval_shape(lambda v, x: net.apply(v, x, train=False), variables,
+                             jnp.zeros((1, 2, *size, 3), jnp.uint8))
+        assert out.rotations.shape == (1, 2, 3, 3)
+
+
+# Encoder modules with 3 frozen units, and their units in order: (name, parameter /
+# batch_stats entries). Lite0 with 5 of its 11 blocks: the same code per unit, less compile.
+FROZEN = 3
+ENCODERS = {
+    "resnet18": (model_lib.ResNetEncoder((8, 16, 32), frozen_blocks=FROZEN),
+                 [("stem", ("conv1", "bn1"))] + [
+                     (f"layer{layer}_{block}", (f"layer{layer}_{block}",))
+                     for layer in (1, 2, 3) for block in (0, 1)]),
+    "efficientnet_lite0": (efficientnet.EfficientNetLite0(num_blocks=5, frozen_blocks=FROZEN),
+                           [("stem", ("conv_stem", "bn0"))] + [
+                               (f"blocks_{k}", (f"blocks_{k}",)) for k in range(5)]),
+}
+
+
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_frozen_blocks_get_no_gradient_and_keep_statistics(encoder):
+    """The first 3 units: gradients exactly zero, batch_stats unchanged by a train step;
+    every later unit: non-zero gradients, updated statistics."""
+    module, units = ENCODERS[encoder]
+    images = random_images(7, (4, SIZE, SIZE, 3))
+    variables = jax.jit(module.init, static_argnums=2)(rbg_key(0), images, False)
+    assert set(variables["params"]) == {e for _, entries in units for e in entries}
+    shape = jax.eval_shape(lambda v: module.apply(v, images, False), variables).shape
+    target = jax.random.normal(rbg_key(8), shape)
+
+    def loss(params):
+        feats, upd = module.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                                  images, True, mutable=["batch_stats"])
+        return jnp.sum(feats * target), upd["batch_stats"]
+
+    grads, stats = jax.jit(jax.grad(loss, has_aux=True))(variables["params"])
+    for k, (unit, entries) in enumerate(units):
+        for entry in entries:
+            g = jax.tree_util.tree_leaves(grads[entry])
+            old = jax.tree_util.tree_leaves(variables["batch_stats"].get(entry, {}))
+            new = jax.tree_util.tree_leaves(stats.get(entry, {}))
+            if k < FROZEN:
+                assert all(not jnp.any(x != 0) for x in g), unit
+                assert all(bool(jnp.array_equal(a, b)) for a, b in zip(old, new, strict=True))
+            else:
+                assert all(bool(jnp.any(x != 0)) for x in g), unit
+                assert all(not jnp.array_equal(a, b) for a, b in zip(old, new, strict=True))
+    with pytest.raises(ValueError, match="frozen_blocks"):
+        jax.eval_shape(lambda: module.clone(frozen_blocks=len(units) + 1).init(
+            rbg_key(0), images, False))

@@ -1,12 +1,15 @@
-"""Flax <-> PyTorch EAR-Net: converted weights give the same outputs; torchvision import."""
+"""Flax <-> PyTorch EAR-Net (ResNet18 encoder): converted weights give the same outputs;
+torchvision import. The Lite0 encoder: test_efficientnet.py."""
 
 import subprocess
 import sys
+import urllib.error
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from absl.testing import flagsaver
 
 torch = pytest.importorskip("torch")
 
@@ -58,7 +61,8 @@ def converted():
 
 
 def _images(seed, shape):
-    return np.random.default_rng(seed).normal(size=shape).astype(np.float32)
+    """RGB float32 in [0, 255] (both models normalise inside)."""
+    return np.random.default_rng(seed).uniform(0, 255, shape).astype(np.float32)
 
 
 def test_torch_module_reproduces_jax_outputs(converted):
@@ -145,9 +149,35 @@ def test_convert_export_and_import(converted, tmp_path):
         torch.testing.assert_close(state[key], value, rtol=0, atol=0)
     pth = tmp_path / "resnet18.pth"
     torch.save(_torchvision_layout(module), pth)
-    convert.import_torchvision_resnet18(pth, tmp_path / "model", tmp_path / "imported")
+    convert.import_encoder_weights(pth, tmp_path / "model", tmp_path / "imported")
     loaded, _ = inference.load_variables_and_config(tmp_path / "imported")
     jax.tree.map(np.testing.assert_array_equal, loaded, variables)
+    # The older flag does the same.
+    with flagsaver.flagsaver(checkpoint=str(tmp_path / "model"), out=str(tmp_path / "flag"),
+                             torchvision_resnet18=str(pth)):
+        convert.main([])
+    loaded, _ = inference.load_variables_and_config(tmp_path / "flag")
+    jax.tree.map(np.testing.assert_array_equal, loaded, variables)
+
+
+def test_load_pretrained_encoder_resnet18(converted, tmp_path, monkeypatch):
+    _, variables, module = converted
+    pth = tmp_path / "resnet18.pth"
+    state = _torchvision_layout(module)
+    state["layer1.0.bn1.running_var"] = state["layer1.0.bn1.running_var"] * 2
+    torch.save(state, pth)
+    out = torch_model.load_pretrained_encoder(str(pth), variables, "resnet18")
+    np.testing.assert_array_equal(out["batch_stats"]["encoder"]["layer1_0"]["bn1"]["var"],
+                                  state["layer1.0.bn1.running_var"].numpy())
+    with pytest.raises(ValueError, match="unknown encoder 'vgg'"):
+        torch_model.load_pretrained_encoder(str(pth), variables, "vgg")
+
+    def offline(*args, **kwargs):
+        raise urllib.error.URLError("no network")
+
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", offline)
+    with pytest.raises(OSError, match=r"resnet18-f37072fd.pth.*local \.pth path"):
+        torch_model.load_pretrained_encoder("imagenet", variables, "resnet18")
 
 
 def test_convert_cli_writes_safetensors(converted, tmp_path):

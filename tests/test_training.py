@@ -25,7 +25,7 @@ from jax.sharding import Mesh
 
 from earnet_jax import checkpointing, geometry, sharding, training
 from earnet_jax import model as model_lib
-from earnet_jax.data import pipeline, synthetic
+from earnet_jax.data import pipeline
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny_test.py"
@@ -36,30 +36,6 @@ def tiny_config(root, **overrides):
     config.data.root = str(root)
     config.update(overrides)
     return config
-
-
-@pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory):
-    """Synthetic scans in the layout of configs/tiny_test.py (2 scans: 1 train, 1 test)."""
-    syn = tiny_config("").data.synthetic
-    root = tmp_path_factory.mktemp("synthetic")
-    synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
-                               size=tuple(syn.render_size), seed=syn.seed, num_workers=1)
-    return root
-
-
-@pytest.fixture(scope="module")
-def subprocess_env(tmp_path_factory):
-    """Environment of the test subprocesses: a shared persistent compilation cache, and
-    XLA's cheapest CPU backend optimisation (compiling dominates these tiny runs; every
-    run that a test compares uses the same flags)."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
-                          + " --xla_backend_optimization_level=0").strip())
-    env.pop("JAX_NUM_CPU_DEVICES", None)
-    return env
 
 
 def run_python(args, env, check=True):
@@ -90,9 +66,9 @@ def sharded_step_check():
     config = tiny_config("")
     model = model_lib.build_model(config.model)
     size = config.data.image_size
-    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (size, size))
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, size)
     rng = np.random.default_rng(0)
-    batch = dict(images=rng.normal(size=(8, 2, size, size, 3)).astype(np.float32),
+    batch = dict(images=rng.uniform(0, 255, size=(8, 2, *size, 3)).astype(np.float32),
                  rotations=np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (8, 2))))
     tx = training.make_optimizer(config.pretrain, config.pretrain.num_steps)
     results = []
@@ -118,14 +94,15 @@ def test_sharded_step_on_8_devices_matches_1_device(subprocess_env):
 
 
 def interrupted_run(signal_name, at_step, *argv):
-    """train.py, sent `signal_name` by itself right after its e2e checkpoint of `at_step`
-    is on disk."""
+    """train.py, sent `signal_name` by itself at its e2e checkpoint of `at_step`: SIGKILL
+    once the checkpoint is on disk, SIGTERM while it is still being written."""
     save = checkpointing.save_train_state
 
     def save_then_signal(manager, step, *args, **kwargs):
         saved = save(manager, step, *args, **kwargs)
         if saved and step == int(at_step) and training.E2E in str(manager.directory):
-            manager.wait_until_finished()
+            if signal_name == "SIGKILL":
+                manager.wait_until_finished()
             os.kill(os.getpid(), getattr(signal, signal_name))
         return saved
 
@@ -134,10 +111,10 @@ def interrupted_run(signal_name, at_step, *argv):
     runpy.run_path(str(REPO / "train.py"), run_name="__main__")
 
 
-def test_resume_after_kill_and_sigterm_matches_uninterrupted_run(tmp_path, dataset_root,
+def test_resume_after_kill_and_sigterm_matches_uninterrupted_run(tmp_path, tiny_dataset_root,
                                                                   subprocess_env):
-    args = ["--config", TINY, f"--config.data.root={dataset_root}", "--config.final_eval=False",
-            "--workdir", tmp_path / "b"]
+    args = ["--config", TINY, f"--config.data.root={tiny_dataset_root}",
+            "--config.final_eval=False", "--workdir", tmp_path / "b"]
     run_python(["train.py", *args[:-1], tmp_path / "a"], subprocess_env)
     # b starts where a finished pretraining (saves tracing it again): the signals hit e2e.
     for sub in ("data", "models/pretrain"):
@@ -146,18 +123,39 @@ def test_resume_after_kill_and_sigterm_matches_uninterrupted_run(tmp_path, datas
                         check=False)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     assert not checkpointing.is_exported(tmp_path / "b" / "models" / "e2e")
-    # Resumes at 2; SIGTERM after step 4 is saved: a clean exit, then resume again.
+    # Resumes at 2; SIGTERM while step 4 is being saved: a clean exit after the save.
     stopped = run_python([__file__, "interrupted_run", "SIGTERM", 4, *args], subprocess_env,
                          check=False)
     assert stopped.returncode == 128 + signal.SIGTERM, stopped.stderr[-3000:]
     assert "[pretrain] already trained" in stopped.stderr
     assert "[e2e] resumed" in stopped.stderr and "at step 2" in stopped.stderr
     assert "checkpoint saved at step 4" in stopped.stderr
+    ckpt_dir = tmp_path / "b" / "checkpoints" / "e2e"
+    _restore_state(ckpt_dir, 4)  # the checkpoint written during the signal is complete
+    # Truncate the newest checkpoint's files: resume falls back to step 2 and says so.
+    for path in (ckpt_dir / "4").rglob("*"):
+        if path.is_file() and path.stat().st_size > 64:
+            path.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
     resumed = run_python(["train.py", *args], subprocess_env)
-    assert "[e2e] resumed" in resumed.stderr and "at step 4" in resumed.stderr
+    assert "checkpoint at step 4" in resumed.stderr and "cannot be restored" in resumed.stderr
+    assert "resuming from step 2, the newest complete checkpoint" in resumed.stderr
+    assert "[e2e] resumed" in resumed.stderr and "at step 2" in resumed.stderr
     final_a = checkpointing.load_variables(tmp_path / "a" / "models" / "e2e")
     final_b = checkpointing.load_variables(tmp_path / "b" / "models" / "e2e")
     jax.tree.map(np.testing.assert_array_equal, final_a, final_b)
+
+
+def test_resume_with_changed_model_config_names_the_keys(tmp_path, subprocess_env):
+    config = tiny_config(tmp_path / "data")
+    training.record_input_size(config)
+    checkpointing.write_config(tmp_path / "w", config)
+    result = run_python(["train.py", "--config", TINY, "--config.model.pfa_width=24",
+                         "--config.data.image_size=(48, 48)", "--workdir", tmp_path / "w"],
+                        subprocess_env, check=False)
+    assert result.returncode != 0
+    assert "another model config" in result.stderr
+    assert "model.pfa_width: 16 -> 24" in result.stderr
+    assert "model.image_size: [32, 32] -> [48, 48]" in result.stderr
 
 
 def overfit_check(root, workdir):
@@ -170,9 +168,8 @@ def overfit_check(root, workdir):
     assert batch["images"].shape[:2] == (4, config.data.set_size)
     mesh = sharding.make_mesh()
     model = model_lib.build_model(config.model)
-    size = config.data.image_size
     variables = model_lib.init_variables(model, jax.random.PRNGKey(0), config.data.set_size,
-                                         (size, size))
+                                         config.data.image_size)
     tx = training.make_optimizer(config.e2e, config.e2e.num_steps)
     state = sharding.replicate(training.init_state(variables, tx, 0), mesh)
     step = training.make_train_step(model, tx, training.E2E, mesh)
@@ -186,8 +183,8 @@ def overfit_check(root, workdir):
     assert float(np.mean(errors)) < 2.0, np.asarray(errors)
 
 
-def test_tiny_model_overfits_four_sets(tmp_path, dataset_root, subprocess_env):
-    run_here(overfit_check, dataset_root, tmp_path, env=subprocess_env)
+def test_tiny_model_overfits_four_sets(tmp_path, tiny_dataset_root, subprocess_env):
+    run_here(overfit_check, tiny_dataset_root, tmp_path, env=subprocess_env)
 
 
 class _ListSource(grain.sources.RandomAccessDataSource):
@@ -215,9 +212,9 @@ def nonfinite_check(root, workdir):
     mesh = sharding.make_mesh()
     model = model_lib.build_model(config.model)
     size = config.data.image_size
-    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (size, size))
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, size)
     rng = np.random.default_rng(0)
-    good = dict(images=rng.normal(size=(2, size, size, 3)).astype(np.float32),
+    good = dict(images=rng.uniform(0, 255, size=(2, *size, 3)).astype(np.float32),
                 rotations=np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (2,))))
     bad = dict(good, images=np.where(rng.random(good["images"].shape) < 0.01, np.nan,
                                      good["images"]).astype(np.float32))
@@ -238,8 +235,9 @@ def nonfinite_check(root, workdir):
     assert (workdir / "metrics.jsonl").read_text().count('"nonfinite": 1') == 3
 
 
-def test_nonfinite_batches_are_skipped_counted_and_abort(tmp_path, dataset_root, subprocess_env):
-    run_here(nonfinite_check, dataset_root, tmp_path, env=subprocess_env)
+def test_nonfinite_batches_are_skipped_counted_and_abort(tmp_path, tiny_dataset_root,
+                                                         subprocess_env):
+    run_here(nonfinite_check, tiny_dataset_root, tmp_path, env=subprocess_env)
 
 
 if __name__ == "__main__":

@@ -1,15 +1,22 @@
-"""Grain input pipeline over an index file (raw from make_sets, or prepared).
+"""Grain input pipeline over index files (raw from make_sets, or prepared).
 
-    ds = make_dataset("prepared_256.npz", image_size=256, batch_size=8, seed=0, train=True)
+    ds = make_dataset("prepared_256x256.npz", image_size=256, batch_size=8, seed=0, train=True)
     it = iter(ds)
-    batch = next(it)   # images [B, N, H, W, 3] float32 (ImageNet-normalised),
+    batch = next(it)   # images [B, N, H, W, 3] float32 RGB in [0, 255] (the model
+                       # normalises them the way its encoder wants),
                        # rotations [B, N, 3, 3] float32 world-to-camera ground truth,
                        # outlier [B, N] bool (only for corrupted-set indices)
     state = it.get_state()   # JSON-able; it.set_state(state) resumes exactly
 
-Order of operations: source -> (train: global shuffle + repeat) -> shard
-`[process_index::process_count]` -> per-example random map (pair choice,
-decode, colour jitter, normalise) -> batch -> optional worker processes.
+Order of operations: source -> (train: global shuffle + repeat) -> (several
+indexes: weighted mixture) -> per-example random map (pair choice, decode,
+colour jitter) -> shard `[process_index::process_count]` -> batch ->
+optional worker processes. (The map is lazy: a process decodes only its own shard.)
+
+A training mixture (`make_dataset([a, b, c], weights=[2, 1, 1], ...)`) shuffles
+and repeats every index on its own, then interleaves them deterministically
+in proportion to the weights (`grain.MapDataset.mix`), so each dataset keeps
+its share whatever its size, and the position is still one integer.
 Every random choice comes from Grain's per-element seeds derived from `seed`,
 so the stream is the same for any num_workers and resumes exactly.
 
@@ -25,8 +32,7 @@ import jax
 import numpy as np
 
 from earnet_jax.data.make_sets import load_index
-from earnet_jax.data.prepare import load_image
-from earnet_jax.normalization import normalize_images
+from earnet_jax.data.prepare import image_hw, load_image
 
 # Colour jitter ranges (multiplicative factors), drawn once per set.
 BRIGHTNESS = 0.25
@@ -37,15 +43,16 @@ SATURATION = 0.25
 class SetSource(grain.sources.RandomAccessDataSource):
     """Random access to the image sets of an index file.
 
-    Element: dict(images uint8 `[N, S, S, 3]`, rotations float32 `[N, 3, 3]`,
+    Element: dict(images uint8 `[N, H, W, 3]`, rotations float32 `[N, 3, 3]`,
     outlier bool `[N]`). A prepared index reads its memory-mapped array
     (opened lazily, so the source pickles cheaply into worker processes); a
     raw index decodes and resizes with OpenCV on access.
     """
 
-    def __init__(self, index_file, image_size):
+    def __init__(self, index_file, image_size, keep_aspect_ratio=False):
         index = load_index(index_file)
-        self._image_size = image_size
+        self._image_size = image_hw(image_size)
+        self._keep_aspect_ratio = keep_aspect_ratio
         self._rotations = index["rotations"].astype(np.float32)
         self._outlier = index["outlier"]
         self._paths = index["image_paths"]
@@ -54,9 +61,10 @@ class SetSource(grain.sources.RandomAccessDataSource):
         self._images = None
         if self._image_idx is not None:
             meta = index["meta"]
-            if meta["image_size"] != image_size:
-                raise ValueError(f"{index_file} was prepared at {meta['image_size']}, "
-                                 f"not {image_size}")
+            prepared = (image_hw(meta["image_size"]), meta.get("keep_aspect_ratio", False))
+            if prepared != (self._image_size, keep_aspect_ratio):
+                raise ValueError(f"{index_file} was prepared at (H, W), keep_aspect_ratio = "
+                                 f"{prepared}, not {(self._image_size, keep_aspect_ratio)}")
             self._images_file = str(pathlib.Path(index_file).parent / meta["images_file"])
 
     def __len__(self):
@@ -68,7 +76,8 @@ class SetSource(grain.sources.RandomAccessDataSource):
                 self._images = np.load(self._images_file, mmap_mode="r")
             images = np.asarray(self._images[self._image_idx[i]])
         else:
-            images = np.stack([load_image(p, self._image_size) for p in self._paths[i]])
+            images = np.stack([load_image(p, self._image_size, self._keep_aspect_ratio)
+                               for p in self._paths[i]])
         return {"images": images, "rotations": self._rotations[i], "outlier": self._outlier[i]}
 
     def __getstate__(self):
@@ -108,30 +117,45 @@ class _MakeExample(grain.transforms.RandomMap):
         images = element["images"][sel].astype(np.float32)
         if self._augment:
             images = colour_jitter(images, rng)
-        out = {"images": normalize_images(images), "rotations": element["rotations"][sel]}
+        out = {"images": images, "rotations": element["rotations"][sel]}
         if self._keep_outlier:
             out["outlier"] = element["outlier"][sel]
         return out
 
 
-def make_dataset(index_file, *, image_size: int, batch_size: int, seed: int, train: bool,
-                 images_per_example: int | None = None, num_workers: int = 0,
-                 augment: bool = True):
+def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: bool,
+                 weights=None, images_per_example: int | None = None, num_workers: int = 0,
+                 augment: bool = True, keep_aspect_ratio: bool = False):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
+    index_files: one index path, or several for a training mixture.
+    image_size: int S (S x S) or `(H, W)`; prepared indexes must match it.
+    weights: mixture weights, one per index (default: equal); train only.
     images_per_example: None = whole sets; k = k random images of a set (2:
         pairs for the pretraining stage).
     num_workers: worker processes (0 = in-process). Outside `absl.app.run`,
         call `flags.FLAGS(sys.argv, known_only=True)` before using workers.
     augment: colour jitter (train only).
+    keep_aspect_ratio: how raw indexes resize (prepared ones are checked).
     """
-    source = SetSource(index_file, image_size)
-    keep_outlier = bool(source._outlier.any())
-    ds = grain.MapDataset.source(source).seed(seed)
+    if isinstance(index_files, str | pathlib.Path):
+        index_files = [index_files]
+    if weights is not None and len(weights) != len(index_files):
+        raise ValueError(f"{len(weights)} mixture weights for {len(index_files)} indexes")
+    if weights is not None and (min(weights) < 0 or sum(weights) <= 0):
+        raise ValueError(f"mixture weights must be >= 0 with a positive sum, got {weights}")
+    if len(index_files) > 1 and not train:
+        raise ValueError("a mixture of indexes is for training; evaluate each index on its own")
+    sources = [SetSource(f, image_size, keep_aspect_ratio) for f in index_files]
+    keep_outlier = any(bool(s._outlier.any()) for s in sources)
+    parts = [grain.MapDataset.source(s).seed(seed + k) for k, s in enumerate(sources)]
     if train:
-        ds = ds.shuffle().repeat()
-    ds = ds[jax.process_index()::jax.process_count()]
+        parts = [p.shuffle().repeat() for p in parts]
+    ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+    # Random map before sharding: each example's randomness follows its global position,
+    # so the global batches are the same sets for any number of processes.
     ds = ds.random_map(_MakeExample(images_per_example, augment and train, keep_outlier))
+    ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset()
     if num_workers > 0:

@@ -1,14 +1,15 @@
 """One-off decoding of an index's images at the training resolution.
 
 `prepare(index, out_dir, image_size)` decodes every distinct image of the
-index once, resizes it to `image_size x image_size` (plain resize, no crop:
-the aspect ratio is not kept, as the network sees square inputs) and stores
-all of them in one uint8 `.npy` array `[U, S, S, 3]` that the pipeline reads
+index once, resizes it to `image_size` (an int S for S x S, or `(H, W)`; see
+`resize_image` for the two ways of fitting another aspect ratio) and stores
+all of them in one uint8 `.npy` array `[U, H, W, 3]` that the pipeline reads
 memory-mapped, so workers share the page cache instead of decoding JPEGs.
 The prepared index is the original index plus `image_idx [S, N]` (row of each
 image in the array); `make_dataset` accepts either kind of index.
 
-    python -m earnet_jax.data.prepare --index sets.npz --out DIR --image_size 256
+    python -m earnet_jax.data.prepare --index sets.npz --out DIR --image_size 120x160 \
+        --keep_aspect_ratio
 """
 
 import concurrent.futures
@@ -23,35 +24,68 @@ from absl import app, flags
 from earnet_jax.data.make_sets import load_index
 
 
-def load_image(path, image_size):
-    """Decodes an image file to RGB uint8 `[S, S, 3]` (INTER_AREA resize)."""
+def image_hw(image_size):
+    """`(H, W)` of an image size given as an int S (square) or a pair `(H, W)`."""
+    if isinstance(image_size, int | np.integer):
+        return int(image_size), int(image_size)
+    h, w = (int(v) for v in image_size)
+    return h, w
+
+
+def size_tag(image_size, keep_aspect_ratio=False):
+    """File-name tag of a resolution: `120x160`, `120x160_crop` when the aspect ratio is kept."""
+    h, w = image_hw(image_size)
+    return f"{h}x{w}" + ("_crop" if keep_aspect_ratio else "")
+
+
+def resize_image(rgb, image_size, keep_aspect_ratio=False):
+    """uint8 `[h, w, 3]` -> `[H, W, 3]` (INTER_AREA).
+
+    keep_aspect_ratio False: plain resize (the image is squashed to H x W).
+    True: scaled by one factor until it covers H x W, then centre-cropped, so
+    that pixels stay square; cropping moves the principal point but leaves
+    every camera rotation unchanged.
+    """
+    h, w = image_hw(image_size)
+    if keep_aspect_ratio:
+        scale = max(h / rgb.shape[0], w / rgb.shape[1])
+        sh, sw = max(h, round(rgb.shape[0] * scale)), max(w, round(rgb.shape[1] * scale))
+        rgb = cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA)
+        top, left = (sh - h) // 2, (sw - w) // 2
+        return np.ascontiguousarray(rgb[top:top + h, left:left + w])
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def load_image(path, image_size, keep_aspect_ratio=False):
+    """Decodes an image file to RGB uint8 `[H, W, 3]` (see `resize_image`)."""
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot decode image {path}")
-    bgr = cv2.resize(bgr, (image_size, image_size), interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return resize_image(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), image_size, keep_aspect_ratio)
 
 
-def prepare(index_file, out_dir, image_size, num_threads=None):
-    """Writes `images_<S>.npy` and `prepared_<S>.npz` into out_dir. Returns the
-    prepared index path. cv2 releases the GIL, so decoding uses threads."""
+def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_threads=None):
+    """Writes `images_<tag>.npy` and `prepared_<tag>.npz` (`size_tag`) into out_dir.
+    Returns the prepared index path. cv2 releases the GIL, so decoding uses threads."""
     index = load_index(index_file)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     unique, inverse = np.unique(index["image_paths"], return_inverse=True)
-    images_file = out_dir / f"images_{image_size}.npy"
+    tag = size_tag(image_size, keep_aspect_ratio)
+    images_file = out_dir / f"images_{tag}.npy"
     images = np.lib.format.open_memmap(images_file, mode="w+", dtype=np.uint8,
-                                       shape=(len(unique), image_size, image_size, 3))
+                                       shape=(len(unique), *image_hw(image_size), 3))
 
     def work(n):
-        images[n] = load_image(unique[n], image_size)
+        images[n] = load_image(unique[n], image_size, keep_aspect_ratio)
 
     with concurrent.futures.ThreadPoolExecutor(num_threads or os.cpu_count()) as pool:
         list(pool.map(work, range(len(unique))))
     images.flush()
-    meta = dict(index["meta"], image_size=image_size, images_file=images_file.name)
+    meta = dict(index["meta"], image_size=list(image_hw(image_size)),
+                keep_aspect_ratio=bool(keep_aspect_ratio), images_file=images_file.name)
     arrays = {k: v for k, v in index.items() if k != "meta"}
-    prepared = out_dir / f"prepared_{image_size}.npz"
+    prepared = out_dir / f"prepared_{tag}.npz"
     with open(prepared, "wb") as f:
         np.savez(f, **arrays, image_idx=inverse.reshape(index["image_paths"].shape),
                  meta=np.array(json.dumps(meta)))
@@ -61,11 +95,13 @@ def prepare(index_file, out_dir, image_size, num_threads=None):
 def main(argv):
     del argv
     cfg = flags.FLAGS
-    print(prepare(cfg.index, cfg.out, cfg.image_size))
+    h, _, w = cfg.image_size.partition("x")
+    print(prepare(cfg.index, cfg.out, (int(h), int(w or h)), cfg.keep_aspect_ratio))
 
 
 if __name__ == "__main__":
     flags.DEFINE_string("index", None, "Index file from make_sets.", required=True)
     flags.DEFINE_string("out", None, "Output directory.", required=True)
-    flags.DEFINE_integer("image_size", 256, "Square training resolution.")
+    flags.DEFINE_string("image_size", "256", "Training resolution: S (square) or HxW.")
+    flags.DEFINE_bool("keep_aspect_ratio", False, "Scale and centre-crop instead of squashing.")
     app.run(main)
