@@ -1,0 +1,469 @@
+"""Training throughput: the jitted JAX train steps vs the PyTorch module, both stages.
+
+    python benchmarks/training.py [--shapes=synthetic,paper --steps=8,2 --json_out=FILE]
+
+Shapes: "synthetic" is configs/synthetic.py (its model, 80x80 images, its
+pretrain / e2e batches and optimisers); "paper" is `training.default_config()`
+(full-width ResNet18 model, 360 bins, 256x256, 20 pairs for pretraining, 8 sets
+of 7 end to end); "tiny" (32x32, tiny widths) is only a smoke test.
+
+JAX steps are exactly `training.make_train_step(model, tx, stage, mesh)` with
+`tx = training.make_optimizer(config.<stage>, ...)` (Adam), on random
+uint8-valued float32 images and `geometry.random_rotations`, compiled once
+(`lower(state, batch).compile()`; compile time excluded from the step time and
+reported apart). PyTorch pretraining: `TorchEARNet` in train mode,
+`torch.optim.Adam` at the stage's peak learning rate, the same Euler-bin
+cross-entropy (integer bins from `geometry.matrix_to_euler` +
+`geometry.angle_to_bin` of the relative ground truth, computed once),
+zero_grad / backward / step, `torch.set_num_threads(cores)`. There is no torch
+CARA: the PyTorch e2e step trains on a surrogate loss on the relative rotations
+and confidences, `mean(conf * ||R_ij - R_ij^gt||_F^2)`, so it does less work than
+the JAX e2e step (which runs CARA and the alignment loss, forward and backward).
+
+Each (framework, stage, shapes) measurement runs in its own subprocess; every
+timed quantity is the median over --steps calls after warm-up (2 train steps,
+1 call of each split part). The matmul rate (a jitted 2048^3 float32 matmul,
+median of 10) is measured in its own subprocess before and after the others;
+the larger of the two JAX rates is the reference.
+
+Main table columns:
+  framework, stage, shapes   what ran; batch: pairs x 2 images (pretrain) or
+                             sets x N images (e2e)
+  throughput                 pairs/s (pretrain) or sets/s (e2e) = batch / s/step
+  s/step                     median seconds of one full train step (update included)
+  GFLOP/step                 XLA cost analysis ("flops") of the compiled JAX step;
+                             PyTorch pretrain rows reuse the JAX count (same
+                             network, loss and optimiser), PyTorch e2e rows show "-"
+  GFLOP/s, % mm              GFLOP/step / s/step, and its share of the measured
+                             JAX matmul rate
+  JAX/PT                     on JAX rows: JAX throughput / PyTorch throughput
+  compile s, RSS MB          JAX compile time of the step; peak resident memory of
+                             the worker process (framework included)
+E2E split table (s/call): fwd = network forward in train mode without averaging
+(PyTorch: under no_grad); fwd+bwd = value_and_grad of the e2e loss (PyTorch:
+the surrogate's forward + backward); CARA = `averaging.cara` alone on the
+network's outputs (jitted); bwd = fwd+bwd - fwd - CARA (backward of network,
+CARA and loss; PyTorch: fwd+bwd - fwd); step = the full train step.
+
+Prints the tables and a JSON document (also written to --json_out if given).
+"""
+
+import json
+import math
+import os
+import pathlib
+import resource
+import runpy
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("shapes", ["synthetic", "paper"], "Shape presets: synthetic, paper (tiny: "
+                  "smoke test).")
+flags.DEFINE_list("steps", ["8", "2"], "Timed steps per shape preset (one value: all presets); "
+                  "after 2 warm-up steps.")
+flags.DEFINE_list("stages", ["pretrain", "e2e"], "Training stages to time.")
+flags.DEFINE_bool("torch", True, "Also time the PyTorch module.")
+flags.DEFINE_integer("matmul_n", 2048, "Size of the square float32 matmul giving the machine's "
+                     "rate.")
+flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
+flags.DEFINE_enum("worker", None, ["jax", "torch", "matmul"], "Internal: run one measurement.")
+flags.DEFINE_string("shape", "synthetic", "Internal: shape preset of a worker.")
+flags.DEFINE_string("stage", "pretrain", "Internal: stage of a worker.")
+flags.DEFINE_integer("worker_steps", 2, "Internal: timed steps of a worker.")
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+WARMUP_STEPS = 2
+MATMUL_REPEATS = 10
+
+
+def _config(shape):
+    """Training config of a shape preset."""
+    from earnet_jax import training
+
+    if shape == "paper":
+        return training.default_config()
+    config = runpy.run_path(str(ROOT / "configs" / "synthetic.py"))["get_config"]()
+    if shape == "tiny":
+        config.model.update(widths=(8, 8, 16), pfa_width=16, rotation_hidden=16,
+                            confidence_hidden=(16, 8), num_bins=36)
+        config.data.update(image_size=(32, 32), set_size=3)
+        config.pretrain.batch_size = 4
+        config.e2e.batch_size = 2
+    elif shape != "synthetic":
+        raise ValueError(f"unknown shape preset {shape!r}")
+    return config
+
+
+def _shape_info(shape):
+    from earnet_jax.data import prepare
+
+    config = _config(shape)
+    m = config.model
+    return dict(image_size=list(prepare.image_hw(config.data.image_size)), widths=list(m.widths),
+                pfa_width=m.pfa_width, rotation_hidden=m.rotation_hidden,
+                confidence_hidden=list(m.confidence_hidden), num_bins=m.num_bins,
+                pretrain_pairs=config.pretrain.batch_size, e2e_sets=config.e2e.batch_size,
+                set_size=config.data.set_size,
+                pretrain_lr=config.pretrain.learning_rate, e2e_lr=config.e2e.learning_rate)
+
+
+def _batch(config, stage):
+    """Random images (uint8 values as float32) `[B, N, H, W, 3]` and rotations `[B, N, 3, 3]`."""
+    import jax
+
+    from earnet_jax import geometry
+    from earnet_jax.data import prepare
+
+    n = 2 if stage == "pretrain" else config.data.set_size
+    b = config[stage].batch_size
+    h, w = prepare.image_hw(config.data.image_size)
+    images = np.random.default_rng(0).integers(0, 256, (b, n, h, w, 3)).astype(np.float32)
+    rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (b, n)))
+    return dict(images=images, rotations=rotations)
+
+
+def _peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def _times(fn, warmup, steps):
+    """Seconds of each of `steps` calls of `fn()` after `warmup` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def _flops(compiled):
+    """"flops" of a compiled computation's XLA cost analysis (a dict, or a list of dicts)."""
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, dict):
+        analysis = [analysis]
+    return float(sum(a.get("flops", 0.0) for a in analysis or []))
+
+
+def _compile(fn, *args):
+    import jax
+
+    start = time.perf_counter()
+    jitted = fn if hasattr(fn, "lower") else jax.jit(fn)
+    compiled = jitted.lower(*args).compile()
+    return compiled, time.perf_counter() - start
+
+
+def jax_worker(shape, stage, steps):
+    from functools import partial
+
+    import jax
+
+    from earnet_jax import averaging, training
+    from earnet_jax import model as model_lib
+    from earnet_jax import sharding as sharding_lib
+    from earnet_jax.data import prepare
+
+    config = _config(shape)
+    net = model_lib.build_model(config.model)
+    host = _batch(config, stage)
+    n = host["images"].shape[1]
+    # rbg key: threefry initialisers are slow to compile on CPU; weights do not matter.
+    variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"), n,
+                                         prepare.image_hw(config.data.image_size))
+    mesh = sharding_lib.make_mesh()
+    batch = sharding_lib.global_batch(host, mesh)
+    tx = training.make_optimizer(config[stage], config[stage].num_steps)
+    # From host copies: the state is donated, `variables` stays usable for the split below.
+    state = sharding_lib.replicate(training.init_state(jax.device_get(variables), tx, 0), mesh)
+    step, compile_s = _compile(training.make_train_step(net, tx, stage, mesh), state, batch)
+    result = dict(flops=_flops(step), compile_s=compile_s)
+    holder = [state, None]
+
+    def train_step():
+        holder[0], holder[1] = step(holder[0], batch)
+        jax.block_until_ready(holder)
+
+    result["step_times"] = _times(train_step, WARMUP_STEPS, steps)
+    result["loss"] = float(holder[1]["loss"])
+    result["finite"] = bool(holder[1]["finite"])
+    if stage == training.E2E:
+        def forward(variables, images):
+            return net.apply(variables, images, train=True, use_averaging=False,
+                             mutable=["batch_stats"])
+
+        loss_grad = jax.value_and_grad(partial(training.stage_loss, net, training.E2E),
+                                       has_aux=True)
+        rng = jax.random.PRNGKey(0)
+        fwd, fwd_compile_s = _compile(forward, variables, batch["images"])
+        fwd_bwd, fwd_bwd_compile_s = _compile(loss_grad, variables["params"],
+                                              variables["batch_stats"], batch, rng)
+        out, _ = fwd(variables, batch["images"])
+        cara, cara_compile_s = _compile(
+            partial(averaging.cara, num_iterations=config.model.num_iterations),
+            out.relative_rotations, out.confidences)
+        block = jax.block_until_ready
+        result.update(
+            forward_flops=_flops(fwd), forward_backward_flops=_flops(fwd_bwd),
+            cara_flops=_flops(cara),
+            split_compile_s=fwd_compile_s + fwd_bwd_compile_s + cara_compile_s,
+            forward_times=_times(lambda: block(fwd(variables, batch["images"])), 1, steps),
+            forward_backward_times=_times(lambda: block(fwd_bwd(
+                variables["params"], variables["batch_stats"], batch, rng)), 1, steps),
+            cara_times=_times(lambda: block(cara(out.relative_rotations, out.confidences)),
+                              1, max(steps, 5)))
+    return result
+
+
+def torch_worker(shape, stage, steps):
+    import torch
+    import torch.nn.functional as F
+
+    from earnet_jax import geometry, losses, torch_model
+    from earnet_jax.data import prepare
+
+    torch.set_num_threads(os.cpu_count())
+    torch.manual_seed(0)
+    config = _config(shape)
+    h, w = prepare.image_hw(config.data.image_size)
+    module = torch_model.build_torch_model(config.model, math.ceil(h / 16) * math.ceil(w / 16))
+    module.train()
+    optimizer = torch.optim.Adam(module.parameters(), lr=config[stage].learning_rate)
+    host = _batch(config, stage)
+    x = torch.from_numpy(host["images"]).permute(0, 1, 4, 2, 3).contiguous()
+    relative_gt = losses.relative_targets(host["rotations"])  # [B, P, 3, 3], outside timing
+    num_bins = config.model.num_bins
+    if stage == "pretrain":
+        labels = geometry.angle_to_bin(geometry.matrix_to_euler(relative_gt), num_bins)
+        labels = torch.from_numpy(np.asarray(labels, np.int64).reshape(-1))
+        num_pairs = labels.numel() // 3
+
+        def loss_fn():  # mean over pairs of the sum over (yaw, pitch, roll): losses.py
+            logits, _, _ = module(x)
+            return F.cross_entropy(logits.reshape(-1, num_bins), labels,
+                                   reduction="sum") / num_pairs
+    else:
+        gt = torch.from_numpy(np.array(relative_gt, np.float32))  # writable copy
+
+        def loss_fn():  # surrogate: no torch CARA
+            _, rel, conf = module(x)
+            return (conf * (rel - gt).square().sum((-2, -1))).mean()
+
+    last = [None]
+
+    def train_step():
+        optimizer.zero_grad(set_to_none=True)
+        loss = loss_fn()
+        loss.backward()
+        optimizer.step()
+        last[0] = loss
+
+    result = dict(step_times=_times(train_step, WARMUP_STEPS, steps),
+                  torch_threads=torch.get_num_threads())
+    result["loss"] = float(last[0].detach())
+    result["finite"] = bool(math.isfinite(result["loss"]))
+    if stage == "e2e":
+        def forward():
+            with torch.no_grad():
+                module(x)
+
+        def forward_backward():
+            optimizer.zero_grad(set_to_none=True)
+            loss_fn().backward()
+
+        result.update(forward_times=_times(forward, 1, steps),
+                      forward_backward_times=_times(forward_backward, 1, steps))
+    return result
+
+
+def matmul_worker():
+    import jax
+    import jax.numpy as jnp
+    import torch
+
+    n = FLAGS.matmul_n
+    a, b = jax.random.normal(jax.random.PRNGKey(0), (2, n, n), jnp.float32)
+    matmul = jax.jit(jnp.matmul)
+    jax_s = statistics.median(_times(lambda: matmul(a, b).block_until_ready(), 2,
+                                     MATMUL_REPEATS))
+    torch.set_num_threads(os.cpu_count())
+    ta, tb = torch.from_numpy(np.asarray(a)), torch.from_numpy(np.asarray(b))
+    torch_s = statistics.median(_times(lambda: torch.mm(ta, tb), 2, MATMUL_REPEATS))
+    flop = 2 * n**3
+    return dict(jax_gflops=flop / jax_s / 1e9, torch_gflops=flop / torch_s / 1e9)
+
+
+def _run_worker(kind, **flag_values):
+    argv = [sys.executable, __file__, f"--worker={kind}"]
+    argv += [f"--{k}={v}" for k, v in flag_values.items()]
+    done = subprocess.run(argv, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{kind} worker {flag_values} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _cpu_model():
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def _fmt(value, spec, width):
+    return f"{'-':>{width}}" if value is None else f"{value:>{width}{spec}}"
+
+
+def _table(results):
+    mm = results["matmul"]
+    lines = [f"Training throughput on {results['cpu']} ({results['cores']} cores, torch "
+             f"threads = cores), 1-min load average {results['load_average_start']:.2f} at start, "
+             f"{results['load_average_end']:.2f} at end; "
+             f"median of the timed steps (compile and {WARMUP_STEPS} warm-up steps excluded)",
+             f"Matmul {mm['n']}^3 float32: JAX {mm['jax_gflops_start']:.1f} / "
+             f"{mm['jax_gflops_end']:.1f} GFLOP/s (before / after), reference "
+             f"{mm['reference_gflops']:.1f}; PyTorch {mm['torch_gflops_start']:.1f} / "
+             f"{mm['torch_gflops_end']:.1f}",
+             f"{'framework':9} {'stage':8} {'shapes':9} {'batch':>6} {'steps':>5} "
+             f"{'throughput':>15} {'s/step':>8} {'GFLOP/step':>10} {'GFLOP/s':>8} {'% mm':>6} "
+             f"{'JAX/PT':>7} {'compile s':>9} {'RSS MB':>7}"]
+    for r in results["rows"]:
+        unit = "pairs/s" if r["stage"] == "pretrain" else "sets/s"
+        lines.append(
+            f"{r['framework']:9} {r['stage']:8} {r['shapes']:9} {r['batch']:>6} "
+            f"{r['steps']:>5} {r['throughput']:>7.2f} {unit:<7} {r['s_per_step']:>8.3f} "
+            f"{_fmt(r['gflop_per_step'], '.1f', 10)} {_fmt(r['achieved_gflops'], '.1f', 8)} "
+            f"{_fmt(r['percent_of_matmul'], '.1f', 6)} {_fmt(r.get('jax_over_torch'), '.2f', 7)} "
+            f"{_fmt(r.get('compile_s'), '.1f', 9)} {r['peak_rss_mb']:>7.0f}")
+    split = [r for r in results["rows"] if r["stage"] == "e2e"]
+    if split:
+        lines.append("E2E split, s/call (bwd = fwd+bwd - fwd - CARA; PyTorch: surrogate loss, "
+                     "no CARA)")
+        lines.append(f"{'framework':9} {'shapes':9} {'fwd':>8} {'bwd':>8} {'CARA':>8} "
+                     f"{'fwd+bwd':>8} {'step':>8} {'fwd GFLOP':>10} {'fwd JAX/PT':>10}")
+        for r in split:
+            lines.append(
+                f"{r['framework']:9} {r['shapes']:9} {r['forward_s']:>8.3f} "
+                f"{r['backward_s']:>8.3f} {_fmt(r.get('cara_s'), '.4f', 8)} "
+                f"{r['forward_backward_s']:>8.3f} {r['s_per_step']:>8.3f} "
+                f"{_fmt(r.get('forward_gflop'), '.1f', 10)} "
+                f"{_fmt(r.get('forward_jax_over_torch'), '.2f', 10)}")
+    lines += ["Notes:"] + [f"  {note}" for note in results["notes"]]
+    return "\n".join(lines)
+
+
+def _row(framework, stage, shape, info, steps, worker):
+    median = statistics.median
+    n = 2 if stage == "pretrain" else info["set_size"]
+    b = info["pretrain_pairs"] if stage == "pretrain" else info["e2e_sets"]
+    s_step = median(worker["step_times"])
+    row = dict(framework=framework, stage=stage, shapes=shape, batch=f"{b}x{n}", steps=steps,
+               s_per_step=s_step, throughput=b / s_step,
+               throughput_unit="pairs/s" if stage == "pretrain" else "sets/s",
+               gflop_per_step=worker["flops"] / 1e9 if "flops" in worker else None, **worker)
+    if stage == "e2e":
+        row["forward_s"] = median(worker["forward_times"])
+        row["forward_backward_s"] = median(worker["forward_backward_times"])
+        if "cara_times" in worker:
+            row["cara_s"] = median(worker["cara_times"])
+            row["forward_gflop"] = worker["forward_flops"] / 1e9
+        row["backward_s"] = row["forward_backward_s"] - row["forward_s"] - row.get("cara_s", 0.0)
+    return row
+
+
+def main(argv):
+    del argv
+    if FLAGS.worker:
+        if FLAGS.worker == "jax":
+            result = jax_worker(FLAGS.shape, FLAGS.stage, FLAGS.worker_steps)
+        elif FLAGS.worker == "torch":
+            result = torch_worker(FLAGS.shape, FLAGS.stage, FLAGS.worker_steps)
+        else:
+            result = matmul_worker()
+        print(json.dumps(dict(result, peak_rss_mb=_peak_rss_mb())))
+        return
+
+    steps = [int(s) for s in FLAGS.steps]
+    if len(steps) == 1:
+        steps *= len(FLAGS.shapes)
+    if len(steps) != len(FLAGS.shapes):
+        raise app.UsageError("--steps needs one value, or one per --shapes entry")
+    frameworks = ["jax", "torch"] if FLAGS.torch else ["jax"]
+    wall_start = time.perf_counter()
+    results = dict(cpu=_cpu_model(), cores=os.cpu_count(),
+                   load_average_start=os.getloadavg()[0], warmup_steps=WARMUP_STEPS,
+                   shapes={shape: _shape_info(shape) for shape in FLAGS.shapes}, rows=[])
+    mm_start = _run_worker("matmul", matmul_n=FLAGS.matmul_n)
+    print("done matmul (before)", file=sys.stderr, flush=True)
+    for shape, shape_steps in zip(FLAGS.shapes, steps, strict=True):
+        info = results["shapes"][shape]
+        for stage in FLAGS.stages:
+            for framework in frameworks:
+                start = time.perf_counter()
+                worker = _run_worker(framework, shape=shape, stage=stage,
+                                     worker_steps=shape_steps)
+                worker["worker_wall_s"] = time.perf_counter() - start
+                results["rows"].append(_row(framework, stage, shape, info, shape_steps, worker))
+                print(f"done {framework} {stage} {shape} ({worker['worker_wall_s']:.0f} s)",
+                      file=sys.stderr, flush=True)
+    mm_end = _run_worker("matmul", matmul_n=FLAGS.matmul_n)
+    reference = max(mm_start["jax_gflops"], mm_end["jax_gflops"])
+    results["matmul"] = dict(
+        n=FLAGS.matmul_n, dtype="float32", repeats=MATMUL_REPEATS,
+        jax_gflops_start=mm_start["jax_gflops"], jax_gflops_end=mm_end["jax_gflops"],
+        torch_gflops_start=mm_start["torch_gflops"], torch_gflops_end=mm_end["torch_gflops"],
+        reference_gflops=reference)
+    rows = results["rows"]
+    jax_rows = {(r["stage"], r["shapes"]): r for r in rows if r["framework"] == "jax"}
+    for r in rows:
+        if r["framework"] == "torch" and r["stage"] == "pretrain":
+            jax_row = jax_rows.get((r["stage"], r["shapes"]))
+            r["gflop_per_step"] = jax_row["gflop_per_step"] if jax_row else None
+        gflop = r["gflop_per_step"]
+        r["achieved_gflops"] = None if gflop is None else gflop / r["s_per_step"]
+        r["percent_of_matmul"] = (None if gflop is None
+                                  else 100 * r["achieved_gflops"] / reference)
+    for r in rows:
+        if r["framework"] != "torch":
+            continue
+        jax_row = jax_rows.get((r["stage"], r["shapes"]))
+        if jax_row:
+            jax_row["jax_over_torch"] = jax_row["throughput"] / r["throughput"]
+            if r["stage"] == "e2e":
+                jax_row["forward_jax_over_torch"] = r["forward_s"] / jax_row["forward_s"]
+    results["notes"] = [
+        "PyTorch pretrain GFLOP = the JAX step's XLA count (same network, loss, Adam).",
+        "PyTorch e2e: no torch CARA; its step trains a surrogate loss "
+        "mean(conf * ||R_ij - R_ij^gt||_F^2) on the relative rotations and confidences "
+        "(less work than the JAX e2e step: no CARA forward/backward, no alignment loss), "
+        "so e2e JAX/PT understates JAX; 'fwd JAX/PT' compares the network forward alone.",
+        "JAX optimiser: training.make_optimizer(config.<stage>) (synthetic: cosine "
+        "schedule); PyTorch: Adam at the stage's peak learning rate.",
+    ]
+    results["wall_s"] = time.perf_counter() - wall_start
+    results["load_average_end"] = os.getloadavg()[0]
+    print(_table(results))
+    print(json.dumps(results, indent=2))
+    if FLAGS.json_out:
+        with open(FLAGS.json_out, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    app.run(main)
