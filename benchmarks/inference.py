@@ -23,12 +23,11 @@ Prints a table and a JSON document (also written to --json_out if given).
 
 import json
 import os
-import resource
 import statistics
-import subprocess
 import sys
 import time
 
+import common
 import numpy as np
 from absl import app, flags
 
@@ -48,9 +47,6 @@ flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
 flags.DEFINE_enum("worker", None, ["jax", "torch", "scene"], "Internal: run one measurement.")
 flags.DEFINE_integer("batch", 1, "Internal: batch size of a jax/torch worker.")
 
-
-def _peak_rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
 
 
 def _timed(fn, repeats):
@@ -189,16 +185,13 @@ def scene_worker(k):
 
 
 def _run_worker(kind, **flag_values):
-    argv = [sys.executable, __file__, f"--worker={kind}"]
-    for name in ("num_images", "image_size", "repeats", "repeats_large", "scene_image_size"):
-        argv.append(f"--{name}={FLAGS[name].value}")
+    argv = [f"--{name}={FLAGS[name].value}"
+            for name in ("num_images", "image_size", "repeats", "repeats_large",
+                         "scene_image_size")]
     argv += [f"--widths={','.join(FLAGS.widths)}",
              f"--scene_widths={','.join(FLAGS.scene_widths)}"]
     argv += [f"--{k}={v}" for k, v in flag_values.items()]
-    done = subprocess.run(argv, capture_output=True, text=True)
-    if done.returncode:
-        raise RuntimeError(f"{kind} worker failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return common.run_worker(__file__, kind, argv)
 
 
 def _table(results):
@@ -235,7 +228,7 @@ def main(argv):
             result = torch_worker(FLAGS.batch)
         else:
             result = scene_worker(FLAGS.scene_images)
-        print(json.dumps(dict(result, peak_rss_mb=_peak_rss_mb())))
+        print(json.dumps(dict(result, peak_rss_mb=common.peak_rss_mb())))
         return
 
     results = dict(num_images=FLAGS.num_images, image_size=FLAGS.image_size,
@@ -255,11 +248,7 @@ def main(argv):
         for k in (FLAGS.scene_images // 2, FLAGS.scene_images):
             results["scene"].append(_run_worker("scene", scene_images=k))
             print(f"done scene K={k}", file=sys.stderr, flush=True)
-    print(_table(results))
-    print(json.dumps(results, indent=2))
-    if FLAGS.json_out:
-        with open(FLAGS.json_out, "w") as f:
-            json.dump(results, f, indent=2)
+    common.emit(_table(results), results, FLAGS.json_out)
 
 
 if __name__ == "__main__":

@@ -52,13 +52,13 @@ import json
 import math
 import os
 import pathlib
-import resource
 import runpy
 import statistics
 import subprocess
 import sys
 import time
 
+import common
 import numpy as np
 from absl import app, flags
 
@@ -127,9 +127,6 @@ def _batch(config, stage):
     rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (b, n)))
     return dict(images=images, rotations=rotations)
 
-
-def _peak_rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
 
 
 def _times(fn, warmup, steps):
@@ -301,12 +298,7 @@ def matmul_worker():
 
 
 def _run_worker(kind, **flag_values):
-    argv = [sys.executable, __file__, f"--worker={kind}"]
-    argv += [f"--{k}={v}" for k, v in flag_values.items()]
-    done = subprocess.run(argv, capture_output=True, text=True)
-    if done.returncode:
-        raise RuntimeError(f"{kind} worker {flag_values} failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return common.run_worker(__file__, kind, [f"--{k}={v}" for k, v in flag_values.items()])
 
 
 def _cpu_model():
@@ -396,7 +388,7 @@ def main(argv):
             result = torch_worker(FLAGS.shape, FLAGS.stage, FLAGS.worker_steps)
         else:
             result = matmul_worker()
-        print(json.dumps(dict(result, peak_rss_mb=_peak_rss_mb())))
+        print(json.dumps(dict(result, peak_rss_mb=common.peak_rss_mb())))
         return
 
     steps = [int(s) for s in FLAGS.steps]
@@ -458,11 +450,7 @@ def main(argv):
     ]
     results["wall_s"] = time.perf_counter() - wall_start
     results["load_average_end"] = os.getloadavg()[0]
-    print(_table(results))
-    print(json.dumps(results, indent=2))
-    if FLAGS.json_out:
-        with open(FLAGS.json_out, "w") as f:
-            json.dump(results, f, indent=2)
+    common.emit(_table(results), results, FLAGS.json_out)
 
 
 if __name__ == "__main__":

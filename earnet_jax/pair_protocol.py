@@ -36,6 +36,7 @@ import ml_collections
 import numpy as np
 
 from earnet_jax import classical
+from earnet_jax.data import prepare
 
 log = logging.getLogger(__name__)
 
@@ -169,26 +170,14 @@ def checkpoint_input_size(config):
 
 
 def resize_for_model(images, size_hw, keep_aspect_ratio=False):
-    """uint8 images `[H_k, W_k, 3]` -> uint8 `[len(images), H, W, 3]` at the model's size
-    (INTER_AREA, as the training data was prepared). keep_aspect_ratio: scale to
-    cover `(H, W)`, then centre-crop (same rounding as `data.prepare`).
+    """uint8 images `[H_k, W_k, 3]` -> uint8 `[len(images), H, W, 3]` at the model's size,
+    as the training data was prepared (`data.prepare.resize_image`).
 
     Done on the host rather than by the predictor because the two images of a
     pair may differ in size (EXIF turns): the predictor takes one size per call.
     """
-    h, w = size_hw
-    out = []
-    for image in images:
-        if keep_aspect_ratio:
-            scale = max(h / image.shape[0], w / image.shape[1])
-            sh = max(h, round(image.shape[0] * scale))
-            sw = max(w, round(image.shape[1] * scale))
-            image = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
-            top, left = (sh - h) // 2, (sw - w) // 2
-            out.append(image[top:top + h, left:left + w])
-        else:
-            out.append(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA))
-    return np.stack(out)
+    return np.stack([prepare.resize_image(image, size_hw, keep_aspect_ratio)
+                     for image in images])
 
 
 def model_method(variables, config):

@@ -685,7 +685,7 @@ def initial_variables(config, model, workdir):
 def classical_summary(config, workdir, source, name, max_sets):
     """SIFT + 5-point + IRLS baseline on the first `max_sets` sets of a test source, at
     the original resolution (`evaluation.evaluate_classical`)."""
-    from earnet_jax import evaluation  # the evaluation module imports this one's users
+    from earnet_jax import evaluation  # pulls in matplotlib: only the SIFT row needs it
 
     index = make_sets.load_index(_index_dir(workdir, "test", name) / "sets.npz")
     lookup = evaluation.FrameLookup.from_split(source["dataset"], source["root"],
