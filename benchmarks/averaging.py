@@ -152,7 +152,8 @@ def sparse_solver(robust):
     def solve(edge_i, edge_j, rel, w, n):
         t = time.perf_counter()
         rel32 = jnp.asarray(rel, jnp.float32)
-        res = sparse_averaging.sparse_cara(edge_i, edge_j, rel32, w, n, robust=robust)
+        res = sparse_averaging.sparse_cara(edge_i, edge_j, rel32, w, n, num_iterations=10,
+                                           robust=robust)
         rot = np.asarray(res.rotations)
         return (rot if bool(res.ok) else None), time.perf_counter() - t
     return solve

@@ -1,9 +1,23 @@
-"""Pieces shared by the benchmark scripts: worker subprocesses, peak memory, output."""
+"""Pieces shared by the benchmark scripts: the checkout on sys.path, configs, worker
+subprocesses, peak memory, output."""
 
 import json
+import pathlib
 import resource
+import runpy
 import subprocess
 import sys
+
+# Benchmarks run as scripts (sys.path[0] is benchmarks/): the checkout's root makes its
+# configs (which import their base from `configs`) and, uninstalled, earnet_jax importable.
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.append(str(ROOT))
+
+
+def load_config(name):
+    """`get_config()` of configs/<name>.py."""
+    return runpy.run_path(str(ROOT / "configs" / f"{name}.py"))["get_config"]()
 
 
 def peak_rss_mb():

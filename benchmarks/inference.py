@@ -163,6 +163,7 @@ def _scene_edges(k, num_edges, rng):
 
 def scene_worker(k):
     from earnet_jax import inference
+    from earnet_jax.averaging_options import CaraOptions
     from earnet_jax.sparse_averaging import sparse_cara
 
     size = FLAGS.scene_image_size
@@ -178,7 +179,7 @@ def scene_worker(k):
     rot, rel, conf, ok = inference.predict_scene(variables, cfg, image, edges, num_images=k)
     total_s = time.perf_counter() - start
     start = time.perf_counter()
-    sparse_cara(edges[:, 0], edges[:, 1], rel, conf, k)
+    sparse_cara(edges[:, 0], edges[:, 1], rel, conf, k, CaraOptions.from_model_config(cfg))
     averaging_s = time.perf_counter() - start
     return dict(images=k, edges=len(edges), total_s=total_s, averaging_s=averaging_s,
                 ok=ok, finite=bool(np.isfinite(rot).all()))

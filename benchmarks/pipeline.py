@@ -1,43 +1,80 @@
-"""Input-pipeline throughput: image sets/s at 256x256 (0 and 2 workers, from a
-prepared index and decoding on the fly) and overlap pairs scored per second.
+"""Input-pipeline throughput: image sets/s at the synthetic config's size (80x80) and
+the paper's (256x256), from a prepared index (0 and 2 workers), decoding JPEGs on the
+fly (0 and 2 workers), and the former host path (float32 + NumPy colour jitter per
+set, as the pipeline did before jitter moved into the jitted step) as the baseline
+of the same run; plus overlap pairs scored per second.
 
-    python benchmarks/pipeline.py [--root DIR] [--out benchmarks/pipeline.json]
+    python benchmarks/pipeline.py [--root DIR] [--training_json FILE] [--json_out FILE]
 
 Without --root a small synthetic dataset is generated in a temporary folder.
+With --training_json (the output of benchmarks/training.py) the table adds
+the training step's consumption in sets/s at the same shapes.
 """
 
+import functools
 import json
 import pathlib
 import tempfile
 import time
 
+import common
 import numpy as np
 from absl import app, flags
 
+from earnet_jax import augment
 from earnet_jax.data import make_sets, overlap, pipeline, prepare, scannet, synthetic
 
 flags.DEFINE_string("root", None, "ScanNet-layout root (default: generate synthetic scans).")
-flags.DEFINE_string("out", "benchmarks/pipeline.json", "JSON results file.")
-flags.DEFINE_integer("image_size", 256, "Square resolution.")
+flags.DEFINE_string("json_out", "benchmarks/pipeline.json", "JSON results file.")
+flags.DEFINE_string("training_json", None, "benchmarks/training.py JSON, for consumption.")
+flags.DEFINE_list("image_sizes", ["80", "256"], "Square resolutions (synthetic, paper).")
 flags.DEFINE_integer("batch_size", 8, "Sets per batch.")
-flags.DEFINE_integer("batches", 20, "Timed batches per configuration.")
+flags.DEFINE_integer("batches", 40, "Timed batches per configuration.")
 FLAGS = flags.FLAGS
 
+SHAPES = {80: "synthetic", 256: "paper"}  # benchmarks/training.py's shape names
 
-def _sets_per_second(index_file, num_workers):
-    ds = pipeline.make_dataset(index_file, image_size=FLAGS.image_size,
-                               batch_size=FLAGS.batch_size, seed=0, train=True,
-                               num_workers=num_workers)
-    it = iter(ds)
-    next(it)  # worker start-up and first decode are not throughput
+
+def _host_jitter(batch, rng):
+    """The former host-side path: float32 copy and one jitter draw per set, in NumPy."""
+    images = batch["images"].astype(np.float32)
+    factors = rng.uniform(1 - augment.BRIGHTNESS, 1 + augment.BRIGHTNESS, (len(images), 3))
+    out = np.empty_like(images)
+    for k, (b, c, s) in enumerate(factors):
+        x = images[k] * b
+        mean = x.mean(axis=(1, 2, 3), keepdims=True)
+        x = (x - mean) * c + mean
+        grey = (x @ np.array(augment.LUMA, np.float32))[..., None]
+        out[k] = np.clip(grey + (x - grey) * s, 0, 255)
+    return dict(batch, images=out)
+
+
+def _sets_per_second(index_file, size, num_workers, host_jitter=False):
+    it = pipeline.make_dataset(index_file, image_size=size, batch_size=FLAGS.batch_size,
+                               seed=0, train=True, num_workers=num_workers)
+    if host_jitter:
+        it = it.map(functools.partial(_host_jitter, rng=np.random.default_rng(0)))
+    it = iter(it)
+    for _ in range(1 + 4 * num_workers):  # worker start-up (imports, first decodes) is not
+        next(it)                          # throughput: let every worker fill its buffer
     start = time.perf_counter()
     for _ in range(FLAGS.batches):
         next(it)
     return FLAGS.batches * FLAGS.batch_size / (time.perf_counter() - start)
 
 
+def _training_consumption(size):
+    """Training sets/s (e2e) and pairs/s (pretraining) at `size`, from --training_json."""
+    if not FLAGS.training_json or size not in SHAPES:
+        return {}
+    results = json.loads(pathlib.Path(FLAGS.training_json).read_text())
+    return {f"JAX {r['stage']} step consumes ({r['throughput_unit']})": r["throughput"]
+            for r in results["rows"] if r["framework"] == "jax" and r["shapes"] == SHAPES[size]}
+
+
 def main(argv):
     del argv
+    results = dict(batch_size=FLAGS.batch_size, set_size=7, rows={})
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(FLAGS.root or tmp)
         if FLAGS.root is None:
@@ -49,24 +86,31 @@ def main(argv):
         i, j = np.triu_indices(clouds.num_frames, 1)
         start = time.perf_counter()
         overlap.pair_overlap(clouds, i, j)
-        pairs_per_s = len(i) / (time.perf_counter() - start)
+        results["overlap pairs scored / s (symmetric, 40x30 grid)"] = len(i) / (
+            time.perf_counter() - start)
 
         index = make_sets.build_index("scannet", root, "train", root / "sets.npz",
                                       sets_per_scan=20, seed=0)
-        prepared = prepare.prepare(index, root / "prepared", FLAGS.image_size)
-        rows = [("overlap pairs scored / s (symmetric, 40x30 grid)", pairs_per_s)]
-        for name, path in (("prepared", prepared), ("decode JPEG", index)):
-            for workers in (0, 2):
-                rows.append((f"image sets / s, {name}, {workers} workers",
-                             _sets_per_second(path, workers)))
-    width = max(len(r[0]) for r in rows)
-    print(f"{'measure':<{width}}  value")
-    for name, value in rows:
-        print(f"{name:<{width}}  {value:10.1f}")
-    results = {name: value for name, value in rows}
-    results.update(image_size=FLAGS.image_size, batch_size=FLAGS.batch_size, set_size=7)
-    pathlib.Path(FLAGS.out).write_text(json.dumps(results, indent=2))
-    print(f"wrote {FLAGS.out}")
+        for size in map(int, FLAGS.image_sizes):
+            prepared = prepare.prepare(index, root / f"prepared_{size}", size)
+            rows = {"prepared, host float32 + NumPy jitter (former path), 0 workers":
+                    _sets_per_second(prepared, size, 0, host_jitter=True)}
+            for name, path in (("prepared", prepared), ("decode JPEG", index)):
+                for workers in (0, 2):
+                    rows[f"{name}, {workers} workers"] = _sets_per_second(path, size, workers)
+            rows["prepared, 0 workers / former path"] = (
+                rows["prepared, 0 workers"]
+                / rows["prepared, host float32 + NumPy jitter (former path), 0 workers"])
+            rows.update(_training_consumption(size))
+            results["rows"][f"{size}x{size}"] = rows
+    overlap_key = "overlap pairs scored / s (symmetric, 40x30 grid)"
+    lines = [f"{overlap_key}: {results[overlap_key]:.0f}"]
+    for size, rows in results["rows"].items():
+        width = max(len(k) for k in rows)
+        lines += ["", f"image sets / s at {size} (batches of {FLAGS.batch_size} sets of 7)",
+                  f"{'path':<{width}}  value"]
+        lines += [f"{k:<{width}}  {v:10.1f}" for k, v in rows.items()]
+    common.emit("\n".join(lines), results, FLAGS.json_out)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
     python benchmarks/training.py [--shapes=synthetic,paper --steps=8,2 --json_out=FILE]
 
 Shapes: "synthetic" is configs/synthetic.py (its model, 80x80 images, its
-pretrain / e2e batches and optimisers); "paper" is `training.default_config()`
+pretrain / e2e batches and optimisers); "paper" is configs/default.py
 (full-width ResNet18 model, 360 bins, 256x256, 20 pairs for pretraining, 8 sets
 of 7 end to end); "tiny" (32x32, tiny widths) is only a smoke test.
 
@@ -52,7 +52,6 @@ import json
 import math
 import os
 import pathlib
-import runpy
 import statistics
 import subprocess
 import sys
@@ -77,18 +76,15 @@ flags.DEFINE_string("shape", "synthetic", "Internal: shape preset of a worker.")
 flags.DEFINE_string("stage", "pretrain", "Internal: stage of a worker.")
 flags.DEFINE_integer("worker_steps", 2, "Internal: timed steps of a worker.")
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
 WARMUP_STEPS = 2
 MATMUL_REPEATS = 10
 
 
 def _config(shape):
     """Training config of a shape preset."""
-    from earnet_jax import training
-
     if shape == "paper":
-        return training.default_config()
-    config = runpy.run_path(str(ROOT / "configs" / "synthetic.py"))["get_config"]()
+        return common.load_config("default")
+    config = common.load_config("synthetic")
     if shape == "tiny":
         config.model.update(widths=(8, 8, 16), pfa_width=16, rotation_hidden=16,
                             confidence_hidden=(16, 8), num_bins=36)

@@ -18,7 +18,7 @@ the first blocks (to stride 8) are frozen, the rest of the encoder learns
 at a tenth of the head's rate.
 """
 
-from earnet_jax import training
+from configs import default
 
 SEVEN_SCENES = "../shared/data/7scenes-sample"
 HOLOLENS = "../shared/data/hololens-sample"
@@ -29,7 +29,7 @@ HOLOLENS_OVERLAP = (0.3, 0.8)
 
 
 def get_config():
-    config = training.default_config()
+    config = default.get_config()
     config.model.update(encoder="efficientnet_lite0", frozen_blocks=6, pfa_width=128,
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
                         confidence_init="zero")

@@ -9,11 +9,11 @@ Starts from the model exported by configs/scannet_pretrain.py (init_from);
 the final table also shows that model with uniform-weight averaging.
 """
 
-from earnet_jax import training
+from configs import scannet
 
 
 def get_config():
-    config = training.scannet_config()
+    config = scannet.get_config()
     config.stages = "e2e"
     config.init_from = "runs/scannet_pretrain/models/pretrain"
     config.model.update(num_iterations=3, confidence_init="scaled", confidence_scale=1000.0)

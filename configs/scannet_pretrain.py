@@ -11,11 +11,11 @@ what configs/scannet_e2e.py starts from. Add
 --config.init_encoder=resnet18.pth (a torchvision state_dict) for an ImageNet-initialised encoder.
 """
 
-from earnet_jax import training
+from configs import scannet
 
 
 def get_config():
-    config = training.scannet_config()
+    config = scannet.get_config()
     config.stages = "pretrain"
     config.pretrain.update(num_epochs=30, batch_size=20, learning_rate=5e-4, schedule="constant")
     return config

@@ -9,11 +9,11 @@ data.root is relative to the current directory (default: the shared folder
 beside the repository, ../shared/data/7scenes-sample).
 """
 
-from earnet_jax import training
+from configs import default
 
 
 def get_config():
-    config = training.default_config()
+    config = default.get_config()
     config.model.update(widths=(16, 32, 64), pfa_width=128, rotation_hidden=128,
                         confidence_hidden=(64, 32), num_bins=72)
     config.data.update(dataset="7scenes", root="../shared/data/7scenes-sample", image_size=(96, 96),

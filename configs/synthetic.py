@@ -13,11 +13,11 @@ error shrinks mostly with more rooms (scene variety), then with resolution.
 Confidences start at exactly 0.5 by a zero-initialised last layer.
 """
 
-from earnet_jax import training
+from configs import default
 
 
 def get_config():
-    config = training.default_config()
+    config = default.get_config()
     config.model.update(widths=(16, 32, 64), pfa_width=128, rotation_hidden=128,
                         confidence_hidden=(64, 32), num_bins=72, confidence_init="zero")
     config.data.update(image_size=(80, 80), train_sets_per_scan=60, test_sets_per_scan=15,

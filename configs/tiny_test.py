@@ -3,11 +3,11 @@
     python train.py --config configs/tiny_test.py --workdir /tmp/tiny
 """
 
-from earnet_jax import training
+from configs import default
 
 
 def get_config():
-    config = training.default_config()
+    config = default.get_config()
     config.model.update(widths=(8, 8, 16), pfa_width=16, rotation_hidden=32,
                         confidence_hidden=(16, 8), num_bins=36)
     config.data.update(image_size=(32, 32), set_size=4, train_sets_per_scan=4, test_sets_per_scan=2,

@@ -13,6 +13,8 @@ edge (i, j) carries `R_ij ~ R_j R_i^T` and a confidence `c_ij` in [0, 1].
   makes the solve return the mean-free (minimum-norm) update; `ridge * I`
   keeps it finite when weights vanish.
 
+The options (T, weighting, robust loss, ridge) are `averaging_options.CaraOptions`,
+shared with the edge-list solver `sparse_averaging.sparse_cara`.
 The absolute rotations are world-to-camera and defined up to that gauge.
 """
 
@@ -25,8 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from earnet_jax import geometry, pairs
-
-ROBUST_LOSSES = (None, "l2", "cauchy", "gm")
+from earnet_jax.averaging_options import finite_or_identity, resolve, robust_weights
 
 
 class AveragingResult(NamedTuple):
@@ -47,22 +48,6 @@ def num_images_from_pairs(num_pairs):
     if n * (n - 1) // 2 != num_pairs:
         raise ValueError(f"{num_pairs} is not N(N-1)/2 for any N")
     return n
-
-
-def robust_weights(residual_sq, robust, alpha):
-    """IRLS weights `rho'(r) / r` from squared residual norms `[E]` (alpha in radians).
-
-    l2: 1; Cauchy: `1 / (1 + r^2/a^2)`; Geman-McClure: `(a^2 / (a^2 + r^2))^2`.
-    Written in r^2 so that the gradient is finite at r = 0.
-    """
-    a_sq = alpha**2
-    if robust == "l2":
-        return jnp.ones_like(residual_sq)
-    if robust == "cauchy":
-        return 1.0 / (1.0 + residual_sq / a_sq)
-    if robust == "gm":
-        return (a_sq / (a_sq + residual_sq)) ** 2
-    raise ValueError(f"robust must be one of {ROBUST_LOSSES}, got {robust!r}")
 
 
 def edge_residuals(rotations, rel_rotations, edge_i, edge_j):
@@ -124,13 +109,13 @@ def _laplacian_system(weights, incidence, ridge):
     return lap + jnp.full((n, n), 1.0 / n, weights.dtype) + ridge * jnp.eye(n, dtype=weights.dtype)
 
 
-def cao(rel_rotations, weights, init_rotations, *, num_iterations=3, robust=None,
-        robust_alpha_deg=5.0, ridge=1e-6):
+def cao(rel_rotations, weights, init_rotations, options):
     """Confidence-aware optimisation (Algorithm 1) of one image set.
 
     rel_rotations: `[P, 3, 3]` in pair order; weights: `[P]` (>= 0);
-    init_rotations: `[N, 3, 3]`. Returns `[N, 3, 3]`. With `robust=None` the
-    Laplacian is Cholesky-factored once; with a robust loss the weights are
+    init_rotations: `[N, 3, 3]`; options: CaraOptions (its weighting is the
+    caller's: the weights are given). Returns `[N, 3, 3]`. With `robust=None`
+    the Laplacian is Cholesky-factored once; with a robust loss the weights are
     `weights * rho'(r)/r` from the current residuals, refactored every step.
     """
     n = init_rotations.shape[-3]
@@ -139,12 +124,12 @@ def cao(rel_rotations, weights, init_rotations, *, num_iterations=3, robust=None
     incidence[np.arange(edge_i.size), edge_i] = -1.0
     incidence[np.arange(edge_i.size), edge_j] = 1.0
     incidence = jnp.asarray(incidence, weights.dtype)
-    alpha = math.radians(robust_alpha_deg)
+    robust, ridge = options.robust, options.ridge
 
     def step(factor, w, rotations):
         db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
         if robust is not None:
-            w = w * robust_weights(jnp.sum(db * db, -1), robust, alpha)
+            w = w * robust_weights(jnp.sum(db * db, -1), robust, options.robust_alpha_deg)
             factor = jax.scipy.linalg.cho_factor(_laplacian_system(w, incidence, ridge))
         dv = jax.scipy.linalg.cho_solve(factor, incidence.T @ (w[:, None] * db))  # [N, 3]
         return rotations @ geometry.exp_so3(dv)
@@ -152,7 +137,7 @@ def cao(rel_rotations, weights, init_rotations, *, num_iterations=3, robust=None
     factor = None
     if robust is None:
         factor = jax.scipy.linalg.cho_factor(_laplacian_system(weights, incidence, ridge))
-    return jax.lax.fori_loop(0, num_iterations, lambda _, r: step(factor, weights, r),
+    return jax.lax.fori_loop(0, options.num_iterations, lambda _, r: step(factor, weights, r),
                              init_rotations)
 
 
@@ -168,26 +153,21 @@ def tree_init(rel_rotations, weights):
     return chain_tree(parent, to_parent), connected
 
 
-def cara(rel_rotations, confidences, *, num_iterations=3, init="tree", weighting="confidence",
-         robust=None, robust_alpha_deg=5.0, key=None, ridge=1e-6):
+def cara(rel_rotations, confidences, options=None, *, init="tree", key=None, **overrides):
     """Confidence-aware rotation averaging of image sets (CAI + CAO).
 
     rel_rotations: `[..., P, 3, 3]`, `R_ij ~ R_j R_i^T` in `pair_indices(N)` order.
     confidences: `[..., P]` in [0, 1].
+    options: CaraOptions (None: its defaults), with `overrides` of its fields
+        (`num_iterations`, `weighting`, `robust`, `robust_alpha_deg`, `ridge`).
+        The spanning tree and the connectivity check use the weighted edges.
     init: "tree" (CAI), "random" (uniform random start, needs `key`; the
         paper's w/o-CAI ablation), or an array `[..., N, 3, 3]` of start rotations.
-    weighting: "confidence" or "uniform" (all weights 1; w/o-confidence ablation).
-        The spanning tree and the connectivity check use the same weights.
-    robust: None, "l2", "cauchy" or "gm": IRLS weights (alpha = robust_alpha_deg)
-        recomputed each iteration, multiplied into the weights.
     Returns AveragingResult with rotations `[..., N, 3, 3]` and ok `[...]`.
     Where the solve is not finite the rotations are identity and ok is False.
     Differentiable w.r.t. rel_rotations and confidences (the tree gets no gradient).
     """
-    if weighting not in ("confidence", "uniform"):
-        raise ValueError(f"weighting must be 'confidence' or 'uniform', got {weighting!r}")
-    if robust not in ROBUST_LOSSES:
-        raise ValueError(f"robust must be one of {ROBUST_LOSSES}, got {robust!r}")
+    options = resolve(options, **overrides)
     n = num_images_from_pairs(confidences.shape[-1])
     if isinstance(init, str):
         if init not in ("tree", "random"):
@@ -198,21 +178,18 @@ def cara(rel_rotations, confidences, *, num_iterations=3, init="tree", weighting
             key, (*confidences.shape[:-1], n), rel_rotations.dtype))
     else:
         start = init
-    return _cara(rel_rotations, confidences, start, ridge, num_iterations=num_iterations,
-                 weighting=weighting, robust=robust, robust_alpha_deg=robust_alpha_deg)
+    return _cara(rel_rotations, confidences, start, options)
 
 
-@functools.partial(jax.jit, static_argnames=("num_iterations", "weighting", "robust",
-                                             "robust_alpha_deg"))
-def _cara(rel_rotations, confidences, start, ridge, *, num_iterations, weighting, robust,
-          robust_alpha_deg):
+@functools.partial(jax.jit, static_argnames="options")
+def _cara(rel_rotations, confidences, start, options):
     """`cara` with the start rotations `[..., N, 3, 3]` given (None: CAI tree)."""
     batch_shape = confidences.shape[:-1]
     p = confidences.shape[-1]
     n = num_images_from_pairs(p)
     rel = rel_rotations.reshape(-1, p, 3, 3)
     conf = confidences.reshape(-1, p)
-    weights = conf if weighting == "confidence" else jnp.ones_like(conf)
+    weights = conf if options.weighting == "confidence" else jnp.ones_like(conf)
     if start is not None:
         start = jnp.asarray(start, rel.dtype).reshape(-1, n, 3, 3)
 
@@ -220,36 +197,9 @@ def _cara(rel_rotations, confidences, start, ridge, *, num_iterations, weighting
         tree, connected = tree_init(rel, w)
         if start is None:
             start = tree
-        rot = cao(rel, w, start, num_iterations=num_iterations, robust=robust,
-                  robust_alpha_deg=robust_alpha_deg, ridge=ridge)
-        finite = jnp.all(jnp.isfinite(rot))
-        rot = jnp.where(finite, rot, jnp.eye(3, dtype=rot.dtype))
+        rot, finite = finite_or_identity(cao(rel, w, start, options))
         return rot, connected & finite
 
     rot, ok = jax.vmap(one_set)(rel, weights, start)
     return AveragingResult(rot.reshape(*batch_shape, n, 3, 3), ok.reshape(batch_shape))
 
-
-def classical_robust_averaging(rel_rotations, weights, **kwargs):
-    """Chatterjee & Govindu robust averaging of dense image sets (NumPy, host).
-
-    rel_rotations: `[..., P, 3, 3]`, weights: `[..., P]` (use ones for the
-    classical, confidence-free setting). Loops over sets and calls
-    `sparse_averaging.classical_robust_averaging_edges` (see there for the
-    stages and `kwargs`). Returns AveragingResult of numpy arrays
-    `[..., N, 3, 3]`, `[...]`.
-    """
-    # Imported here: sparse_averaging imports this module.
-    from earnet_jax.sparse_averaging import classical_robust_averaging_edges
-
-    rel = np.asarray(rel_rotations, np.float64)
-    w = np.asarray(weights, np.float64)
-    batch_shape, p = w.shape[:-1], w.shape[-1]
-    n = num_images_from_pairs(p)
-    edge_i, edge_j = pairs.pair_indices(n)
-    rel, w = rel.reshape(-1, p, 3, 3), w.reshape(-1, p)
-    results = [classical_robust_averaging_edges(edge_i, edge_j, r, c, n, **kwargs)
-               for r, c in zip(rel, w, strict=True)]
-    rot = np.stack([r.rotations for r in results]).reshape(*batch_shape, n, 3, 3)
-    ok = np.array([r.ok for r in results]).reshape(batch_shape)
-    return AveragingResult(rot, ok)

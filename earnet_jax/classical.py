@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from earnet_jax import pairs
+from earnet_jax.sparse_averaging import classical_robust_averaging_edges
 
 # Cheirality depth limit of recoverPose, in baselines (see `relative_rotation`).
 _DISTANCE_THRESH = 1e4
@@ -198,9 +199,6 @@ def classical_image_set(images, intrinsics, edges=None, *, num_features=2000,
     averaging_kwargs: passed to `classical_robust_averaging_edges`.
     Returns ClassicalResult.
     """
-    # Imported here: sparse_averaging imports averaging, which the model imports.
-    from earnet_jax.sparse_averaging import classical_robust_averaging_edges
-
     if weighting not in ("uniform", "inliers"):
         raise ValueError(f"weighting must be 'uniform' or 'inliers', got {weighting!r}")
     n = len(images)

@@ -66,6 +66,7 @@ from earnet_jax import (
     pairs,
 )
 from earnet_jax import model as model_lib
+from earnet_jax.averaging_options import CaraOptions
 from earnet_jax.data import make_sets, pipeline
 
 SETUPS = ("basic", "large", "cross", "corrupted", "lowoverlap", "pairs")
@@ -736,8 +737,9 @@ def evaluate_large_scan(ctx, scan, figure_path=None):
         num_images=len(paths))
     total_s = time.perf_counter() - start
     start = time.perf_counter()
-    jax.block_until_ready(sparse_averaging.sparse_cara(edges[:, 0], edges[:, 1], rel, conf,
-                                                       len(paths)).rotations)
+    jax.block_until_ready(sparse_averaging.sparse_cara(
+        edges[:, 0], edges[:, 1], rel, conf, len(paths),
+        CaraOptions.from_model_config(ctx.config.model)).rotations)
     averaging_s = time.perf_counter() - start
     errors = np.asarray(metrics.rotation_errors_deg(jnp.asarray(rotations), jnp.asarray(gt)))
     acc = metrics.ErrorAccumulator()

@@ -18,6 +18,7 @@ import numpy as np
 
 from earnet_jax import checkpointing
 from earnet_jax import model as model_lib
+from earnet_jax.averaging_options import CaraOptions
 from earnet_jax.data.prepare import image_hw
 from earnet_jax.pairs import pairs_to_dense
 from earnet_jax.resize import resize_images
@@ -157,6 +158,26 @@ def _padded(x, size):
     return np.concatenate([x, np.repeat(x[:1], size - len(x), axis=0)])
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted_scene_parts(model_config_json):
+    """`(encode, decode)` of `predict_scene`, jitted once per model config (and then
+    compiled once per batch shape)."""
+    model_config = _model_config_from(json.loads(model_config_json))
+    net = model_lib.build_model(model_config)
+
+    @jax.jit
+    def encode(variables, images_uint8):
+        return net.apply(variables, to_model_size(images_uint8, model_config),
+                         method=model_lib.EARNet.encode)
+
+    @jax.jit
+    def decode(variables, f_i, f_j):
+        _, rel, conf = net.apply(variables, f_i, f_j, method=model_lib.EARNet.decode_pairs)
+        return rel, conf
+
+    return encode, decode
+
+
 def predict_scene(variables, model_config, images, edges, *, num_images=None, image_batch=64,
                   edge_batch=256, feature_file=None, **averaging_kwargs):
     """Absolute rotations of a large scene from its view graph (paper Sec. 3.5).
@@ -168,15 +189,17 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     Features of all K images are computed in batches of `image_batch` and
     kept on the host (numpy, or a memory-mapped `.npy` at `feature_file`);
     the pair head runs over `edge_batch` edges at a time. Last batches are
-    padded, so each part compiles once and device memory does not grow with
-    K or E. `averaging_kwargs` go to `sparse_cara`; its number of CAO
-    iterations defaults to the model's own `num_iterations` (T), as in the
-    dense path.
+    padded, so each part compiles once per model config and batch size, and
+    device memory does not grow with K or E. The averaging is `sparse_cara`
+    with the model's own CARA options (`CaraOptions.from_model_config`: T =
+    `num_iterations`, as in the dense path); `averaging_kwargs` override them
+    or set `cg_tol` and `cg_maxiter`.
 
     Returns numpy `(rotations [K, 3, 3], relative_rotations [E, 3, 3],
     confidences [E], ok)`.
     """
-    net = model_lib.build_model(model_config)
+    options = CaraOptions.from_model_config(model_config)
+    encode, decode = _jitted_scene_parts(model_config.to_json(sort_keys=True))
     if callable(images):
         if num_images is None:
             raise ValueError("num_images is required when images is a callable")
@@ -185,16 +208,6 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         load, k = (lambda index: images[index]), len(images)
     edges = np.asarray(edges, np.int32).reshape(-1, 2)
     variables = jax.device_put(variables)
-
-    @jax.jit
-    def encode(variables, images_uint8):
-        return net.apply(variables, to_model_size(images_uint8, model_config),
-                         method=model_lib.EARNet.encode)
-
-    @jax.jit
-    def decode(variables, f_i, f_j):
-        _, rel, conf = net.apply(variables, f_i, f_j, method=model_lib.EARNet.decode_pairs)
-        return rel, conf
 
     features = None
     for start in range(0, k, image_batch):
@@ -216,6 +229,5 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         rel[start:stop] = np.asarray(r)[:stop - start]
         conf[start:stop] = np.asarray(c)[:stop - start]
 
-    averaging_kwargs.setdefault("num_iterations", model_config.num_iterations)
-    result = sparse_cara(edges[:, 0], edges[:, 1], rel, conf, k, **averaging_kwargs)
+    result = sparse_cara(edges[:, 0], edges[:, 1], rel, conf, k, options, **averaging_kwargs)
     return np.asarray(result.rotations), rel, conf, bool(result.ok)

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import ml_collections
 
 from earnet_jax import averaging, efficientnet, geometry
+from earnet_jax.averaging_options import CaraOptions
 from earnet_jax.normalization import normalize_images
 from earnet_jax.pairs import pair_indices
 
@@ -67,6 +68,12 @@ def default_model_config():
             confidence_scale=1000.0,
             circular_decoding=False,
             num_iterations=3,
+            # CARA's edge weights (averaging_options.CaraOptions): "confidence" (EAR-Net),
+            # or "uniform" with an optional robust IRLS loss (l2 | cauchy | gm, scale
+            # robust_alpha_deg): the paper's trained ablations (training's e2e.weighting).
+            weighting="confidence",
+            robust=ml_collections.FieldReference(None, field_type=str),
+            robust_alpha_deg=5.0,
             dtype="float32",  # compute dtype; params stay float32
             # Input side (read by data / inference code, not EARNet fields): (H, W) the
             # model is trained at (the PFA's size: params fit one image size), and
@@ -243,6 +250,9 @@ class EARNet(nn.Module):
     confidence_scale: float = 1000.0
     circular_decoding: bool = False
     num_iterations: int = 3
+    weighting: str = "confidence"
+    robust: str | None = None
+    robust_alpha_deg: float = 5.0
     dtype: Any = jnp.float32
 
     def setup(self):
@@ -263,6 +273,11 @@ class EARNet(nn.Module):
             circular_decoding=self.circular_decoding,
             dtype=self.dtype,
         )
+
+    def cara_options(self):
+        """The model's own averaging settings (`CaraOptions`)."""
+        return CaraOptions(num_iterations=self.num_iterations, weighting=self.weighting,
+                           robust=self.robust, robust_alpha_deg=self.robust_alpha_deg)
 
     def encode(self, images, train=False):
         """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/16), ceil(W/16), C]`,
@@ -297,7 +312,7 @@ class EARNet(nn.Module):
         conf = conf.reshape(b, p)
         if not use_averaging:
             return ModelOutput(logits, rel, conf, None, None)
-        result = averaging.cara(rel, conf, num_iterations=self.num_iterations)
+        result = averaging.cara(rel, conf, self.cara_options())
         return ModelOutput(logits, rel, conf, result.rotations, result.ok)
 
 

@@ -8,13 +8,14 @@ Edge e = (edge_i[e], edge_j[e]) carries `R_e ~ R_j R_i^T` and a weight in
   gradients (`jax.scipy.sparse.linalg.cg`, three right-hand sides as one
   block-diagonal system). Memory O(N + E). It solves the same system as the
   dense `averaging.cara` (`L_w + 11^T / N + ridge I`), so the two agree on
-  complete graphs. The maximum spanning tree is found on the host (scipy).
+  complete graphs, with the same options (`averaging_options.CaraOptions`).
+  The maximum spanning tree is found on the host (scipy).
 - `classical_robust_averaging_edges`: Chatterjee & Govindu's robust averaging
-  in NumPy/SciPy (tree init, L1 stage, IRLS with Geman-McClure or l1/2).
+  in NumPy/SciPy (tree init, L1 stage, IRLS with the robust losses of
+  `averaging_options`, Geman-McClure by default).
 """
 
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -25,11 +26,11 @@ import scipy.sparse.linalg
 from scipy.spatial.transform import Rotation
 
 from earnet_jax import geometry
-from earnet_jax.averaging import (
-    ROBUST_LOSSES,
-    AveragingResult,
-    chain_tree,
-    edge_residuals,
+from earnet_jax.averaging import AveragingResult, chain_tree, edge_residuals
+from earnet_jax.averaging_options import (
+    check_robust,
+    finite_or_identity,
+    resolve,
     robust_weights,
 )
 
@@ -88,24 +89,32 @@ def _laplacian_matvec(x, weights, edge_i, edge_j, num_images, ridge):
     return lap + jnp.mean(x, 0, keepdims=True) + ridge * x
 
 
-@functools.partial(jax.jit, static_argnames=("num_images", "num_iterations", "robust",
-                                             "robust_alpha_deg", "cg_maxiter"))
-def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, *, num_images,
-               num_iterations=10, robust=None, robust_alpha_deg=5.0, cg_tol=1e-5,
-               cg_maxiter=300, ridge=1e-6):
+def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, options=None, *,
+               num_images, cg_tol=1e-5, cg_maxiter=300, **overrides):
     """CAO on an edge list (jittable, differentiable).
 
     edge_i, edge_j: `[E]` int; rel_rotations `[E, 3, 3]`; weights `[E]`;
-    init_rotations `[N, 3, 3]`. Returns `[N, 3, 3]`. Each of the
-    `num_iterations` steps is one CG solve (relative tolerance cg_tol).
+    init_rotations `[N, 3, 3]`; options: CaraOptions with `overrides` of its
+    fields (its weighting is the caller's: the weights are given). Returns
+    `[N, 3, 3]`. Each of the `num_iterations` steps is one CG solve (relative
+    tolerance cg_tol, at most cg_maxiter iterations).
     """
-    alpha = math.radians(robust_alpha_deg)
+    return _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol,
+                       resolve(options, **overrides), num_images=num_images,
+                       cg_maxiter=cg_maxiter)
+
+
+@functools.partial(jax.jit, static_argnames=("options", "num_images", "cg_maxiter"))
+def _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol, options, *,
+                num_images, cg_maxiter):
+    """`sparse_cao` with its options resolved (static: one compile per option set)."""
+    robust, ridge = options.robust, options.ridge
 
     def step(_, rotations):
         db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
         w = weights
         if robust is not None:
-            w = w * robust_weights(jnp.sum(db * db, -1), robust, alpha)
+            w = w * robust_weights(jnp.sum(db * db, -1), robust, options.robust_alpha_deg)
         rhs = (jax.ops.segment_sum(w[:, None] * db, edge_j, num_images)
                - jax.ops.segment_sum(w[:, None] * db, edge_i, num_images))
         diag = (jax.ops.segment_sum(w, edge_i, num_images)
@@ -115,36 +124,31 @@ def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, *, num_im
             tol=cg_tol, maxiter=cg_maxiter, M=lambda x: x / diag[:, None])
         return rotations @ geometry.exp_so3(dv)
 
-    return jax.lax.fori_loop(0, num_iterations, step, init_rotations)
+    return jax.lax.fori_loop(0, options.num_iterations, step, init_rotations)
 
 
-def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, *, num_iterations=10,
-                robust=None, robust_alpha_deg=5.0, cg_tol=1e-5, cg_maxiter=300, ridge=1e-6,
-                weighting="confidence"):
+def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=None, *,
+                cg_tol=1e-5, cg_maxiter=300, **overrides):
     """CARA of one large scene on an edge list.
 
     edge_i, edge_j: `[E]` int; rel_rotations `[E, 3, 3]`; confidences `[E]`.
+    options: CaraOptions (None: its defaults, as for the dense `averaging.cara`)
+        with `overrides` of its fields; cg_tol, cg_maxiter: as `sparse_cao`.
     The spanning tree is built on the host from the (concrete) weights; for
     gradients call `SpanningTree` and `sparse_cao` directly.
     Returns AveragingResult with rotations `[N, 3, 3]`, ok `[]`.
     """
-    if weighting not in ("confidence", "uniform"):
-        raise ValueError(f"weighting must be 'confidence' or 'uniform', got {weighting!r}")
-    if robust not in ROBUST_LOSSES:
-        raise ValueError(f"robust must be one of {ROBUST_LOSSES}, got {robust!r}")
+    options = resolve(options, **overrides)
     rel = jnp.asarray(rel_rotations)
     weights = jnp.asarray(confidences, rel.dtype)
-    if weighting == "uniform":
+    if options.weighting == "uniform":
         weights = jnp.ones_like(weights)
     edge_i, edge_j = jnp.asarray(edge_i, jnp.int32), jnp.asarray(edge_j, jnp.int32)
     tree = SpanningTree(np.asarray(edge_i), np.asarray(edge_j), np.asarray(weights), num_images)
     start = chain_tree(jnp.asarray(tree.parent), tree.to_parent(rel))
-    rot = sparse_cao(edge_i, edge_j, rel, weights, start, num_images=num_images,
-                     num_iterations=num_iterations, robust=robust,
-                     robust_alpha_deg=robust_alpha_deg, cg_tol=cg_tol, cg_maxiter=cg_maxiter,
-                     ridge=ridge)
-    finite = jnp.all(jnp.isfinite(rot))
-    rot = jnp.where(finite, rot, jnp.eye(3, dtype=rot.dtype))
+    rot, finite = finite_or_identity(sparse_cao(
+        edge_i, edge_j, rel, weights, start, options, num_images=num_images, cg_tol=cg_tol,
+        cg_maxiter=cg_maxiter))
     return AveragingResult(rot, finite & tree.connected)
 
 
@@ -185,7 +189,7 @@ def _weighted_step(edge_i, edge_j, weights, b, num_images, root):
 
 def classical_robust_averaging_edges(edge_i, edge_j, rel_rotations, weights, num_images, *,
                                      l1_iterations=5, l1_inner=10, irls_iterations=100,
-                                     robust="gm", alpha_deg=5.0, tol=1e-3):
+                                     robust="gm", robust_alpha_deg=5.0, tol=1e-3):
     """Chatterjee & Govindu (2013/2018) robust rotation averaging, NumPy/SciPy on the host.
 
     edge_i, edge_j `[E]`, rel_rotations `[E, 3, 3]`, weights `[E]` (ones for
@@ -194,13 +198,14 @@ def classical_robust_averaging_edges(edge_i, edge_j, rel_rotations, weights, num
     2. up to `l1_iterations` L1 steps `min_d sum_e w_e |d_j - d_i - b_e|_2`
        (isotropic L1, solved by `l1_inner` IRLS sweeps), stopping when the
        mean update is below `tol` rad;
-    3. up to `irls_iterations` IRLS steps with Geman-McClure weights
-       `s^2 / (e^2 + s^2)^2` (s = alpha_deg) or l1/2 weights `e^-1.5`
-       (`robust="l1/2"`, capped at e = 1e-4 rad), same stopping rule.
+    3. up to `irls_iterations` IRLS steps with the weights of `robust`
+       (`averaging_options.robust_weights`: Geman-McClure with scale
+       robust_alpha_deg by default, or l1/2, ...), same stopping rule.
     `l1_iterations=0, robust=None` gives plain weighted Govindu Lie-algebra
     averaging (`irls_iterations` steps). Returns AveragingResult of numpy
     arrays `[N, 3, 3]`, ok.
     """
+    check_robust(robust)
     edge_i, edge_j = np.asarray(edge_i), np.asarray(edge_j)
     rel = np.asarray(rel_rotations, np.float64)
     weights = np.asarray(weights, np.float64)
@@ -216,22 +221,12 @@ def classical_robust_averaging_edges(edge_i, edge_j, rel_rotations, weights, num
         rot = rot @ Rotation.from_rotvec(d).as_matrix()
         if np.mean(np.linalg.norm(d, axis=-1)) < tol:
             break
-    s_sq = np.radians(alpha_deg) ** 2
     for _ in range(irls_iterations):
         b = _np_residuals(rot, rel, edge_i, edge_j)
-        e_sq = np.sum(b * b, -1)
-        if robust == "gm":
-            w = weights * s_sq / (e_sq + s_sq) ** 2
-        elif robust == "l1/2":
-            w = weights * np.maximum(e_sq, 1e-8) ** -0.75
-        elif robust is None:
-            w = weights
-        else:
-            raise ValueError(f"robust must be 'gm', 'l1/2' or None, got {robust!r}")
+        w = weights * robust_weights(np.sum(b * b, -1), robust, robust_alpha_deg)
         d = _weighted_step(edge_i, edge_j, w, b, num_images, tree.root)
         rot = rot @ Rotation.from_rotvec(d).as_matrix()
         if np.mean(np.linalg.norm(d, axis=-1)) < tol:
             break
-    finite = bool(np.all(np.isfinite(rot)))
-    return AveragingResult(rot if finite else np.broadcast_to(np.eye(3), rot.shape).copy(),
-                           finite and tree.connected)
+    rot, finite = finite_or_identity(rot)
+    return AveragingResult(rot, bool(finite) and tree.connected)

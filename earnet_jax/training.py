@@ -19,7 +19,6 @@ statistics are those of the global batch.
 import json
 import math
 import pathlib
-import runpy
 import signal
 import sys
 import time
@@ -29,11 +28,11 @@ from typing import Any
 import flax
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import optax
 from jax.experimental import multihost_utils
 
+from earnet_jax import augment as augment_lib
 from earnet_jax import averaging, checkpointing, losses, metrics
 from earnet_jax import model as model_lib
 from earnet_jax import sharding as sharding_lib
@@ -42,135 +41,19 @@ from earnet_jax.data import make_sets, pipeline, prepare, synthetic
 PRETRAIN = "pretrain"
 E2E = "e2e"
 STAGES = (PRETRAIN, E2E)
+# config.e2e.weighting -> the model's CARA (weighting, robust). "uniform" is the paper's
+# "w/o confidence" and "l2" its EAR-Net-l2: one model (the tables give both the same
+# numbers); "cauchy" / "gm" add IRLS weights of those losses (alpha = model.robust_alpha_deg).
+E2E_WEIGHTINGS = {"confidence": ("confidence", None), "uniform": ("uniform", None),
+                  "l2": ("uniform", "l2"), "cauchy": ("uniform", "cauchy"),
+                  "gm": ("uniform", "gm")}
 
-
-def default_config():
-    """Every key a training config may set, with defaults; configs/*.py override values.
-
-    Stage sub-configs (`pretrain`, `e2e`): num_steps, or num_epochs > 0 to
-    count passes over the training sets instead (a pretraining epoch draws
-    one random pair per set), batch_size (global, in
-    pairs for pretraining and sets for e2e), learning_rate, schedule
-    ("constant" as in the paper, or "cosine" with warmup_steps and
-    final_lr_fraction), grad_clip_norm (0 = off), encoder_lr_scale (the
-    encoder's learning rate relative to the rest: below 1 keeps pretrained
-    features close to where they started).
-
-    Data: one dataset by the flat keys (dataset, root, train_split, ...), or
-    several by `train_sources` / `test_sources`, each a dict name ->
-    dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
-    overlap_range, weight) (`source_defaults()`); training draws from the train sources in
-    proportion to their weights, and every test source gets its own table.
-    """
-    stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
-                 schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0,
-                 encoder_lr_scale=1.0)
-    return ml_collections.ConfigDict(dict(
-        seed=0,
-        stages="pretrain,e2e",  # comma-separated, run in order
-        pretrain=dict(stage, batch_size=20, learning_rate=5e-4),
-        e2e=dict(stage),
-        model=model_lib.default_model_config(),
-        data=dict(
-            dataset="synthetic",  # synthetic | scannet | 7scenes
-            # Dataset root; for "synthetic" generated there when absent ("" ->
-            # workdir/data/synthetic).
-            root="",
-            image_size=(256, 256),  # (H, W); recorded as model.image_size
-            # Scale and centre-crop to image_size instead of squashing (also
-            # what the exported predictor does with camera images).
-            keep_aspect_ratio=False,
-            set_size=7,
-            overlap_range=(0.4, 0.8),
-            train_split="train",
-            test_split="test",
-            train_sets_per_scan=100,
-            test_sets_per_scan=15,
-            # (first, last) frame ids, or None for all frames.
-            train_frame_range=ml_collections.FieldReference(None, field_type=tuple),
-            test_frame_range=ml_collections.FieldReference(None, field_type=tuple),
-            frame_step=1,  # keep every k-th frame (ScanNet at 30 fps: 10)
-            index_seed=0,
-            augment=True,
-            num_workers=0,  # Grain worker processes (0 = in the main process)
-            # Rendered when dataset == "synthetic" and root holds no dataset; the
-            # last num_scans // 5 scans are the test split.
-            synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),
-            train_sources={},  # name -> source_defaults() fields; {} = the flat keys above
-            test_sources={},
-        ),
-        init_from="",  # exported model dir (workdir/models/<stage>) to start from
-        # Encoder weights (needs torch): a .pth state_dict of the encoder's
-        # PyTorch layout, or "imagenet" (Lite0: the weights package's file).
-        init_encoder="",
-        eval_batch_size=8,  # sets, global
-        eval_every_steps=0,  # 0 = only after training
-        eval_num_batches=4,  # test batches per periodic evaluation
-        final_eval=True,  # test-set summary table after training
-        final_eval_classical_sets=0,  # SIFT baseline row on this many test sets (-1 all)
-        log_every_steps=20,
-        checkpoint_every_steps=200,
-        max_consecutive_nonfinite=10,
-        distributed=False,  # jax.distributed.initialize() (multi-host)
-        # Set by hand when the cluster is not detected (sharding.initialize_distributed).
-        coordinator_address="",  # "host:port" of process 0
-        num_processes=0,
-        process_id=-1,
-    ))
-
-
-
-def scannet_config():
-    """`default_config()` with the paper's ScanNet data and a cluster-sized cadence.
-
-    Shared by configs/scannet_pretrain.py and configs/scannet_e2e.py, which
-    set the stage and its optimiser (paper Sec. 4.1).
-    """
-    config = default_config()
-    config.data.update(dataset="scannet", root="data/scannet", image_size=(256, 256),
-                       train_split="trainval", test_split="test", frame_step=10,
-                       train_sets_per_scan=150, test_sets_per_scan=15, num_workers=8)
-    config.eval_batch_size = 8
-    config.eval_every_steps = 5000
-    config.eval_num_batches = 20
-    config.log_every_steps = 100
-    config.checkpoint_every_steps = 2000
-    return config
 
 def source_defaults():
     """Fields of one entry of `data.train_sources` / `data.test_sources` (overlap_range
     None: `data.overlap_range`; weight: train sources only)."""
     return dict(dataset="synthetic", root="", split="train", frame_range=None, frame_step=1,
                 sets_per_scan=100, overlap_range=None, weight=1.0)
-
-
-def config_keys(config, prefix=""):
-    """Dotted names of every leaf field of a ConfigDict, e.g. "e2e.learning_rate"."""
-    keys = []
-    for name, value in config.items():
-        if isinstance(value, ml_collections.ConfigDict):
-            keys.extend(config_keys(value, f"{prefix}{name}."))
-        else:
-            keys.append(prefix + name)
-    return keys
-
-
-def unknown_overrides_message(argv):
-    """Error text for the `--config.<key>=...` arguments of `argv` that the config file
-    given by `--config` lacks, listing the valid keys.
-
-    config_flags fails on such keys while parsing, before its config exists,
-    so the file (`path.py` or `path.py:arg`) is loaded here again.
-    """
-    spec = next(a.split("=", 1)[1] if "=" in a else argv[k + 1]
-                for k, a in enumerate(argv) if a.split("=", 1)[0] == "--config")
-    path, _, arg = spec.partition(":")
-    get_config = runpy.run_path(path)["get_config"]
-    valid = config_keys(get_config(arg) if arg else get_config())
-    given = [a.removeprefix("--config.").split("=")[0] for a in argv if a.startswith("--config.")]
-    unknown = [k for k in given if k not in valid]
-    return (f"unknown config key(s): {', '.join(unknown)}\nvalid keys:\n  "
-            + "\n  ".join(valid))
 
 
 @flax.struct.dataclass
@@ -242,9 +125,15 @@ def _all_finite(tree):
 def train_step(model, tx, stage, state, batch):
     """One Adam update; a non-finite loss or gradient leaves the state unchanged but counted.
 
-    Returns `(new_state, metrics)` with scalar loss, grad_norm and finite.
+    batch: images `[B, N, H, W, 3]` in [0, 255] (uint8 from the pipeline), rotations
+    `[B, N, 3, 3]`, and optionally jitter `[B, 3]`: colour-jitter factors applied here.
+    Returns `(new_state, metrics)` with scalar loss, grad_norm, finite and the
+    new state's nonfinite_total / nonfinite_run (so the loop need not fetch the state).
     """
     rng, step_rng = jax.random.split(state.rng)
+    if "jitter" in batch:
+        batch = dict(batch, images=augment_lib.apply_colour_jitter(batch["images"],
+                                                                   batch["jitter"]))
     grad_fn = jax.value_and_grad(partial(stage_loss, model, stage), has_aux=True)
     (loss, batch_stats), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -263,7 +152,9 @@ def train_step(model, tx, stage, state, batch):
         rng=rng,
         nonfinite_total=state.nonfinite_total + skipped,
         nonfinite_run=jnp.where(finite, 0, state.nonfinite_run + 1))
-    return new_state, dict(loss=loss, grad_norm=optax.tree.norm(grads), finite=finite)
+    return new_state, dict(loss=loss, grad_norm=optax.tree.norm(grads), finite=finite,
+                           nonfinite_total=new_state.nonfinite_total,
+                           nonfinite_run=new_state.nonfinite_run)
 
 
 def make_train_step(model, tx, stage, mesh):
@@ -274,14 +165,14 @@ def make_train_step(model, tx, stage, mesh):
                    out_shardings=(replicated, replicated))
 
 
-def predict_rotations(model, weighting, variables, images):
+def predict_rotations(model, averaging_kind, variables, images):
     """Absolute rotations `[B, N, 3, 3]` and ok `[B]` of image sets `[B, N, H, W, 3]`.
 
-    weighting "confidence": the full EAR-Net; "uniform": its relative
-    rotations averaged by CARA with all weights 1 (the pretrained model has
-    no trained confidences).
+    averaging_kind "model": the model's own CARA (EAR-Net, or the ablation it
+    was trained with); "uniform": its relative rotations averaged by CARA with
+    all weights 1 (the pretrained model has no trained confidences).
     """
-    if weighting == "confidence":
+    if averaging_kind == "model":
         out = model.apply(variables, images, train=False, use_averaging=True)
         return out.rotations, out.ok
     out = model.apply(variables, images, train=False, use_averaging=False)
@@ -295,7 +186,7 @@ def _eval_step(predict, variables, images, gt):
     return metrics.rotation_errors_deg(rotations, gt), ok
 
 
-def make_eval_step(model, weighting, mesh):
+def make_eval_step(model, averaging_kind, mesh):
     """Jitted `(variables, images, gt) -> (errors_deg [B, N], ok [B])`, or the identity
     prediction when `model` is None."""
     if model is None:
@@ -303,7 +194,7 @@ def make_eval_step(model, weighting, mesh):
             b, n = images.shape[:2]
             return jnp.broadcast_to(jnp.eye(3), (b, n, 3, 3)), jnp.ones((b,), bool)
     else:
-        predict = partial(predict_rotations, model, weighting)
+        predict = partial(predict_rotations, model, averaging_kind)
     batch = sharding_lib.batch_sharding(mesh)
     return jax.jit(partial(_eval_step, predict),
                    in_shardings=(sharding_lib.replicated_sharding(mesh), batch, batch),
@@ -440,6 +331,26 @@ class StopRequested:
     def __exit__(self, *exc):
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
+
+
+def _log_interval(stage, step, fetched, progress, writer):
+    """Logs the host-fetched `[(step, metrics)]` since the last log: each skipped update,
+    then one progress line and record (mean loss of the finite steps)."""
+    finite_losses = []
+    for s, m in fetched:
+        if m["finite"]:
+            finite_losses.append(float(m["loss"]))
+        else:
+            _log(f"[{stage}] step {s}: non-finite loss or gradient, update skipped "
+                 f"({m['nonfinite_total']} skipped so far)")
+            writer.write(stage, s, dict(nonfinite=1, nonfinite_total=int(m["nonfinite_total"])))
+    last = fetched[-1][1]
+    rate = progress.rate(step)
+    loss = float(np.mean(finite_losses)) if finite_losses else float("nan")
+    progress.line(step, loss, rate, int(last["nonfinite_total"]))
+    writer.write(stage, step, dict(loss=loss, steps_per_s=rate or 0.0,
+                                   grad_norm=float(last["grad_norm"]),
+                                   nonfinite_total=int(last["nonfinite_total"])))
 
 
 def _abort_nonfinite(stage, step, count):
@@ -599,35 +510,29 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
     start = start or 0
     step_fn = make_train_step(model, tx, stage, mesh)
     progress = Progress(stage, start, num_steps)
-    losses_since_log = []
+    # Step metrics stay on device until the next log line: fetching them every step would
+    # wait for each step to finish and stop the host preparing the next batch meanwhile.
+    # So a run of non-finite steps is acted on up to one log interval late.
+    pending = []
     step = start
     with StopRequested() as stop:
         while step < num_steps:
             batch = sharding_lib.global_batch(
-                {k: v for k, v in next(data_iter).items() if k in ("images", "rotations")}, mesh)
+                {k: v for k, v in next(data_iter).items() if k != "outlier"}, mesh)
             state, step_metrics = step_fn(state, batch)
             step += 1
-            step_metrics, run, total = jax.device_get(
-                (step_metrics, state.nonfinite_run, state.nonfinite_total))
-            if step_metrics["finite"]:
-                losses_since_log.append(float(step_metrics["loss"]))
-            else:
-                _log(f"[{stage}] step {step}: non-finite loss or gradient, update skipped "
-                     f"({total} skipped so far)")
-                writer.write(stage, step, dict(nonfinite=1, nonfinite_total=int(total)))
-                if run >= config.max_consecutive_nonfinite:
+            pending.append((step, step_metrics))
+            checkpointing.save_train_state(manager, step, state, data_iter)
+            if (step == start + 1 or step % config.log_every_steps == 0 or step == num_steps
+                    or stop.signum is not None):
+                fetched, pending = jax.device_get(pending), []
+                _log_interval(stage, step, fetched, progress, writer)
+                run_over = [(s, m) for s, m in fetched
+                            if m["nonfinite_run"] >= config.max_consecutive_nonfinite]
+                if run_over:
                     checkpointing.save_train_state(manager, step, state, data_iter, force=True)
                     manager.wait_until_finished()
-                    _abort_nonfinite(stage, step, int(run))
-            checkpointing.save_train_state(manager, step, state, data_iter)
-            if step == start + 1 or step % config.log_every_steps == 0 or step == num_steps:
-                rate = progress.rate(step)
-                loss = float(np.mean(losses_since_log)) if losses_since_log else float("nan")
-                losses_since_log = []
-                progress.line(step, loss, rate, int(total))
-                writer.write(stage, step, dict(loss=loss, steps_per_s=rate or 0.0,
-                                               grad_norm=float(step_metrics["grad_norm"]),
-                                               nonfinite_total=int(total)))
+                    _abort_nonfinite(stage, run_over[0][0], int(run_over[0][1]["nonfinite_run"]))
             eval_due = config.eval_every_steps and step % config.eval_every_steps == 0
             if eval_due and step < num_steps:  # the final model is evaluated after training
                 summary = eval_fn({"params": state.params, "batch_stats": state.batch_stats})
@@ -723,11 +628,16 @@ def check_resumable(workdir, config):
                          f"or the old values to resume.")
 
 
-def record_input_size(config):
-    """Writes the data's input size into the model config, which exports carry, so that
-    predictors resize camera images the way training saw them."""
+def record_model_settings(config):
+    """Writes into the model config, which exports carry, the data's input size (so that
+    predictors resize camera images the way training saw them) and the averaging
+    `e2e.weighting` trains through (so that the model predicts with it)."""
     config.model.image_size = prepare.image_hw(config.data.image_size)
     config.model.keep_aspect_ratio = bool(config.data.keep_aspect_ratio)
+    if config.e2e.weighting not in E2E_WEIGHTINGS:
+        raise ValueError(f"e2e.weighting must be one of {sorted(E2E_WEIGHTINGS)}, "
+                         f"got {config.e2e.weighting!r}")
+    config.model.weighting, config.model.robust = E2E_WEIGHTINGS[config.e2e.weighting]
 
 
 def train_and_evaluate(config, workdir):
@@ -738,7 +648,7 @@ def train_and_evaluate(config, workdir):
                                         config.num_processes, config.process_id)
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    record_input_size(config)
+    record_model_settings(config)
     check_resumable(workdir, config)
     checkpointing.write_config(workdir, config)
     stages = [s.strip() for s in config.stages.split(",") if s.strip()]
@@ -754,11 +664,11 @@ def train_and_evaluate(config, workdir):
 
     eval_steps = {}  # one jitted step per kind, reused by every evaluation
 
-    def run_eval(weighting, variables, source=None, max_batches=None):
-        kind = weighting if variables is not None else "identity"
+    def run_eval(averaging_kind, variables, source=None, max_batches=None):
+        kind = averaging_kind if variables is not None else "identity"
         if kind not in eval_steps:
             eval_steps[kind] = make_eval_step(
-                model if variables is not None else None, weighting, mesh)
+                model if variables is not None else None, averaging_kind, mesh)
         step = eval_steps[kind]
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
@@ -776,10 +686,10 @@ def train_and_evaluate(config, workdir):
         else:
             if variables is None:
                 variables = initial_variables(config, model, workdir)
-            weighting = "uniform" if stage == PRETRAIN else "confidence"
+            averaging_kind = "uniform" if stage == PRETRAIN else "model"
             variables = train_stage(
                 config, workdir, stage, model, variables, mesh, writer,
-                partial(run_eval, weighting, max_batches=config.eval_num_batches))
+                partial(run_eval, averaging_kind, max_batches=config.eval_num_batches))
         trained[stage] = variables
 
     if not config.final_eval:
@@ -794,7 +704,9 @@ def train_and_evaluate(config, workdir):
         if pretrained is not None:
             rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained, name)))
         if E2E in trained:
-            rows.append(("end-to-end (EAR-Net)", run_eval("confidence", trained[E2E], name)))
+            weighting = config.e2e.weighting
+            row = f"end-to-end ({'EAR-Net' if weighting == 'confidence' else weighting})"
+            rows.append((row, run_eval("model", trained[E2E], name)))
         if config.final_eval_classical_sets and jax.process_index() == 0:
             rows.append(("SIFT+5pt+IRLS (classical)", classical_summary(
                 config, workdir, source, name, config.final_eval_classical_sets)))

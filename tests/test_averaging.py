@@ -7,7 +7,7 @@ import pytest
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import averaging, geometry, pairs
+from earnet_jax import averaging, geometry, pairs, sparse_averaging
 
 
 @pytest.fixture
@@ -159,8 +159,11 @@ def test_batch_shapes_random_init_and_classical():
     assert bool(jnp.all(res.ok))
     with pytest.raises(ValueError):
         averaging.cara(jnp.asarray(rel), conf, init="random")
-    classical = averaging.classical_robust_averaging(rel, np.ones(rel.shape[:-2]))
-    assert classical.rotations.shape == (2, 3, n, 3, 3) and classical.ok.all()
-    err = [_errors_deg(r, g) for r, g in zip(classical.rotations.reshape(-1, n, 3, 3),
-                                               gt.reshape(-1, n, 3, 3), strict=True)]
+    # The classical averager on every complete graph of the batch.
+    i, j = pairs.pair_indices(n)
+    classical = [sparse_averaging.classical_robust_averaging_edges(i, j, r, np.ones(len(i)), n)
+                 for r in rel.reshape(-1, len(i), 3, 3)]
+    assert all(c.ok for c in classical)
+    err = [_errors_deg(c.rotations, g) for c, g in zip(classical, gt.reshape(-1, n, 3, 3),
+                                                         strict=True)]
     assert np.mean(err) < 2.0

@@ -29,9 +29,9 @@ def _take(it, n):
 def test_batches_shapes_and_ground_truth(prepared, index_file):
     it = iter(pipeline.make_dataset(prepared, image_size=32, batch_size=3, seed=0, train=True))
     batch = next(it)
-    assert batch["images"].shape == (3, 7, 32, 32, 3) and batch["images"].dtype == np.float32
+    assert batch["images"].shape == (3, 7, 32, 32, 3) and batch["images"].dtype == np.uint8
     assert batch["rotations"].shape == (3, 7, 3, 3) and batch["rotations"].dtype == np.float32
-    assert set(batch) == {"images", "rotations"}
+    assert set(batch) == {"images", "rotations", "jitter"}
     index = make_sets.load_index(index_file)
     gt = index["rotations"].astype(np.float32).reshape(-1, 9)
     for r in batch["rotations"].reshape(-1, 9):  # every rotation comes from the index
@@ -108,7 +108,7 @@ def test_weighted_mixture_proportions_and_resume(prepared, other_prepared):
             for f in (prepared, other_prepared)]
     make = lambda: pipeline.make_dataset(  # noqa: E731
         [prepared, other_prepared], weights=[3.0, 1.0], image_size=32, batch_size=4, seed=0,
-        train=True, augment=False)
+        train=True)
     batches = _take(iter(make()), 100)
     origin = np.concatenate([_source_of(b, sets) for b in batches])
     assert abs(np.mean(origin == 0) - 0.75) < 0.05, np.mean(origin == 0)
@@ -141,3 +141,23 @@ def test_prepare_keeps_aspect_ratio(index_file, tmp_path):
     rgb = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)  # 48x64
     expected = cv2.resize(rgb, (32, 24), interpolation=cv2.INTER_AREA)[:, 4:28]
     np.testing.assert_array_equal(batch["images"][0, 0], expected)
+
+
+def test_jitter_factors_follow_the_set_not_the_batch_layout(prepared):
+    """Train batches carry per-set jitter factors drawn from the element's own RNG: the same
+    global stream split into other batch sizes carries the same factors, in range."""
+    def factors(batch_size, num_batches):
+        it = iter(pipeline.make_dataset(prepared, image_size=32, batch_size=batch_size, seed=4,
+                                        train=True))
+        return np.concatenate([next(it)["jitter"] for _ in range(num_batches)])
+
+    a, b = factors(2, 6), factors(4, 3)
+    assert a.shape == (12, 3) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, b)
+    assert np.all(np.abs(a - 1) <= 0.25) and len(np.unique(a[:, 0])) == 12
+    plain = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=2, seed=4,
+                                            train=True, augment=False)))
+    assert "jitter" not in plain
+    evaluation = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=2, seed=4,
+                                                 train=False)))
+    assert "jitter" not in evaluation

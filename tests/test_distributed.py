@@ -60,8 +60,12 @@ def _launch(args, env, num_processes, devices_per_process):
 
 
 def _train_args(root, workdir, num_steps=3):
+    # The layouts sum gradients in other orders, so they agree to rounding only, and Adam
+    # turns a near-zero gradient's rounding into a step of up to the learning rate: a
+    # small one keeps such steps far below the 1e-5 the parameters are compared at.
     return ["train.py", "--config", TINY, f"--config.data.root={root}", "--config.stages=e2e",
             "--config.e2e.batch_size=8", f"--config.e2e.num_steps={num_steps}",
+            "--config.e2e.learning_rate=1e-4",
             "--config.eval_batch_size=8", "--config.checkpoint_every_steps=1",
             "--config.final_eval=False", "--workdir", workdir]
 
@@ -109,7 +113,7 @@ def shard_worker(root, workdir, out, *argv):
         # Train: this process's part of the first shuffled epoch; eval: its whole pass.
         take = total // count if train else len(range(jax.process_index(), total, count))
         ds = pipeline.make_dataset(index, image_size=config.data.image_size, batch_size=1,
-                                   seed=3, train=train, augment=False)
+                                   seed=3, train=train)
         ids = []
         for k, batch in enumerate(ds):
             if k == take:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import earnet_jax
-from earnet_jax import inference
+from earnet_jax import averaging, inference
 from earnet_jax import model as model_lib
 
 N, SIZE = 3, 32
@@ -144,6 +144,54 @@ def test_predict_scene_takes_the_models_number_of_iterations(tiny):
     ten, *_ = earnet_jax.predict_scene(variables, cfg, scene, edges, num_iterations=10)
     np.testing.assert_array_equal(default, one)
     assert np.abs(ten - one).max() > 1e-3
+
+
+def _aligned(rotations, reference):
+    """`rotations [N, 3, 3]` moved into the gauge of `reference` by camera 0 (R_i -> R_i S)."""
+    return rotations @ (rotations[0].T @ reference[0])
+
+
+def test_predict_scene_agrees_with_the_models_cara(tiny):
+    """The large-scene path (sparse CARA) runs the model's own CARA: same T, same result."""
+    cfg, variables, _ = tiny
+    cfg = cfg.copy_and_resolve_references()
+    cfg.num_iterations = 2  # not any solver's default
+    net = model_lib.build_model(cfg)
+    k = 6
+    scene = np.random.default_rng(5).integers(0, 256, (k, SIZE, SIZE, 3), dtype=np.uint8)
+    rot, _, _, ok = earnet_jax.predict_scene(variables, cfg, scene,
+                                             np.stack(np.triu_indices(k, 1), 1))
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, scene[None])
+    dense = np.asarray(out.rotations[0])
+    assert ok and bool(out.ok[0])
+    np.testing.assert_allclose(_aligned(rot, dense), dense, atol=1e-4)
+    # Another T moves the rotations by far more than the tolerance.
+    ten = averaging.cara(out.relative_rotations[0], out.confidences[0], num_iterations=10)
+    assert np.abs(_aligned(np.asarray(ten.rotations), dense) - dense).max() > 1e-3
+
+
+def test_predict_scene_compiles_once(tiny):
+    """A second call with an equal model config and the same shapes traces and compiles
+    nothing (encoder, pair head and sparse CARA are all cached)."""
+    cfg, variables, _ = tiny
+    scene = np.random.default_rng(6).integers(0, 256, (5, SIZE, SIZE, 3), dtype=np.uint8)
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 4], [1, 3]])
+    first = earnet_jax.predict_scene(variables, cfg, scene, edges, image_batch=4, edge_batch=4)
+    events = []
+
+    def listener(event, seconds, **_):
+        if event.startswith("/jax/core/compile/"):
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        second = earnet_jax.predict_scene(variables, cfg.copy_and_resolve_references(),
+                                          scene[::-1].copy(), edges, image_batch=4,
+                                          edge_batch=4)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert events == []
+    assert not np.array_equal(first[1], second[1])  # it did run, on other images
 
 
 def test_predict_scene_callable_needs_num_images(tiny):

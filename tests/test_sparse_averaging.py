@@ -1,4 +1,8 @@
-"""Edge-list solvers: agreement with dense CARA, recovery on k-NN graphs, degenerate graphs."""
+"""Edge-list solvers: agreement with dense CARA, recovery on k-NN graphs, degenerate graphs;
+the package's import graph."""
+
+import ast
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +12,7 @@ from jax.test_util import check_grads
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+import earnet_jax
 from earnet_jax import averaging, geometry, pairs, sparse_averaging
 
 
@@ -118,3 +123,58 @@ def test_classical_robust_averaging_rejects_outliers():
     assert robust.ok
     assert np.median(_errors_deg(robust.rotations, gt)) < noise
     assert np.median(_errors_deg(plain.rotations, gt)) > 2 * noise
+
+
+def _import_graph():
+    """`{module: earnet_jax modules it imports}`, function-level imports included, for
+    every module of the package (`from earnet_jax import x` counts as importing x)."""
+    root = pathlib.Path(earnet_jax.__file__).parent
+    files = {}
+    for path in root.rglob("*.py"):
+        parts = ("earnet_jax", *path.relative_to(root).with_suffix("").parts)
+        files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: from the package, `level - 1` packages up
+                    up = package.split(".")[:len(package.split(".")) - node.level + 1]
+                    base = ".".join([*up, base] if base else up)
+                targets.update(f"{base}.{a.name}" if f"{base}.{a.name}" in files else base
+                               for a in node.names)
+        graph[name] = {t for t in targets if t in files and t != name}
+    return graph
+
+
+def _find_cycle(graph):
+    """A cycle `[m, ..., m]` of a graph `{node: successors}`, or None (depth first)."""
+    acyclic = set()
+
+    def visit(node, path):
+        if node in path:
+            return path[path.index(node):] + [node]
+        if node in acyclic:
+            return None
+        for succ in sorted(graph[node]):
+            found = visit(succ, path + [node])
+            if found:
+                return found
+        acyclic.add(node)
+        return None
+
+    return next(filter(None, (visit(node, []) for node in sorted(graph))), None)
+
+
+def test_package_import_graph_has_no_cycle():
+    """`import earnet_jax.sparse_averaging` (or any module) imports nothing that imports it."""
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    graph = _import_graph()
+    assert "earnet_jax.averaging" in graph["earnet_jax.sparse_averaging"]  # the parser sees
+    assert "earnet_jax.sparse_averaging" in graph["earnet_jax.classical"]  # function level
+    cycle = _find_cycle(graph)
+    assert cycle is None, " -> ".join(cycle)

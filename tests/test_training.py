@@ -23,7 +23,7 @@ import pytest
 from absl import flags
 from jax.sharding import Mesh
 
-from earnet_jax import checkpointing, geometry, sharding, training
+from earnet_jax import averaging, checkpointing, geometry, sharding, training
 from earnet_jax import model as model_lib
 from earnet_jax.data import pipeline
 
@@ -147,7 +147,7 @@ def test_resume_after_kill_and_sigterm_matches_uninterrupted_run(tmp_path, tiny_
 
 def test_resume_with_changed_model_config_names_the_keys(tmp_path, subprocess_env):
     config = tiny_config(tmp_path / "data")
-    training.record_input_size(config)
+    training.record_model_settings(config)
     checkpointing.write_config(tmp_path / "w", config)
     result = run_python(["train.py", "--config", TINY, "--config.model.pfa_width=24",
                          "--config.data.image_size=(48, 48)", "--workdir", tmp_path / "w"],
@@ -176,7 +176,7 @@ def overfit_check(root, workdir):
     batch = sharding.global_batch({k: batch[k] for k in ("images", "rotations")}, mesh)
     for _ in range(120):
         state, _ = step(state, batch)
-    errors, ok = training.make_eval_step(model, "confidence", mesh)(
+    errors, ok = training.make_eval_step(model, "model", mesh)(
         {"params": state.params, "batch_stats": state.batch_stats}, batch["images"],
         batch["rotations"])
     assert np.all(ok)
@@ -208,7 +208,9 @@ def nonfinite_check(root, workdir):
     """Pair batches good, NaN, good, NaN, NaN: three skips counted, abort on the second in
     a row (max_consecutive_nonfinite=2), parameters untouched by the skipped steps."""
     workdir = pathlib.Path(workdir)
-    config = tiny_config(root, max_consecutive_nonfinite=2, checkpoint_every_steps=1)
+    # Metrics reach the host at log lines: logging every step makes the abort immediate.
+    config = tiny_config(root, max_consecutive_nonfinite=2, checkpoint_every_steps=1,
+                         log_every_steps=1)
     mesh = sharding.make_mesh()
     model = model_lib.build_model(config.model)
     size = config.data.image_size
@@ -243,3 +245,33 @@ def test_nonfinite_batches_are_skipped_counted_and_abort(tmp_path, tiny_dataset_
 if __name__ == "__main__":
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
     globals()[sys.argv[1]](*sys.argv[2:])
+
+
+def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root):
+    """`e2e.weighting=gm` makes the model average with uniform weights and Geman-McClure
+    IRLS (the paper's EAR-Net-GM): its output equals `averaging.cara` run that way, differs
+    from plain uniform averaging, and trains with finite gradients; unknown names fail."""
+    config = tiny_config(tiny_dataset_root)
+    config.e2e.weighting = "gm"
+    training.record_model_settings(config)
+    assert (config.model.weighting, config.model.robust) == ("uniform", "gm")
+    model = model_lib.build_model(config.model)
+    size, n = config.data.image_size, config.data.set_size
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), n, size)
+    images = np.random.default_rng(0).integers(0, 256, (4, n, *size, 3), np.uint8)
+    out = model.apply(variables, images, train=False)
+    kwargs = dict(num_iterations=config.model.num_iterations, weighting="uniform")
+    gm = averaging.cara(out.relative_rotations, out.confidences, robust="gm", **kwargs)
+    plain = averaging.cara(out.relative_rotations, out.confidences, **kwargs)
+    np.testing.assert_allclose(out.rotations, gm.rotations, atol=1e-6)
+    assert np.max(np.abs(np.asarray(gm.rotations) - np.asarray(plain.rotations))) > 1e-4
+    mesh = sharding.make_mesh()
+    tx = training.make_optimizer(config.e2e, 1)
+    state = sharding.replicate(training.init_state(variables, tx, 0), mesh)
+    rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (4, n)))
+    batch = sharding.global_batch(dict(images=images, rotations=rotations), mesh)
+    _, step_metrics = training.make_train_step(model, tx, training.E2E, mesh)(state, batch)
+    assert bool(step_metrics["finite"]) and float(step_metrics["grad_norm"]) > 0
+    config.e2e.weighting = "huber"
+    with pytest.raises(ValueError, match="e2e.weighting must be one of"):
+        training.record_model_settings(config)

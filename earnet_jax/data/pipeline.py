@@ -2,25 +2,28 @@
 
     ds = make_dataset("prepared_256x256.npz", image_size=256, batch_size=8, seed=0, train=True)
     it = iter(ds)
-    batch = next(it)   # images [B, N, H, W, 3] float32 RGB in [0, 255] (the model
-                       # normalises them the way its encoder wants),
+    batch = next(it)   # images [B, N, H, W, 3] uint8 RGB (the model normalises them
+                       # the way its encoder wants),
                        # rotations [B, N, 3, 3] float32 world-to-camera ground truth,
-                       # outlier [B, N] bool (only for corrupted-set indices)
+                       # outlier [B, N] bool (only for corrupted-set indices),
+                       # jitter [B, 3] float32 colour-jitter factors (train, augment)
     state = it.get_state()   # JSON-able; it.set_state(state) resumes exactly
 
 Order of operations: source -> (train: global shuffle + repeat) -> (several
-indexes: weighted mixture) -> per-example random map (pair choice, decode,
-colour jitter) -> shard `[process_index::process_count]` -> batch ->
+indexes: weighted mixture) -> per-example random map (pair choice, decode, jitter factors)
+-> shard `[process_index::process_count]` -> batch ->
 optional worker processes. (The map is lazy: a process decodes only its own shard.)
 
 A training mixture (`make_dataset([a, b, c], weights=[2, 1, 1], ...)`) shuffles
 and repeats every index on its own, then interleaves them deterministically
 in proportion to the weights (`grain.MapDataset.mix`), so each dataset keeps
 its share whatever its size, and the position is still one integer.
-Every random choice comes from Grain's per-element seeds derived from `seed`,
-so the stream is the same for any num_workers and resumes exactly.
+The host only gathers uint8 arrays and draws each set's colour-jitter factors;
+the training step applies them on device (`earnet_jax.augment`). Every random choice comes
+from Grain's per-element seeds derived from `seed`, so the stream is the same
+for any num_workers and resumes exactly.
 
-train=False: no shuffle, no jitter, one pass in index order, and the last
+train=False: no shuffle, one pass in index order, and the last
 batch is kept even when smaller than batch_size (drop_remainder=False): eval
 code must not assume a fixed batch size.
 """
@@ -31,13 +34,9 @@ import grain
 import jax
 import numpy as np
 
+from earnet_jax import augment as augment_lib
 from earnet_jax.data.make_sets import load_index
 from earnet_jax.data.prepare import image_hw, load_image
-
-# Colour jitter ranges (multiplicative factors), drawn once per set.
-BRIGHTNESS = 0.25
-CONTRAST = 0.25
-SATURATION = 0.25
 
 
 class SetSource(grain.sources.RandomAccessDataSource):
@@ -86,41 +85,21 @@ class SetSource(grain.sources.RandomAccessDataSource):
         return state
 
 
-def colour_jitter(images, rng):
-    """Same random brightness / contrast / saturation for all images of a set.
-
-    images: float32 `[N, H, W, 3]` in [0, 255] -> same shape, clipped. No
-    geometric augmentation: flips would change the rotations.
-    """
-    b = rng.uniform(1 - BRIGHTNESS, 1 + BRIGHTNESS)
-    c = rng.uniform(1 - CONTRAST, 1 + CONTRAST)
-    s = rng.uniform(1 - SATURATION, 1 + SATURATION)
-    x = images * b
-    mean = x.mean(axis=(1, 2, 3), keepdims=True)
-    x = (x - mean) * c + mean
-    grey = x @ np.array([0.299, 0.587, 0.114], np.float32)
-    x = grey[..., None] + (x - grey[..., None]) * s
-    return np.clip(x, 0, 255)
-
-
 class _MakeExample(grain.transforms.RandomMap):
-    def __init__(self, images_per_example, augment, keep_outlier):
+    def __init__(self, images_per_example, keep_outlier, augment):
         self._k = images_per_example
-        self._augment = augment
         self._keep_outlier = keep_outlier
+        self._augment = augment
 
     def random_map(self, element, rng):
-        n = len(element["rotations"])
-        sel = np.arange(n)
-        if self._k is not None:
-            sel = np.sort(rng.choice(n, self._k, replace=False))
-        images = element["images"][sel].astype(np.float32)
+        if self._k is not None:  # whole sets pass through uncopied
+            sel = np.sort(rng.choice(len(element["rotations"]), self._k, replace=False))
+            element = {k: v[sel] for k, v in element.items()}
+        if not self._keep_outlier:
+            element = {k: v for k, v in element.items() if k != "outlier"}
         if self._augment:
-            images = colour_jitter(images, rng)
-        out = {"images": images, "rotations": element["rotations"][sel]}
-        if self._keep_outlier:
-            out["outlier"] = element["outlier"][sel]
-        return out
+            element = dict(element, jitter=augment_lib.draw_factors(rng))
+        return element
 
 
 def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: bool,
@@ -135,7 +114,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         pairs for the pretraining stage).
     num_workers: worker processes (0 = in-process). Outside `absl.app.run`,
         call `flags.FLAGS(sys.argv, known_only=True)` before using workers.
-    augment: colour jitter (train only).
+    augment: draw colour-jitter factors per set (train only; the step applies them).
     keep_aspect_ratio: how raw indexes resize (prepared ones are checked).
     """
     if isinstance(index_files, str | pathlib.Path):
@@ -154,7 +133,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
     # Random map before sharding: each example's randomness follows its global position,
     # so the global batches are the same sets for any number of processes.
-    ds = ds.random_map(_MakeExample(images_per_example, augment and train, keep_outlier))
+    ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset()

@@ -1,0 +1,88 @@
+"""Base training config: every key a config may set, with its default (paper values
+where the paper gives them: Adam, constant learning rates, ResNet18 at full width,
+256x256, sets of 7). The other configs start from it and change values; on its own
+it trains the paper model on the built-in synthetic dataset:
+
+    python train.py --config configs/default.py --workdir runs/default
+"""
+
+import ml_collections
+
+from earnet_jax import model
+
+
+def get_config():
+    """Every key a training config may set, with its default.
+
+    Stage sub-configs (`pretrain`, `e2e`): num_steps, or num_epochs > 0 to
+    count passes over the training sets instead (a pretraining epoch draws
+    one random pair per set), batch_size (global, in
+    pairs for pretraining and sets for e2e), learning_rate, schedule
+    ("constant" as in the paper, or "cosine" with warmup_steps and
+    final_lr_fraction), grad_clip_norm (0 = off), encoder_lr_scale (the
+    encoder's learning rate relative to the rest: below 1 keeps pretrained
+    features close to where they started).
+
+    Data: one dataset by the flat keys (dataset, root, train_split, ...), or
+    several by `train_sources` / `test_sources`, each a dict name ->
+    dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
+    overlap_range, weight) (`earnet_jax.training.source_defaults()`); training draws
+    from the train sources in proportion to their weights, and every test source gets its own table.
+    """
+    stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
+                 schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0,
+                 encoder_lr_scale=1.0)
+    return ml_collections.ConfigDict(dict(
+        seed=0,
+        stages="pretrain,e2e",  # comma-separated, run in order
+        pretrain=dict(stage, batch_size=20, learning_rate=5e-4),
+        # weighting: the averaging trained through (E2E_WEIGHTINGS): "confidence" is
+        # EAR-Net, the others the paper's ablations (Tables 4, 5).
+        e2e=dict(stage, weighting="confidence"),
+        model=model.default_model_config(),
+        data=dict(
+            dataset="synthetic",  # synthetic | scannet | 7scenes
+            # Dataset root; for "synthetic" generated there when absent ("" ->
+            # workdir/data/synthetic).
+            root="",
+            image_size=(256, 256),  # (H, W); recorded as model.image_size
+            # Scale and centre-crop to image_size instead of squashing (also
+            # what the exported predictor does with camera images).
+            keep_aspect_ratio=False,
+            set_size=7,
+            overlap_range=(0.4, 0.8),
+            train_split="train",
+            test_split="test",
+            train_sets_per_scan=100,
+            test_sets_per_scan=15,
+            # (first, last) frame ids, or None for all frames.
+            train_frame_range=ml_collections.FieldReference(None, field_type=tuple),
+            test_frame_range=ml_collections.FieldReference(None, field_type=tuple),
+            frame_step=1,  # keep every k-th frame (ScanNet at 30 fps: 10)
+            index_seed=0,
+            augment=True,
+            num_workers=0,  # Grain worker processes (0 = in the main process)
+            # Rendered when dataset == "synthetic" and root holds no dataset; the
+            # last num_scans // 5 scans are the test split.
+            synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),
+            train_sources={},  # name -> source_defaults() fields; {} = the flat keys above
+            test_sources={},
+        ),
+        init_from="",  # exported model dir (workdir/models/<stage>) to start from
+        # Encoder weights (needs torch): a .pth state_dict of the encoder's
+        # PyTorch layout, or "imagenet" (Lite0: the weights package's file).
+        init_encoder="",
+        eval_batch_size=8,  # sets, global
+        eval_every_steps=0,  # 0 = only after training
+        eval_num_batches=4,  # test batches per periodic evaluation
+        final_eval=True,  # test-set summary table after training
+        final_eval_classical_sets=0,  # SIFT baseline row on this many test sets (-1 all)
+        log_every_steps=20,
+        checkpoint_every_steps=200,
+        max_consecutive_nonfinite=10,
+        distributed=False,  # jax.distributed.initialize() (multi-host)
+        # Set by hand when the cluster is not detected (sharding.initialize_distributed).
+        coordinator_address="",  # "host:port" of process 0
+        num_processes=0,
+        process_id=-1,
+    ))

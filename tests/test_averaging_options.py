@@ -1,0 +1,104 @@
+"""CARA options shared by the solvers: checks, robust weights, fallback, model config."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from earnet_jax import averaging, averaging_options, pairs, sparse_averaging
+from earnet_jax import model as model_lib
+from earnet_jax.averaging_options import CaraOptions
+
+
+def test_bad_names_raise_listing_the_valid_ones():
+    rel, conf = jnp.tile(jnp.eye(3), (3, 1, 1)), jnp.ones(3)
+    i, j = pairs.pair_indices(3)
+    solvers = (lambda **kw: averaging.cara(rel, conf, **kw),
+               lambda **kw: sparse_averaging.sparse_cara(i, j, rel, conf, 3, **kw))
+    for solve in solvers:
+        with pytest.raises(ValueError, match=r"robust must be one of \(None, 'l2', 'cauchy', "
+                                             r"'gm', 'l1/2'\), got 'huber'"):
+            solve(robust="huber")
+        with pytest.raises(ValueError, match=r"weighting must be one of \('confidence', "
+                                             r"'uniform'\), got 'oracle'"):
+            solve(weighting="oracle")
+        with pytest.raises(TypeError, match=r"unknown CARA options \['alpha_deg'\].*"
+                                            r"robust_alpha_deg"):
+            solve(alpha_deg=5.0)
+    with pytest.raises(ValueError, match="robust must be one of"):
+        sparse_averaging.classical_robust_averaging_edges(i, j, rel, conf, 3, robust="huber")
+
+
+def _rho(robust, r, a):
+    """The robust losses themselves (up to scale), for the IRLS weights `rho'(r) / r`."""
+    if robust == "l2":
+        return r**2
+    if robust == "cauchy":
+        return jnp.log1p(r**2 / a**2)
+    if robust == "gm":
+        return r**2 / (a**2 + r**2)
+    return jnp.sqrt(r)  # l1/2
+
+
+@pytest.mark.parametrize("robust", ["l2", "cauchy", "gm", "l1/2"])
+def test_robust_weights_are_the_losses_irls_weights(robust):
+    r = np.radians(np.array([0.1, 1.0, 5.0, 30.0, 120.0]))
+    with jax.enable_x64(True):
+        a = np.radians(5.0)
+        expected = np.array([jax.grad(lambda x: _rho(robust, x, a))(x) / x for x in r])
+        got_jax = averaging_options.robust_weights(jnp.asarray(r**2), robust, 5.0)
+    got = averaging_options.robust_weights(r**2, robust, 5.0)
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64  # host solvers stay NumPy
+    np.testing.assert_allclose(got_jax, got, rtol=1e-12)
+    # Equal up to the dropped constant factor; exactly 1 at r = 0 where finite.
+    np.testing.assert_allclose(got / expected, got[0] / expected[0], rtol=1e-9)
+    if robust != "l1/2":
+        assert averaging_options.robust_weights(np.zeros(1), robust, 5.0)[0] == 1.0
+    assert np.isfinite(averaging_options.robust_weights(np.zeros(1), robust, 5.0)).all()
+
+
+def test_finite_or_identity():
+    good = Rotation.random(4, random_state=0).as_matrix()
+    bad = good.copy()
+    bad[2, 0, 0] = np.nan
+    for xp in (np, jnp):
+        rot, finite = averaging_options.finite_or_identity(xp.asarray(good))
+        assert bool(finite)
+        np.testing.assert_array_equal(rot, xp.asarray(good))
+        rot, finite = averaging_options.finite_or_identity(xp.asarray(bad))
+        assert not bool(finite)
+        np.testing.assert_array_equal(rot, np.broadcast_to(np.eye(3), good.shape))
+
+
+def test_options_from_model_config():
+    cfg = model_lib.default_model_config()
+    assert CaraOptions.from_model_config(cfg) == CaraOptions(num_iterations=3)
+    cfg.num_iterations = 7
+    assert CaraOptions.from_model_config(cfg, robust="gm") == CaraOptions(7, robust="gm")
+    assert CaraOptions.from_model_config(dict(num_iterations=2, weighting="uniform",
+                                              widths=(8,))) == CaraOptions(2, "uniform")
+    with pytest.raises(ValueError, match="weighting must be one of"):
+        CaraOptions.from_model_config(dict(weighting="l2"))
+    assert hash(CaraOptions(2)) == hash(CaraOptions(2))  # a static jit argument
+
+
+def test_every_robust_loss_means_the_same_to_dense_and_sparse():
+    """One option set: both solvers of a complete graph agree for each loss and weighting."""
+    n = 5
+    rng = np.random.default_rng(0)
+    gt = Rotation.random(n, random_state=rng).as_matrix()
+    i, j = pairs.pair_indices(n)
+    noise = Rotation.from_rotvec(rng.normal(0, np.radians(4.0), (len(i), 3))).as_matrix()
+    with jax.enable_x64(True):
+        rel = jnp.asarray(noise @ gt[j] @ np.swapaxes(gt[i], -1, -2))
+        conf = jnp.asarray(rng.uniform(0.1, 1.0, len(i)))
+        for robust, weighting in (("l2", "uniform"), ("cauchy", "confidence"),
+                                  ("l1/2", "confidence")):
+            options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust)
+            dense = averaging.cara(rel, conf, options)
+            sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, options, cg_tol=1e-12)
+            assert bool(dense.ok) and bool(sparse.ok)
+            s = np.asarray(sparse.rotations)
+            d = np.asarray(dense.rotations)
+            np.testing.assert_allclose(s @ (s[0].T @ d[0]), d, atol=1e-6)
