@@ -40,10 +40,13 @@ def tiny_dataset_root(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def subprocess_env(tmp_path_factory):
-    """Environment of test subprocesses: a shared persistent compilation cache, and XLA's
-    cheapest CPU backend optimisation (compiling dominates tiny runs; every run that a
-    test compares uses the same flags)."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+    """Environment of test subprocesses: the checkout on PYTHONPATH (scripts under tests/
+    load configs, which import their base from `configs`), a shared persistent
+    compilation cache, and XLA's cheapest CPU backend optimisation (compiling dominates
+    tiny runs; every run that a test compares uses the same flags)."""
+    paths = (str(TINY_CONFIG.parents[1]), os.environ.get("PYTHONPATH"))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in paths if p),
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
                XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
