@@ -5,25 +5,24 @@
         [--config.data.root=...] [--sevenscenes_root DIR] [--dtu_root DIR] ...
     python evaluate.py --checkpoint CKPT --setup pairs --pairs_file FILE --pairs_root DIR
 
---checkpoint: a training workdir (its models/e2e is used) or an exported
-model dir. --config: the data keys to evaluate on (default: the checkpoint's
-own config.json); the model keys always come from the checkpoint. Writes
+--checkpoint: a training workdir (its models/e2e, else models/pretrain), an
+exported model dir or a checkpoint dir (`earnet_jax/run_dir.py`). --config:
+the data keys to evaluate on (default: the checkpoint's own config.json);
+the model keys always come from the checkpoint. Writes
 `OUT/<setup>/results.json` and `results.md` (also printed) plus figures;
 OUT defaults to `<checkpoint>/eval`. The pairs setup reads a SuperGlue-format
 pairs list (`earnet_jax/pair_protocol.py`). See `earnet_jax/evaluation.py`.
 """
 
-import pathlib
-
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from earnet_jax import evaluation
+from earnet_jax import evaluation, run_dir
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (data keys).",
                                           lock_config=False)
-_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Workdir or exported model dir.",
-                                  required=True)
+_CHECKPOINT = flags.DEFINE_string(
+    "checkpoint", None, "Workdir, exported model dir or checkpoint dir.", required=True)
 _SETUP = flags.DEFINE_enum("setup", "basic", list(evaluation.SETUPS), "Evaluation setup.")
 _OUT = flags.DEFINE_string("out", "", "Output directory (default: <checkpoint>/eval).")
 _BATCH = flags.DEFINE_integer("batch_size", 1, "Sets per forward pass (1: paper's timings).")
@@ -78,7 +77,7 @@ def main(argv):
                              f"{list(evaluation.VARIANTS)}")
     if _SETUP.value == "pairs" and not (_PAIRS_FILE.value and _PAIRS_ROOT.value):
         raise app.UsageError("--setup pairs needs --pairs_file and --pairs_root")
-    out = _OUT.value or str(pathlib.Path(_CHECKPOINT.value) / "eval")
+    out = _OUT.value or str(run_dir.eval_dir(_CHECKPOINT.value))
     evaluation.run_setup(_SETUP.value, _CHECKPOINT.value, out, options, _CONFIG.value)
 
 

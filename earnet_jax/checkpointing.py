@@ -1,12 +1,11 @@
 """Orbax checkpoints: resumable training state (with the Grain iterator) and exported models.
 
-Layout of a training workdir:
-    config.json                   the run's config
-    checkpoints/<stage>/<step>/   {"state": TrainState, "data": Grain iterator state}
-    models/<stage>/<step>/state   {"params", "batch_stats"}; models/<stage>/config.json
-
-`models/<stage>` is what `load_predictor` and the next stage read: an orbax
-CheckpointManager directory whose single item "state" holds the variables.
+What one saved directory holds; where those directories lie in a workdir is
+`run_dir`'s. A training checkpoint dir is a CheckpointManager whose steps
+hold items "state" (TrainState) and "data" (Grain iterator state). An
+exported model dir is a CheckpointManager whose single item "state" holds
+`{"params", "batch_stats"}`, with `config.json` beside the steps, written
+last (`is_exported`).
 """
 
 import json

@@ -5,16 +5,18 @@ Export a trained model as a `torch_model.TorchEARNet` state_dict:
     python -m earnet_jax.convert --checkpoint DIR --out earnet.pth --format pth
 Export works for either encoder (model config key `encoder`). Import
 pretrained encoder weights into a checkpoint, writing a new checkpoint (same
-layout, same config): a `.pth` state_dict (torchvision ResNet18 or
+layout, same model config): a `.pth` state_dict (torchvision ResNet18 or
 EfficientNet-PyTorch Lite0 keys, matching the checkpoint's encoder) or
 "imagenet" (see `torch_model.load_pretrained_encoder`):
     python -m earnet_jax.convert --encoder_weights imagenet --checkpoint DIR --out DIR2
     python -m earnet_jax.convert --encoder_weights resnet18.pth --checkpoint DIR --out DIR2
 (`--torchvision_resnet18 resnet18.pth` is the older spelling of the latter.)
 
-DIR is what `load_predictor` reads (e.g. `workdir/models/e2e`). To build the
-matching module: `torch_model.build_torch_model(model_config,
-torch_model.feature_positions(variables))`.
+DIR is what `run_dir.load_model` reads: a training workdir (its models/e2e,
+else models/pretrain), an exported model dir (e.g. `workdir/models/e2e`) or a
+checkpoint dir (e.g. `workdir/checkpoints/e2e`); DIR2 is written by
+`run_dir.save_model` (the model config only). To build the matching module:
+`torch_model.build_torch_model(model_config, torch_model.feature_positions(variables))`.
 """
 
 import sys
@@ -22,10 +24,11 @@ import sys
 import torch
 from absl import app, flags
 
-from earnet_jax import inference, torch_model
+from earnet_jax import run_dir, torch_model
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("checkpoint", None, "Checkpoint directory (as read by load_predictor).")
+flags.DEFINE_string("checkpoint", None,
+                    "Workdir, exported model dir or checkpoint dir (as read by load_model).")
 flags.DEFINE_string("out", None, "Output file (export) or checkpoint directory (import).")
 flags.DEFINE_enum("format", "safetensors", ["safetensors", "pth"], "Export file format.")
 flags.DEFINE_string("encoder_weights", None,
@@ -37,7 +40,7 @@ flags.DEFINE_string("torchvision_resnet18", None,
 
 def export_state_dict(checkpoint_dir, out, fmt="safetensors"):
     """Writes the TorchEARNet state_dict of the checkpoint to `out` (safetensors or pth)."""
-    variables, _ = inference.load_variables_and_config(checkpoint_dir)
+    _, variables = run_dir.load_model(checkpoint_dir)
     state = torch_model.jax_to_torch_state_dict(variables)
     if fmt == "safetensors":
         from safetensors.torch import save_file
@@ -50,9 +53,9 @@ def export_state_dict(checkpoint_dir, out, fmt="safetensors"):
 def import_encoder_weights(spec, checkpoint_dir, out_dir):
     """Checkpoint `checkpoint_dir` with its encoder taken from `spec` (a `.pth` path or
     "imagenet", as `torch_model.load_pretrained_encoder`), written to `out_dir`."""
-    variables, model_config = inference.load_variables_and_config(checkpoint_dir)
+    model_config, variables = run_dir.load_model(checkpoint_dir)
     variables = torch_model.load_pretrained_encoder(spec, variables, model_config.encoder)
-    inference.save_inference_checkpoint(out_dir, variables, model_config)
+    run_dir.save_model(out_dir, variables, model_config)
 
 
 def main(argv):

@@ -64,6 +64,7 @@ from earnet_jax import (
     metrics,
     pair_protocol,
     pairs,
+    run_dir,
 )
 from earnet_jax import model as model_lib
 from earnet_jax.averaging_options import CaraOptions
@@ -140,44 +141,17 @@ class EvalOptions:
     pairs_root: str = ""
 
 
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def resolve_checkpoint(path):
-    """`(model_dir, workdir)` of a checkpoint argument.
-
-    path: an exported model dir (`workdir/models/<stage>`, holds config.json)
-    or a training workdir, whose `models/e2e` (else `models/pretrain`) is
-    used. workdir is None when it cannot be told (a bare export).
-    """
-    path = pathlib.Path(path)
-    for stage in ("e2e", "pretrain"):
-        if checkpointing.is_exported(path / "models" / stage):
-            return path / "models" / stage, path
-    if checkpointing.is_exported(path):
-        workdir = path.parents[1] if path.parent.name == "models" else None
-        return path, workdir
-    raise FileNotFoundError(f"no exported model in {path} (expected config.json and "
-                            f"checkpoint steps, or a workdir with models/e2e)")
-
-
-def load_model(checkpoint):
-    """`(model, variables, config, workdir)` from a checkpoint path (see `resolve_checkpoint`)."""
-    model_dir, workdir = resolve_checkpoint(checkpoint)
-    config = checkpointing.read_config(model_dir)
-    variables = checkpointing.load_variables(model_dir)
-    variables = {k: variables[k] for k in ("params", "batch_stats") if k in variables}
-    return model_lib.build_model(config.model), variables, config, workdir
+# ----------------------------------------------------------------------------- data
 
 
 def data_root(config, workdir):
     """The config's dataset root; for synthetic data with an empty root,
-    `workdir/data/synthetic` (where training generates it)."""
+    `run_dir.synthetic_data_dir(workdir)` (where training generates it)."""
     if config.data.root:
         return pathlib.Path(config.data.root)
     if workdir is None:
         raise ValueError("config.data.root is empty and the checkpoint's workdir is unknown")
-    return pathlib.Path(workdir) / "data" / "synthetic"
+    return run_dir.synthetic_data_dir(workdir)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -848,18 +822,24 @@ RUNNERS = dict(basic=run_basic, large=run_large, cross=run_cross, corrupted=run_
 def make_context(checkpoint, out_dir, options=None, config=None):
     """Loads a checkpoint into a `Context` (its jitted functions are reused across setups).
 
-    config: overrides the checkpoint's config.json for the data keys (the
-    model keys always come from the checkpoint).
+    checkpoint: a workdir, exported model dir or checkpoint dir
+    (`run_dir.locate_model`). config: overrides the checkpoint's config.json
+    for the data keys (the model keys always come from the checkpoint,
+    normalised by `run_dir.model_config_from`).
     """
-    model, variables, ckpt_config, workdir = load_model(checkpoint)
+    location = run_dir.locate_model(checkpoint)
+    model_config, variables = run_dir.load_model(location.model_dir)
+    ckpt_config = checkpointing.read_config(location.config_file.parent)
+    ckpt_config.model = model_config
     if config is not None:
         config = config.copy_and_resolve_references()
         config.model = ckpt_config.model
     else:
         config = ckpt_config
     options = options or EvalOptions()
-    runner = ModelRunner(model, variables, config.model.num_iterations)
-    return Context(runner, variables, config, workdir, pathlib.Path(out_dir), options,
+    runner = ModelRunner(model_lib.build_model(model_config), variables,
+                         config.model.num_iterations)
+    return Context(runner, variables, config, location.workdir, pathlib.Path(out_dir), options,
                    ckpt_config)
 
 

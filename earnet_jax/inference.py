@@ -1,23 +1,20 @@
 """Inference API: jitted predictor for image sets, checkpoint loading, large scenes.
 
-Checkpoint layout (as written by training, `checkpointing.export_variables`):
-an orbax CheckpointManager directory whose item "state" holds
-`{"params", "batch_stats"}`, with `config.json` (the run config, model
-settings under "model") in that directory or its parent.
+`load_predictor` reads a model through `run_dir.load_model`: a training
+workdir, an exported model dir (`workdir/models/<stage>`, or one written by
+`run_dir.save_model`) or a checkpoint dir.
 """
 
 import functools
 import json
-import pathlib
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
-from earnet_jax import checkpointing
 from earnet_jax import model as model_lib
+from earnet_jax import run_dir
 from earnet_jax.averaging_options import CaraOptions
 from earnet_jax.data.prepare import image_hw
 from earnet_jax.pairs import pairs_to_dense
@@ -74,7 +71,7 @@ def check_images(images, *, min_images=2):
 def _jitted_predict(model_config_json):
     """One jitted predictor per model config, so that loading again does not recompile
     (jit compiles once more for each new input shape)."""
-    model_config = _model_config_from(json.loads(model_config_json))
+    model_config = run_dir.model_config_from(json.loads(model_config_json))
     net = model_lib.build_model(model_config)
 
     @jax.jit
@@ -108,47 +105,11 @@ def make_predict_fn(variables, model_config):
     return checked_predict
 
 
-def _model_config_from(config):
-    """Model ConfigDict from a run config (key "model") or a bare model config,
-    defaults filled in; JSON lists become tuples again. A run config whose
-    model lacks `image_size` (written before the model recorded it) takes the
-    data's."""
-    data = config.to_dict() if isinstance(config, ml_collections.ConfigDict) else dict(config)
-    model = data.get("model", data)
-    cfg = model_lib.default_model_config()
-    for key, value in model.items():
-        cfg[key] = tuple(value) if isinstance(value, list) else value
-    if "image_size" not in model and "image_size" in data.get("data", {}):
-        cfg.image_size = image_hw(data["data"]["image_size"])
-    return cfg
-
-
-def load_variables_and_config(checkpoint_dir):
-    """`({"params", "batch_stats"}, model_config)` of the latest step in `checkpoint_dir`."""
-    directory = pathlib.Path(checkpoint_dir)
-    for candidate in (directory, directory.parent):
-        if (candidate / checkpointing.CONFIG_FILE).is_file():
-            config = checkpointing.read_config(candidate)
-            break
-    else:
-        raise FileNotFoundError(
-            f"no {checkpointing.CONFIG_FILE} in {directory} or {directory.parent}")
-    variables = checkpointing.load_variables(directory)
-    variables = {k: variables[k] for k in ("params", "batch_stats")}
-    return variables, _model_config_from(config)
-
-
-def load_predictor(checkpoint_dir):
-    """Jitted `predict(images_uint8 [B, N, H, W, 3]) -> Prediction` from a checkpoint."""
-    variables, model_config = load_variables_and_config(checkpoint_dir)
+def load_predictor(path):
+    """Jitted `predict(images_uint8 [B, N, H, W, 3]) -> Prediction` of the model at `path`
+    (a workdir, an exported model dir or a checkpoint dir: `run_dir.load_model`)."""
+    model_config, variables = run_dir.load_model(path)
     return make_predict_fn(variables, model_config)
-
-
-def save_inference_checkpoint(directory, variables, model_config, step=0):
-    """Writes `variables` and `{"model": model_config}` in the layout `load_predictor` reads."""
-    config = ml_collections.ConfigDict({"model": model_config.to_dict()})
-    variables = {k: variables[k] for k in ("params", "batch_stats")}
-    checkpointing.export_variables(directory, variables, config, step)
 
 
 def _padded(x, size):
@@ -162,7 +123,7 @@ def _padded(x, size):
 def _jitted_scene_parts(model_config_json):
     """`(encode, decode)` of `predict_scene`, jitted once per model config (and then
     compiled once per batch shape)."""
-    model_config = _model_config_from(json.loads(model_config_json))
+    model_config = run_dir.model_config_from(json.loads(model_config_json))
     net = model_lib.build_model(model_config)
 
     @jax.jit

@@ -33,7 +33,7 @@ import optax
 from jax.experimental import multihost_utils
 
 from earnet_jax import augment as augment_lib
-from earnet_jax import averaging, checkpointing, losses, metrics
+from earnet_jax import averaging, checkpointing, losses, metrics, run_dir
 from earnet_jax import model as model_lib
 from earnet_jax import sharding as sharding_lib
 from earnet_jax.data import make_sets, pipeline, prepare, synthetic
@@ -226,7 +226,8 @@ def evaluate(eval_step, variables, batches, batch_size, mesh, max_batches=None):
 
 
 class MetricWriter:
-    """JSON lines in `workdir/metrics.jsonl`, plus TensorBoard events if tensorboardX imports."""
+    """JSON lines in `run_dir.metrics_file(workdir)`, plus TensorBoard events in
+    `run_dir.tensorboard_dir(workdir)` if tensorboardX imports."""
 
     def __init__(self, workdir):
         self._active = jax.process_index() == 0
@@ -234,12 +235,12 @@ class MetricWriter:
         self._tb = None
         if not self._active:
             return
-        self._file = open(pathlib.Path(workdir) / "metrics.jsonl", "a")  # noqa: SIM115
+        self._file = open(run_dir.metrics_file(workdir), "a")  # noqa: SIM115
         try:
             import tensorboardX
         except ImportError:
             return
-        self._tb = tensorboardX.SummaryWriter(str(pathlib.Path(workdir) / "tensorboard"))
+        self._tb = tensorboardX.SummaryWriter(str(run_dir.tensorboard_dir(workdir)))
 
     def write(self, stage, step, values):
         """Logs scalars (and one level of nested dicts, flattened with '/')."""
@@ -360,10 +361,6 @@ def _abort_nonfinite(stage, step, count):
         f"Lower the learning rate, enable grad_clip_norm, or check the input data.")
 
 
-def _data_root(config, workdir):
-    return pathlib.Path(config.data.root or pathlib.Path(workdir) / "data" / "synthetic")
-
-
 def data_sources(config, workdir, split):
     """`[(name, source dict)]` of a split ("train" / "test"), roots resolved: the
     `data.<split>_sources` entries, or the one dataset of the flat data keys."""
@@ -382,7 +379,7 @@ def data_sources(config, workdir, split):
                              f"valid: {sorted(source_defaults())}")
         source = dict(source_defaults(), **entry)
         if source["dataset"] == "synthetic" and not source["root"]:
-            source["root"] = str(pathlib.Path(workdir) / "data" / "synthetic")
+            source["root"] = str(run_dir.synthetic_data_dir(workdir))
         if not source["root"]:
             raise ValueError(f"data.{split}_sources.{name}: root is empty")
         for key in ("frame_range", "overlap_range"):
@@ -393,15 +390,11 @@ def data_sources(config, workdir, split):
     return sources
 
 
-def _index_dir(workdir, split, name):
-    return pathlib.Path(workdir) / "data" / split / name
-
-
 def _prepared_index(config, workdir, split, name=None):
     """Prepared index of source `name` of a split (default: its first source)."""
     name = name or data_sources(config, workdir, split)[0][0]
-    tag = prepare.size_tag(config.data.image_size, config.data.keep_aspect_ratio)
-    return _index_dir(workdir, split, name) / f"prepared_{tag}.npz"
+    return run_dir.prepared_index_file(workdir, split, name, config.data.image_size,
+                                       config.data.keep_aspect_ratio)
 
 
 def _render_synthetic(config, root):
@@ -424,17 +417,18 @@ def prepare_data(config, workdir):
                 root = pathlib.Path(source["root"])
                 if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
                     _render_synthetic(config, root)
-                out = _index_dir(workdir, split, name)
+                out = run_dir.index_dir(workdir, split, name)
                 shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
                                                "index_seed")}
                 wanted = json.dumps(dict(source, **shared), sort_keys=True, default=list)
-                stamp = out / "data_config.json"
+                stamp = run_dir.data_stamp_file(workdir, split, name)
                 if _prepared_index(config, workdir, split, name).is_file() and \
                         stamp.is_file() and stamp.read_text() == wanted:
                     continue
                 start = time.perf_counter()
                 index = make_sets.build_index(
-                    source["dataset"], root, source["split"], out / "sets.npz",
+                    source["dataset"], root, source["split"],
+                    run_dir.sets_file(workdir, split, name),
                     sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
                     overlap_range=source["overlap_range"],
                     seed=data.index_seed + (split == "test"),
@@ -481,11 +475,6 @@ def eval_dataset(config, workdir, batch_size, name=None):
         seed=config.seed, train=False)
 
 
-def _stage_dirs(workdir, stage):
-    workdir = pathlib.Path(workdir)
-    return workdir / "checkpoints" / stage, workdir / "models" / stage
-
-
 def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn):
     """Trains one stage from `variables` (or resumes it) and exports the result.
 
@@ -493,7 +482,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
     Returns the final `{"params", "batch_stats"}`.
     """
     stage_config = config[stage]
-    ckpt_dir, model_dir = _stage_dirs(workdir, stage)
+    ckpt_dir, model_dir = run_dir.checkpoint_dir(workdir, stage), run_dir.model_dir(workdir, stage)
     num_steps = stage_steps(config, workdir, stage)
     tx = make_optimizer(stage_config, num_steps)
     # From host copies: the state is donated to the step, the caller keeps `variables`.
@@ -592,7 +581,7 @@ def classical_summary(config, workdir, source, name, max_sets):
     the original resolution (`evaluation.evaluate_classical`)."""
     from earnet_jax import evaluation  # pulls in matplotlib: only the SIFT row needs it
 
-    index = make_sets.load_index(_index_dir(workdir, "test", name) / "sets.npz")
+    index = make_sets.load_index(run_dir.sets_file(workdir, "test", name))
     lookup = evaluation.FrameLookup.from_split(source["dataset"], source["root"],
                                                source["split"], source["frame_range"])
     table, _, _ = evaluation.evaluate_classical(index, lookup, max_sets=max_sets,
@@ -614,7 +603,7 @@ def _leaves(tree, prefix=""):
 def check_resumable(workdir, config):
     """Raises ValueError naming the keys when `workdir` holds a run whose model config
     differs from `config.model` (its checkpoints would not fit the new model)."""
-    path = pathlib.Path(workdir) / checkpointing.CONFIG_FILE
+    path = run_dir.config_file(workdir)
     if not path.is_file():
         return
     old = _leaves(json.loads(path.read_text()).get("model", {}))
@@ -642,7 +631,7 @@ def record_model_settings(config):
 
 def train_and_evaluate(config, workdir):
     """Runs (or resumes) every stage of `config.stages` in `workdir`, then prints and writes
-    (`workdir/summary.json`, `{test source: {row: summary}}`) one test table per test
+    (`run_dir.summary_file(workdir)`, `{test source: {row: summary}}`) one test table per test
     source. Returns `{test source: [(row, summary)]}`."""
     sharding_lib.initialize_distributed(config.distributed, config.coordinator_address,
                                         config.num_processes, config.process_id)
@@ -679,7 +668,7 @@ def train_and_evaluate(config, workdir):
     variables = None  # made only when needed: initialising traces the whole model
     trained = {}
     for stage in stages:
-        model_dir = _stage_dirs(workdir, stage)[1]
+        model_dir = run_dir.model_dir(workdir, stage)
         if checkpointing.is_exported(model_dir):
             _log(f"[{stage}] already trained: loading {model_dir}")
             variables = checkpointing.load_variables(model_dir)
@@ -718,6 +707,6 @@ def train_and_evaluate(config, workdir):
         writer.write("test", 0, {f"{name}/{row}": s for row, s in rows})
     writer.close()
     if jax.process_index() == 0:
-        (workdir / "summary.json").write_text(json.dumps(
+        run_dir.summary_file(workdir).write_text(json.dumps(
             {name: dict(rows) for name, rows in tables.items()}, indent=2, default=float))
     return tables

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from earnet_jax import convert, efficientnet, inference, torch_model  # noqa: E402
+from earnet_jax import convert, efficientnet, run_dir, torch_model  # noqa: E402
 from earnet_jax import model as model_lib  # noqa: E402
 
 # Non-square, not multiples of 32: stride-2 layers see odd sizes (asymmetric SAME padding).
@@ -201,7 +201,7 @@ def test_imagenet_spec_without_the_package(earnet, monkeypatch):
 
 def test_convert_exports_and_imports_lite0(earnet, tmp_path):
     cfg, variables, module, _ = earnet
-    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
+    run_dir.save_model(tmp_path / "model", variables, cfg)
     convert.export_state_dict(tmp_path / "model", tmp_path / "earnet.pth", "pth")
     state = torch.load(tmp_path / "earnet.pth", weights_only=True)
     reference = module.state_dict()
@@ -212,7 +212,7 @@ def test_convert_exports_and_imports_lite0(earnet, tmp_path):
     weights = _randomise_torch(torch_model.TorchEfficientNetLite0(), 6).state_dict()
     torch.save(weights, pth)
     convert.import_encoder_weights(pth, tmp_path / "model", tmp_path / "imported")
-    loaded, loaded_cfg = inference.load_variables_and_config(tmp_path / "imported")
+    loaded_cfg, loaded = run_dir.load_model(tmp_path / "imported")
     assert loaded_cfg.encoder == "efficientnet_lite0"
     expected = efficientnet.efficientnet_lite0_to_encoder(weights, variables)
     jax.tree.map(np.testing.assert_array_equal, loaded, expected)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import evaluation, geometry, pairs, training
+from earnet_jax import evaluation, geometry, pairs, run_dir, training
 from earnet_jax import model as model_lib
 from earnet_jax.data import synthetic
 
@@ -67,11 +67,12 @@ def _check_written(directory, names=("results.json", "results.md")):
     return json.loads((pathlib.Path(directory) / "results.json").read_text())
 
 
-def test_resolve_checkpoint(checkpoint):
-    assert evaluation.resolve_checkpoint(checkpoint) == (checkpoint / "models" / "e2e", checkpoint)
-    assert evaluation.resolve_checkpoint(checkpoint / "models" / "e2e")[1] == checkpoint
+def test_locate_model(checkpoint):
+    location = run_dir.locate_model(checkpoint)
+    assert (location.model_dir, location.workdir) == (checkpoint / "models" / "e2e", checkpoint)
+    assert run_dir.locate_model(checkpoint / "models" / "e2e").workdir == checkpoint
     with pytest.raises(FileNotFoundError):
-        evaluation.resolve_checkpoint(checkpoint / "data")
+        run_dir.locate_model(checkpoint / "data")
 
 
 def test_basic_setup(context):

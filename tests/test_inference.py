@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import earnet_jax
-from earnet_jax import averaging, inference
+from earnet_jax import averaging, run_dir
 from earnet_jax import model as model_lib
 
 N, SIZE = 3, 32
@@ -94,8 +94,8 @@ def test_load_predictor_roundtrip(tiny, tmp_path):
     cfg, variables, images = tiny
     cfg = cfg.copy_and_resolve_references()
     cfg.circular_decoding = True  # a non-default setting must survive the JSON
-    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
-    loaded, loaded_cfg = inference.load_variables_and_config(tmp_path / "model")
+    run_dir.save_model(tmp_path / "model", variables, cfg)
+    loaded_cfg, loaded = run_dir.load_model(tmp_path / "model")
     assert loaded_cfg.circular_decoding and loaded_cfg.widths == (8, 16, 32)
     jax.tree.map(np.testing.assert_array_equal, loaded, variables)
     expected = earnet_jax.make_predict_fn(variables, cfg)(images)
@@ -105,7 +105,7 @@ def test_load_predictor_roundtrip(tiny, tmp_path):
 
 def test_load_predictor_reads_config_from_parent(tiny, tmp_path):
     cfg, variables, images = tiny
-    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
+    run_dir.save_model(tmp_path / "model", variables, cfg)
     (tmp_path / "model" / "config.json").rename(tmp_path / "config.json")
     pred = earnet_jax.load_predictor(tmp_path / "model")(images)
     assert pred.rotations.shape == (2, N, 3, 3)

@@ -13,7 +13,7 @@ from absl.testing import flagsaver
 
 torch = pytest.importorskip("torch")
 
-from earnet_jax import averaging, convert, inference, torch_model  # noqa: E402
+from earnet_jax import averaging, convert, run_dir, torch_model  # noqa: E402
 from earnet_jax import model as model_lib  # noqa: E402
 
 N, SIZE, WIDTHS = 3, 32, (8, 16, 32)
@@ -140,7 +140,7 @@ def test_torchvision_import_errors_name_the_key(converted):
 
 def test_convert_export_and_import(converted, tmp_path):
     cfg, variables, module = converted
-    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
+    run_dir.save_model(tmp_path / "model", variables, cfg)
     reference = module.state_dict()
     convert.export_state_dict(tmp_path / "model", tmp_path / "earnet.pth", "pth")
     state = torch.load(tmp_path / "earnet.pth", weights_only=True)
@@ -150,13 +150,13 @@ def test_convert_export_and_import(converted, tmp_path):
     pth = tmp_path / "resnet18.pth"
     torch.save(_torchvision_layout(module), pth)
     convert.import_encoder_weights(pth, tmp_path / "model", tmp_path / "imported")
-    loaded, _ = inference.load_variables_and_config(tmp_path / "imported")
+    _, loaded = run_dir.load_model(tmp_path / "imported")
     jax.tree.map(np.testing.assert_array_equal, loaded, variables)
     # The older flag does the same.
     with flagsaver.flagsaver(checkpoint=str(tmp_path / "model"), out=str(tmp_path / "flag"),
                              torchvision_resnet18=str(pth)):
         convert.main([])
-    loaded, _ = inference.load_variables_and_config(tmp_path / "flag")
+    _, loaded = run_dir.load_model(tmp_path / "flag")
     jax.tree.map(np.testing.assert_array_equal, loaded, variables)
 
 
@@ -185,7 +185,7 @@ def test_convert_cli_writes_safetensors(converted, tmp_path):
     from safetensors.torch import load_file
 
     cfg, variables, module = converted
-    inference.save_inference_checkpoint(tmp_path / "model", variables, cfg)
+    run_dir.save_model(tmp_path / "model", variables, cfg)
     out = tmp_path / "earnet.safetensors"
     subprocess.run([sys.executable, "-m", "earnet_jax.convert", "--checkpoint",
                     str(tmp_path / "model"), "--out", str(out)], check=True, capture_output=True)
