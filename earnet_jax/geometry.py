@@ -144,19 +144,6 @@ def angle_to_bin(angle, num_bins=360):
     return jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
 
 
-def one_hot_bins(angle, num_bins=360):
-    """One-hot bin targets. `[...] -> [..., B]`."""
-    return jax.nn.one_hot(angle_to_bin(angle, num_bins), num_bins)
-
-
-def soft_bins(angle, num_bins=360, sigma_deg=2.0):
-    """Wrapped-Gaussian bin targets of width `sigma_deg`. `[...] -> [..., B]`."""
-    sigma = math.radians(sigma_deg)
-    diff = bin_centers(num_bins) - angle[..., None]
-    diff = jnp.mod(diff + math.pi, 2 * math.pi) - math.pi
-    return jax.nn.softmax(-0.5 * (diff / sigma) ** 2, -1)
-
-
 def expected_angle(logits, circular=False):
     """Decodes bin logits `[..., B]` to angles `[...]` (paper Eq. 2).
 
@@ -212,31 +199,6 @@ def chordal_mean(rotations, weights=None):
     return project_to_so3(total)
 
 
-def matrix_to_quaternion(r):
-    """Unit quaternion `(w, x, y, z)` with w >= 0 (Shepperd's method). `[..., 3, 3] -> [..., 4]`."""
-    tr = jnp.trace(r, axis1=-2, axis2=-1)
-    d = jnp.diagonal(r, axis1=-2, axis2=-1)
-    # 4 q_k^2 for k = w, x, y, z; pick the largest to divide by.
-    four_sq = jnp.stack([1 + tr, 1 + 2 * d[..., 0] - tr, 1 + 2 * d[..., 1] - tr,
-                         1 + 2 * d[..., 2] - tr], -1)
-    w = vee(r) * 2  # (R21 - R12, R02 - R20, R10 - R01)
-    sym = jnp.stack([r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0],
-                     r[..., 1, 2] + r[..., 2, 1]], -1)
-    cands = jnp.stack(
-        [
-            jnp.stack([four_sq[..., 0], w[..., 0], w[..., 1], w[..., 2]], -1),
-            jnp.stack([w[..., 0], four_sq[..., 1], sym[..., 0], sym[..., 1]], -1),
-            jnp.stack([w[..., 1], sym[..., 0], four_sq[..., 2], sym[..., 2]], -1),
-            jnp.stack([w[..., 2], sym[..., 1], sym[..., 2], four_sq[..., 3]], -1),
-        ],
-        -2,
-    )
-    k = jnp.argmax(four_sq, -1)
-    q = jnp.take_along_axis(cands, k[..., None, None], -2)[..., 0, :]
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    return q * jnp.where(q[..., :1] < 0, -1.0, 1.0)
-
-
 def quaternion_to_matrix(q):
     """Unit quaternion `(w, x, y, z)` `[..., 4]` -> rotation `[..., 3, 3]`."""
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
@@ -249,21 +211,6 @@ def quaternion_to_matrix(q):
         ],
         -2,
     )
-
-
-def quaternion_mean(rotations, weights=None):
-    """Markley's quaternion average: top eigenvector of `sum_i w_i q_i q_i^T`.
-
-    `[..., N, 3, 3] -> [..., 3, 3]`. Forward use only: the eigendecomposition's
-    gradient is undefined when the other three eigenvalues coincide (all
-    inputs equal). For gradients use `chordal_mean`.
-    """
-    q = matrix_to_quaternion(rotations)
-    if weights is not None:
-        q = q * jnp.sqrt(weights)[..., None]
-    a = jnp.swapaxes(q, -1, -2) @ q
-    _, vecs = jnp.linalg.eigh(a)
-    return quaternion_to_matrix(vecs[..., -1])
 
 
 def align_rotations(pred, gt):

@@ -83,14 +83,11 @@ def test_bins_centred_on_zero_and_decoding():
     np.testing.assert_array_equal(bins, np.clip(expected, 0, 359))
     # Sharp logits decode to the bin centre; a symmetric spread around -pi decodes
     # to ~0 with the plain expectation and to ~pi with the circular one.
-    logits = 50.0 * geometry.one_hot_bins(angles[:4])
+    logits = 50.0 * jax.nn.one_hot(bins[:4], 360)
     np.testing.assert_allclose(geometry.expected_angle(logits), centers[bins[:4]], atol=1e-4)
     wrap = jnp.zeros(360).at[0].set(20.0).at[359].set(20.0)
     assert abs(float(geometry.expected_angle(wrap))) < 1e-3
     assert abs(abs(float(geometry.expected_angle(wrap, circular=True))) - math.pi) < 1e-3
-    soft = geometry.soft_bins(jnp.array(0.5))
-    assert float(soft.sum()) == pytest.approx(1.0, abs=1e-5)
-    assert abs(float(soft @ geometry.bin_centers()) - 0.5) < 1e-3
 
 
 def test_projection_matches_scipy_nearest_rotation():
@@ -116,19 +113,13 @@ def test_projection_gradient_finite_on_identical_rotations():
     check_grads(geometry.project_to_so3, (m,), order=1, modes=("fwd", "rev"), atol=1e-2, rtol=1e-2)
 
 
-def test_means_match_scipy():
+def test_chordal_mean_near_scipy_mean():
     base = Rotation.random(1, random_state=9)
     noise = Rotation.from_rotvec(np.random.default_rng(10).normal(scale=0.2, size=(30, 3)))
     rots = (base * noise).as_matrix().astype(np.float32)
     ref = Rotation.from_matrix(rots).mean().as_matrix()  # scipy: Markley's quaternion mean
-    q = np.asarray(geometry.quaternion_mean(jnp.asarray(rots)))
-    np.testing.assert_allclose(q, ref, atol=1e-5)
     c = np.asarray(geometry.chordal_mean(jnp.asarray(rots)))
     assert np.degrees(Rotation.from_matrix(c.T @ ref).magnitude()) < 0.5
-    quats = np.asarray(geometry.matrix_to_quaternion(jnp.asarray(rots)))
-    ref_q = Rotation.from_matrix(rots).as_quat(scalar_first=True)
-    ref_q *= np.where(ref_q[:, :1] < 0, -1, 1)
-    np.testing.assert_allclose(quats, ref_q, atol=1e-5)
 
 
 def test_alignment_recovers_gauge_and_has_safe_gradient():

@@ -359,12 +359,6 @@ def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), see
     return out_dir
 
 
-def load_room_geometry(scan_dir):
-    """`(size [3], boxes [B, 2, 3])` from a generated scan's scene.json."""
-    meta = json.loads((pathlib.Path(scan_dir) / "scene.json").read_text())
-    return np.array(meta["size"]), np.array(meta["boxes"]).reshape(-1, 2, 3)
-
-
 def main(argv):
     del argv
     cfg = flags.FLAGS
