@@ -42,3 +42,21 @@ def emit(table, results, json_out=None):
     if json_out:
         with open(json_out, "w") as f:
             json.dump(results, f, indent=2)
+
+
+def cpu_name():
+    """The CPU model (`lscpu`, else /proc/cpuinfo), to quote beside measured speeds."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"

@@ -51,9 +51,7 @@ Prints the tables and a JSON document (also written to --json_out if given).
 import json
 import math
 import os
-import pathlib
 import statistics
-import subprocess
 import sys
 import time
 
@@ -297,23 +295,6 @@ def _run_worker(kind, **flag_values):
     return common.run_worker(__file__, kind, [f"--{k}={v}" for k, v in flag_values.items()])
 
 
-def _cpu_model():
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
-
-
 def _fmt(value, spec, width):
     return f"{'-':>{width}}" if value is None else f"{value:>{width}{spec}}"
 
@@ -394,7 +375,7 @@ def main(argv):
         raise app.UsageError("--steps needs one value, or one per --shapes entry")
     frameworks = ["jax", "torch"] if FLAGS.torch else ["jax"]
     wall_start = time.perf_counter()
-    results = dict(cpu=_cpu_model(), cores=os.cpu_count(),
+    results = dict(cpu=common.cpu_name(), cores=os.cpu_count(),
                    load_average_start=os.getloadavg()[0], warmup_steps=WARMUP_STEPS,
                    shapes={shape: _shape_info(shape) for shape in FLAGS.shapes}, rows=[])
     mm_start = _run_worker("matmul", matmul_n=FLAGS.matmul_n)
