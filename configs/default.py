@@ -28,6 +28,9 @@ def get_config():
     dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
     overlap_range, weight) (`earnet_jax.training.source_defaults()`); training draws
     from the train sources in proportion to their weights, and every test source gets its own table.
+
+    evals: the options of evaluate.py's setups (`earnet_jax/evaluators.py`), set
+    with `--config.evals.<key>=...`.
     """
     stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
                  schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0,
@@ -85,4 +88,34 @@ def get_config():
         coordinator_address="",  # "host:port" of process 0
         num_processes=0,
         process_id=-1,
+        evals=dict(
+            batch_size=1,  # image sets per forward pass (1: the paper's timing setting)
+            num_seeds=5,  # independent runs of the random-init (w/o CAI) variant
+            # Ablation rows of basic / lowoverlap / cross (names of evaluation.VARIANTS).
+            variants=("EAR-Net", "w/o confidence", "w/o CAI", "EAR-Net-l2", "EAR-Net-Cau",
+                      "EAR-Net-GM"),
+            classical_max_sets=20,  # sets per table for the SIFT baseline (0 none, -1 all)
+            classical_features=2000,  # SIFT keypoints per image
+            corruption_levels=(0, 2, 4, 6, 8, 10),  # outlier images k appended (corrupted)
+            # Corrupted: another dataset whose scans also supply outlier images ("" = only
+            # the config's own scans; needed for a single-scan dataset such as the 7-Scenes sample).
+            outlier_dataset="synthetic",
+            outlier_root="",
+            outlier_split="test",
+            sevenscenes_root="",  # cross-dataset roots ("" = skip that dataset)
+            dtu_root="",  # MVSNet layout
+            cross_sets_per_scan=20,  # sets sampled per cross-dataset scan (paper: 20 / 100)
+            cross_frame_step=1,  # keep every s-th frame of a cross-dataset scan
+            lowoverlap_range=(0.1, 0.2),  # pairwise overlap of the low-overlap sets
+            large_min_frames=3000,  # large: scans with more frames (paper: 3000)
+            large_frame_step=1,  # large: keep every s-th frame
+            large_max_scans=0,  # large: at most this many scans (0 = all)
+            large_classical=False,  # large: also the SIFT baseline on the view graph
+            frustum_every=5,  # large: draw every k-th camera in the frustum figure
+            max_sets=0,  # at most this many sets per table (0 = all)
+            seed=0,  # seed of the random-init variant
+            # pairs: a SuperGlue-format list and the folder its image names are relative to
+            pairs_file="",
+            pairs_root="",
+        ),
     ))

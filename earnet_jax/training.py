@@ -3,7 +3,9 @@
 `train_and_evaluate(config, workdir)` runs the stages named in
 `config.stages`, resuming from `workdir` where a previous run stopped, and
 ends with a test-set summary: identity prediction, the pretrained model with
-uniform-weight averaging, and the end-to-end model.
+uniform-weight averaging, and the end-to-end model. The periodic and final
+evaluations run on evaluate.py's engine (`evaluation.evaluate_sets`, sharded
+like training) and print with its table writer (`tables.markdown_table`).
 
 Stages:
   "pretrain"  encoder + PFA + rotation branch on image pairs, cross-entropy
@@ -33,9 +35,10 @@ import optax
 from jax.experimental import multihost_utils
 
 from earnet_jax import augment as augment_lib
-from earnet_jax import averaging, checkpointing, losses, metrics, run_dir
+from earnet_jax import checkpointing, evaluation, frames, losses, run_dir, tables
 from earnet_jax import model as model_lib
 from earnet_jax import sharding as sharding_lib
+from earnet_jax.averaging_options import CaraOptions
 from earnet_jax.data import make_sets, pipeline, prepare, synthetic
 
 PRETRAIN = "pretrain"
@@ -165,64 +168,15 @@ def make_train_step(model, tx, stage, mesh):
                    out_shardings=(replicated, replicated))
 
 
-def predict_rotations(model, averaging_kind, variables, images):
-    """Absolute rotations `[B, N, 3, 3]` and ok `[B]` of image sets `[B, N, H, W, 3]`.
-
-    averaging_kind "model": the model's own CARA (EAR-Net, or the ablation it
-    was trained with); "uniform": its relative rotations averaged by CARA with
-    all weights 1 (the pretrained model has no trained confidences).
-    """
-    if averaging_kind == "model":
-        out = model.apply(variables, images, train=False, use_averaging=True)
-        return out.rotations, out.ok
-    out = model.apply(variables, images, train=False, use_averaging=False)
-    result = averaging.cara(out.relative_rotations, out.confidences,
-                            num_iterations=model.num_iterations, weighting="uniform")
-    return result.rotations, result.ok
-
-
-def _eval_step(predict, variables, images, gt):
-    rotations, ok = predict(variables, images)
-    return metrics.rotation_errors_deg(rotations, gt), ok
-
-
-def make_eval_step(model, averaging_kind, mesh):
-    """Jitted `(variables, images, gt) -> (errors_deg [B, N], ok [B])`, or the identity
-    prediction when `model` is None."""
-    if model is None:
-        def predict(_, images):
-            b, n = images.shape[:2]
-            return jnp.broadcast_to(jnp.eye(3), (b, n, 3, 3)), jnp.ones((b,), bool)
-    else:
-        predict = partial(predict_rotations, model, averaging_kind)
-    batch = sharding_lib.batch_sharding(mesh)
-    return jax.jit(partial(_eval_step, predict),
-                   in_shardings=(sharding_lib.replicated_sharding(mesh), batch, batch),
-                   out_shardings=(batch, batch))
-
-
-def evaluate(eval_step, variables, batches, batch_size, mesh, max_batches=None):
-    """Errors of every set of `batches` (an iterable of local numpy batches, the last one
-    possibly short). Returns `metrics.ErrorAccumulator.summary()` (degrees).
-
-    Short batches are padded to `batch_size` (per process) so the step keeps
-    one shape; padded sets are dropped before accumulating.
-    """
-    acc = metrics.ErrorAccumulator()
-    for k, batch in enumerate(batches):
-        if max_batches is not None and k >= max_batches:
-            break
-        images, gt = np.asarray(batch["images"]), np.asarray(batch["rotations"])
-        valid = len(images)
-        if valid < batch_size:
-            pad = [(0, batch_size - valid)] + [(0, 0)] * (images.ndim - 1)
-            images = np.pad(images, pad, mode="edge")
-            gt = np.pad(gt, pad[:gt.ndim], mode="edge")
-        errors, ok = eval_step(variables, *sharding_lib.global_batch((images, gt), mesh))
-        errors, ok, valid = multihost_utils.process_allgather(
-            (errors, ok, np.arange(batch_size) < valid), tiled=True)
-        acc.add(np.asarray(errors)[valid], np.asarray(ok)[valid])
-    return acc.summary()
+def eval_methods(model_config):
+    """The rows training evaluates (`evaluation.Method`), by kind: "identity"; "uniform":
+    the model's relative rotations averaged by CARA with all weights 1 and no robust loss
+    (the pretrained model has no trained confidences); "model": the model's own CARA
+    (EAR-Net, or the ablation it was trained with)."""
+    return dict(identity=evaluation.IDENTITY,
+                uniform=evaluation.Method(CaraOptions.from_model_config(
+                    model_config, weighting="uniform", robust=None)),
+                model=evaluation.Method(CaraOptions.from_model_config(model_config)))
 
 
 class MetricWriter:
@@ -525,7 +479,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
             eval_due = config.eval_every_steps and step % config.eval_every_steps == 0
             if eval_due and step < num_steps:  # the final model is evaluated after training
                 summary = eval_fn({"params": state.params, "batch_stats": state.batch_stats})
-                _log(f"[{stage}] step {step} eval: {format_summary(summary)}")
+                _log(f"[{stage}] step {step} eval: {tables.format_summary(summary)}")
                 writer.write(stage, step, dict(eval=summary))
                 progress.rate(step)  # evaluation time is not training speed
             if stop.signum is not None:
@@ -542,21 +496,6 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
     checkpointing.export_variables(model_dir, final, config, step)
     _log(f"[{stage}] done: {step} steps, model exported to {model_dir}")
     return final
-
-
-def format_summary(summary):
-    return (f"mean {summary['mean']:.2f} deg, median {summary['median']:.2f} deg, "
-            f"Acc@10 {100 * summary['acc10']:.1f}%, NS/NT {summary['ns']}/{summary['nt']}")
-
-
-def summary_table(rows):
-    """Printable table of `[(name, summary dict)]`."""
-    header = f"{'test set':<32} {'mean':>8} {'median':>8} {'Acc@10':>8} {'NS/NT':>11}"
-    lines = [header, "-" * len(header)]
-    for name, s in rows:
-        lines.append(f"{name:<32} {s['mean']:>8.2f} {s['median']:>8.2f} "
-                     f"{100 * s['acc10']:>7.1f}% {str(s['ns']) + '/' + str(s['nt']):>11}")
-    return "\n".join(lines)
 
 
 def initial_variables(config, model, workdir):
@@ -579,11 +518,9 @@ def initial_variables(config, model, workdir):
 def classical_summary(config, workdir, source, name, max_sets):
     """SIFT + 5-point + IRLS baseline on the first `max_sets` sets of a test source, at
     the original resolution (`evaluation.evaluate_classical`)."""
-    from earnet_jax import evaluation  # pulls in matplotlib: only the SIFT row needs it
-
     index = make_sets.load_index(run_dir.sets_file(workdir, "test", name))
-    lookup = evaluation.FrameLookup.from_split(source["dataset"], source["root"],
-                                               source["split"], source["frame_range"])
+    lookup = frames.FrameLookup.from_split(source["dataset"], source["root"],
+                                           source["split"], source["frame_range"])
     table, _, _ = evaluation.evaluate_classical(index, lookup, max_sets=max_sets,
                                                 num_features=2000)
     return table.summary()
@@ -651,18 +588,17 @@ def train_and_evaluate(config, workdir):
     model = model_lib.build_model(config.model)
     eval_batch = sharding_lib.per_process_batch_size(config.eval_batch_size, mesh)
 
-    eval_steps = {}  # one jitted step per kind, reused by every evaluation
+    predictor = evaluation.Predictor(model, mesh)  # compiled once, reused by every evaluation
+    methods = eval_methods(config.model)
 
-    def run_eval(averaging_kind, variables, source=None, max_batches=None):
-        kind = averaging_kind if variables is not None else "identity"
-        if kind not in eval_steps:
-            eval_steps[kind] = make_eval_step(
-                model if variables is not None else None, averaging_kind, mesh)
-        step = eval_steps[kind]
+    def run_eval(kind, variables, source=None, max_batches=None):
+        """Summary of row kind `kind` (`eval_methods`) on a test source (default: the first)."""
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
-        return evaluate(step, variables, eval_dataset(config, workdir, eval_batch, source),
-                        eval_batch, mesh, max_batches)
+        accumulators, _ = evaluation.evaluate_sets(
+            predictor, variables, eval_dataset(config, workdir, eval_batch, source),
+            {kind: methods[kind]}, batch_size=eval_batch, max_batches=max_batches)
+        return accumulators[kind].summary()
 
     writer = MetricWriter(workdir)
     variables = None  # made only when needed: initialising traces the whole model
@@ -675,10 +611,10 @@ def train_and_evaluate(config, workdir):
         else:
             if variables is None:
                 variables = initial_variables(config, model, workdir)
-            averaging_kind = "uniform" if stage == PRETRAIN else "model"
+            eval_kind = "uniform" if stage == PRETRAIN else "model"
             variables = train_stage(
                 config, workdir, stage, model, variables, mesh, writer,
-                partial(run_eval, averaging_kind, max_batches=config.eval_num_batches))
+                partial(run_eval, eval_kind, max_batches=config.eval_num_batches))
         trained[stage] = variables
 
     if not config.final_eval:
@@ -687,9 +623,9 @@ def train_and_evaluate(config, workdir):
     pretrained = trained.get(PRETRAIN)
     if pretrained is None and config.init_from:
         pretrained = checkpointing.load_variables(config.init_from)
-    tables = {}
+    test_tables = {}
     for name, source in data_sources(config, workdir, "test"):
-        rows = [("identity", run_eval("uniform", None, name))]
+        rows = [("identity", run_eval("identity", None, name))]
         if pretrained is not None:
             rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained, name)))
         if E2E in trained:
@@ -699,14 +635,14 @@ def train_and_evaluate(config, workdir):
         if config.final_eval_classical_sets and jax.process_index() == 0:
             rows.append(("SIFT+5pt+IRLS (classical)", classical_summary(
                 config, workdir, source, name, config.final_eval_classical_sets)))
-        tables[name] = rows
-        frames = source["frame_range"]
-        frames = f", frames {frames[0]}-{frames[1]}" if frames else ""
-        _log(f"\ntest source '{name}' ({source['dataset']} {source['split']}{frames}):\n"
-             + summary_table(rows))
+        test_tables[name] = rows
+        frame_range = source["frame_range"]
+        frame_text = f", frames {frame_range[0]}-{frame_range[1]}" if frame_range else ""
+        _log(f"\ntest source '{name}' ({source['dataset']} {source['split']}{frame_text}):\n"
+             + tables.markdown_table(rows, tables.ACCURACY_COLUMNS))
         writer.write("test", 0, {f"{name}/{row}": s for row, s in rows})
     writer.close()
     if jax.process_index() == 0:
         run_dir.summary_file(workdir).write_text(json.dumps(
-            {name: dict(rows) for name, rows in tables.items()}, indent=2, default=float))
-    return tables
+            {name: dict(rows) for name, rows in test_tables.items()}, indent=2, default=float))
+    return test_tables

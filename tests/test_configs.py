@@ -9,7 +9,7 @@ import runpy
 import ml_collections
 import pytest
 
-from earnet_jax import training
+from earnet_jax import evaluation, training
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
 
@@ -47,3 +47,8 @@ def test_config_has_the_default_keys_and_no_training_import(path):
     for split in ("train", "test"):
         for name, entry in config.data[f"{split}_sources"].items():
             assert set(entry) <= set(training.source_defaults()), (split, name)
+
+
+def test_default_evaluates_every_variant():
+    default = runpy.run_path(str(CONFIGS / "default.py"))["get_config"]()
+    assert tuple(default.evals.variants) == tuple(evaluation.VARIANTS)

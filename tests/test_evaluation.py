@@ -1,6 +1,5 @@
 """Evaluation protocol and setups on a tiny checkpoint and tiny synthetic scans."""
 
-import dataclasses
 import importlib.util
 import json
 import os
@@ -14,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import evaluation, geometry, pairs, run_dir, training
+from earnet_jax import evaluation, evaluators, geometry, pairs, run_dir, tables, training
 from earnet_jax import model as model_lib
 from earnet_jax.data import synthetic
 
@@ -50,14 +49,22 @@ def checkpoint(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def context(checkpoint):
-    """One context for all setups, so that compiled functions are shared."""
-    options = evaluation.EvalOptions(num_seeds=2, classical_max_sets=1, corruption_levels=(0, 2))
-    return evaluation.make_context(checkpoint, checkpoint / "eval", options)
+def model(checkpoint):
+    """The checkpoint's `TrainedModel`; evaluators share its cached predictor."""
+    return evaluators.load_checkpoint(checkpoint)
 
 
-def _with(ctx, **options):
-    return dataclasses.replace(ctx, options=dataclasses.replace(ctx.options, **options))
+def _evaluator(model, setup, out=None, **evals):
+    """The evaluator of `setup` on the checkpoint's config, `config.evals` overridden;
+    writes into `out` (default: the checkpoint's eval folder)."""
+    config = evaluators.eval_config(model.run_config, model.run_config.evals)
+    config.evals.update(dict(num_seeds=2, classical_max_sets=1, corruption_levels=(0, 2)),
+                        **evals)
+    return evaluators.make(setup, config, out or model.workdir / "eval", model.workdir)
+
+
+def _run(model, setup, **evals):
+    return _evaluator(model, setup, **evals).run(model.config, model.variables)
 
 
 def _check_written(directory, names=("results.json", "results.md")):
@@ -75,9 +82,10 @@ def test_locate_model(checkpoint):
         run_dir.locate_model(checkpoint / "data")
 
 
-def test_basic_setup(context):
-    results = evaluation.run_basic(context)
-    written = _check_written(context.out_dir / "basic",
+def test_basic_setup(model):
+    results = _run(model, "basic")
+    out = model.workdir / "eval"
+    written = _check_written(out / "basic",
                              ("results.json", "results.md", "error_vs_confidence.png",
                               "set_matrices.png"))
     rows = written["rows"]
@@ -97,22 +105,21 @@ def test_basic_setup(context):
     assert rows["EAR-Net-l2"]["mean"] == pytest.approx(rows["w/o confidence"]["mean"], abs=1e-3)
     assert rows[evaluation.CLASSICAL_NAME]["nt"] == 1
     assert sum(written["confidence_bins"]["count"]) == written["num_sets"] * 6
-    md = (context.out_dir / "basic" / "results.md").read_text()
+    md = (out / "basic" / "results.md").read_text()
     assert "| EAR-Net |" in md and "NS/NT" in md and "Averaging (s)" in md
 
 
-def test_lowoverlap_setup(context):
-    results = evaluation.run_lowoverlap(_with(context, classical_max_sets=0,
-                                              variants=("EAR-Net",)))
-    written = _check_written(context.out_dir / "lowoverlap")
+def test_lowoverlap_setup(model):
+    results = _run(model, "lowoverlap", classical_max_sets=0, variants=("EAR-Net",))
+    written = _check_written(model.workdir / "eval" / "lowoverlap")
     assert written["overlap_range"] == [0.1, 0.2]
     assert written["rows"]["EAR-Net"]["nt"] == results["num_sets"]
 
 
-def test_corrupted_setup(context):
-    evaluation.run_corrupted(context)
-    written = _check_written(context.out_dir / "corrupted", ("results.json", "results.md",
-                                                             "curve.png"))
+def test_corrupted_setup(model):
+    _run(model, "corrupted")
+    out = model.workdir / "eval"
+    written = _check_written(out / "corrupted", ("results.json", "results.md", "curve.png"))
     assert written["levels"] == [0, 2]
     curves = written["curves"]
     assert set(curves) == {*evaluation.CORRUPTION_VARIANTS, evaluation.IDENTITY_NAME,
@@ -121,29 +128,45 @@ def test_corrupted_setup(context):
     assert len({c["mean"] for c in curves[evaluation.IDENTITY_NAME]}) == 1
     nts = {c["nt"] for name in evaluation.CORRUPTION_VARIANTS for c in curves[name]}
     assert len(nts) == 1 and nts.pop() > 0  # the same sets at every level
-    assert (context.out_dir / "corrupted" / "k2" / "set_matrices.png").is_file()
+    assert (out / "corrupted" / "k2" / "set_matrices.png").is_file()
 
 
-def test_cross_setup(context, seven_scenes_root):
-    ctx = _with(context, sevenscenes_root=str(seven_scenes_root), cross_sets_per_scan=2,
-                cross_frame_step=10, variants=("EAR-Net", "w/o confidence"))
-    evaluation.run_cross(ctx)
-    written = _check_written(context.out_dir / "cross")
+def test_cross_setup(model, seven_scenes_root):
+    _run(model, "cross", sevenscenes_root=str(seven_scenes_root), cross_sets_per_scan=2,
+         cross_frame_step=10, variants=("EAR-Net", "w/o confidence"))
+    out = model.workdir / "eval"
+    written = _check_written(out / "cross")
     rows = written["datasets"]["7scenes"]["rows"]
     assert rows["EAR-Net"]["nt"] == rows[evaluation.IDENTITY_NAME]["nt"] == 2
     classical_row = rows[evaluation.CLASSICAL_NAME]
     assert classical_row["nt"] == 1 and classical_row["total_pairs"] == 6
-    assert (context.out_dir / "cross" / "7scenes" / "set_matrices.png").is_file()
+    assert (out / "cross" / "7scenes" / "set_matrices.png").is_file()
 
 
 class _FixedOutputs:
     """Stands in for the network: returns fixed relative rotations and confidences."""
 
-    num_iterations = 3
-
     def apply(self, variables, images, train, use_averaging):
         del images, train, use_averaging
         return model_lib.ModelOutput(None, variables["rel"], variables["conf"], None, None)
+
+
+def _fixed_output_tables(rel, conf, batch, variants):
+    """The engine's tables of `variants` (T = 3) on one batch, the network replaced by
+    relative rotations `[B, P, 3, 3]` and confidences `[B, P]`."""
+    model_config = model_lib.default_model_config()
+    model_config.num_iterations = 3
+    methods = {v: evaluation.variant_method(v, model_config) for v in variants}
+    tables, _ = evaluation.evaluate_sets(evaluation.Predictor(_FixedOutputs()),
+                                         dict(rel=rel, conf=conf), [batch], methods)
+    return tables
+
+
+def _identity_summary(index, **kwargs):
+    """The engine's identity row on the sets of an index dict (rotations, outlier)."""
+    tables, _ = evaluation.evaluate_sets(evaluation.Predictor(None), None, [index],
+                                         {"identity": evaluation.IDENTITY}, **kwargs)
+    return tables["identity"].summary()
 
 
 def test_disconnected_set_counts_as_failed():
@@ -152,11 +175,9 @@ def test_disconnected_set_counts_as_failed():
     i, j = pairs.pair_indices(SET_SIZE)
     rel = geometry.relative_rotations(gt, i, j)
     conf = jnp.full((2, len(i)), 0.9).at[1].set(jnp.where((i == 3) | (j == 3), 0.0, 0.9))
-    runner = evaluation.ModelRunner(_FixedOutputs(), dict(rel=rel, conf=conf), 3)
     batch = dict(images=np.zeros((2, SET_SIZE, 8, 8, 3), np.float32), rotations=np.asarray(gt))
-    tables, _ = evaluation.evaluate_model(runner, [batch], ("EAR-Net", "w/o confidence"),
-                                          num_seeds=1)
-    full, uniform = tables["EAR-Net"].summary(), tables["w/o confidence"].summary()
+    rows = _fixed_output_tables(rel, conf, batch, ("EAR-Net", "w/o confidence"))
+    full, uniform = rows["EAR-Net"].summary(), rows["w/o confidence"].summary()
     assert (full["ns"], full["nt"]) == (1, 2)
     assert (uniform["ns"], uniform["nt"]) == (2, 2)
     assert full["mean"] < 1e-2  # exact relative rotations: the surviving set is exact
@@ -173,9 +194,8 @@ def test_appended_outliers_are_not_scored():
     batch = dict(images=np.zeros((1, n, 8, 8, 3), np.float32),
                  rotations=np.asarray(gt.at[:, SET_SIZE:].set(other_world)),
                  outlier=np.arange(n)[None] >= SET_SIZE)
-    runner = evaluation.ModelRunner(_FixedOutputs(), dict(rel=rel, conf=conf), 3)
-    tables, _ = evaluation.evaluate_model(runner, [batch], ("w/o confidence",), num_seeds=1)
-    summary = tables["w/o confidence"].summary()
+    rows = _fixed_output_tables(rel, conf, batch, ("w/o confidence",))
+    summary = rows["w/o confidence"].summary()
     assert summary["ns"] == 1 and summary["mean"] < 1e-2
 
 
@@ -185,7 +205,7 @@ def test_identity_row_matches_closed_forms():
     gt2 = Rotation.random(6, random_state=0).as_matrix().reshape(3, 2, 3, 3)
     half = np.degrees(Rotation.from_matrix(gt2[:, 0] @ np.swapaxes(gt2[:, 1], -1, -2))
                       .magnitude()) / 2
-    summary = evaluation.evaluate_identity(dict(rotations=gt2)).summary()
+    summary = _identity_summary(dict(rotations=gt2))
     assert (summary["ns"], summary["nt"]) == (3, 3)
     assert summary["mean"] == pytest.approx(half.mean(), abs=1e-3)
     assert summary["median"] == pytest.approx(np.median(half), abs=1e-3)
@@ -198,9 +218,9 @@ def test_identity_row_matches_closed_forms():
     other = Rotation.random(2, random_state=2).as_matrix()
     index = dict(rotations=np.stack([np.concatenate([gt5.as_matrix(), other])] * 2),
                  outlier=np.stack([np.arange(7) >= 5] * 2))
-    summary = evaluation.evaluate_identity(index, max_sets=1).summary()
+    summary = _identity_summary(index, max_sets=1)
     assert summary["nt"] == 1 and summary["mean"] == pytest.approx(errors.mean(), abs=1e-3)
-    summary = evaluation.evaluate_identity(index, num_images=3).summary()
+    summary = _identity_summary(index, num_images=3)
     assert summary["nt"] == 2
     expected = np.degrees((gt5[:3].mean().inv() * gt5[:3]).magnitude())
     assert summary["mean"] == pytest.approx(expected.mean(), abs=1e-3)
@@ -209,10 +229,10 @@ def test_identity_row_matches_closed_forms():
 def test_markdown_table_formats_rows():
     row = dict(mean=4.031, median=2.06, acc10=0.9418, ns=1485, nt=1485, model_s=0.072,
                averaging_s=0.004, total_s=0.076)
-    md = evaluation.markdown_table([("EAR-Net", row)])
+    md = tables.markdown_table([("EAR-Net", row)])
     assert "| EAR-Net | 4.03 | 2.06 | 94.18 | 1485/1485 | 0.0720 | 0.0040 | 0.0760 |" in md
-    md = evaluation.markdown_table([("identity", dict(row, auc5=0.1946, model_s=None))],
-                                   ("acc10", "auc5", "model_s"))
+    md = tables.markdown_table([("identity", dict(row, auc5=0.1946, model_s=None))],
+                               ("acc10", "auc5", "model_s"))
     assert "AUC@5 (%)" in md and "| identity | 94.18 | 19.46 | - |" in md
 
 
@@ -241,7 +261,7 @@ def test_large_setup_memory_does_not_grow(checkpoint, tmp_path):
         out = tmp_path / f"eval_{frames}"
         cmd = [sys.executable, str(REPO / "evaluate.py"), "--checkpoint", str(checkpoint),
                "--config", str(_large_config(tmp_path, checkpoint, data, frames)),
-               "--setup", "large", "--out", str(out), "--large_min_frames", "30"]
+               "--setup", "large", "--out", str(out), "--config.evals.large_min_frames=30"]
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
                               env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -257,3 +277,43 @@ def test_large_setup_memory_does_not_grow(checkpoint, tmp_path):
         peaks[frames] = row["peak_rss_mb"]
     # 4x the frames: the peak may move by noise, not by the frame count.
     assert peaks[160] < 1.25 * peaks[40] + 64, peaks
+
+
+def test_several_checkpoints_in_one_table(model, checkpoint, tmp_path):
+    """evaluate.py with two --checkpoint: one basic table, a row per checkpoint named by the
+    averaging it was trained with, each equal to that checkpoint's own evaluation (a
+    Geman-McClure model's row is the confidence model's EAR-Net-GM variant: the model's
+    own CARA options); the --config.evals overrides reach the evaluator."""
+    gm_config = model.config.copy_and_resolve_references()
+    gm_config.update(weighting="uniform", robust="gm")
+    gm_dir = tmp_path / "gm"
+    run_dir.save_model(gm_dir, model.variables, gm_config)
+    out = tmp_path / "eval"
+    overrides = ["--config.evals.variants=('EAR-Net',)", "--config.evals.max_sets=2",
+                 "--config.evals.classical_max_sets=0"]
+    cmd = [sys.executable, str(REPO / "evaluate.py"), "--checkpoint", str(checkpoint),
+           "--checkpoint", str(gm_dir), "--out", str(out), *overrides]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = _check_written(out / "basic")["rows"]
+    assert list(rows) == ["EAR-Net", "EAR-Net-gm", evaluation.IDENTITY_NAME]
+    assert "| EAR-Net-gm |" in proc.stdout
+    assert rows[evaluation.IDENTITY_NAME]["nt"] == 2  # evals.max_sets
+    keys = ("mean", "median", "acc10", "ns", "nt")
+    for path, name in ((checkpoint, "EAR-Net"), (gm_dir, "EAR-Net-gm")):
+        single = evaluators.load_checkpoint(path)
+        assert single.name == name
+        variants = ("EAR-Net", "EAR-Net-GM")
+        result = _evaluator(model, "basic", tmp_path / name, variants=variants, max_sets=2,
+                            classical_max_sets=0).run(single.config, single.variables)
+        for key in keys:
+            assert rows[name][key] == pytest.approx(result["rows"]["EAR-Net"][key], abs=1e-5)
+        if name == "EAR-Net":
+            for key in keys:
+                assert rows["EAR-Net-gm"][key] == pytest.approx(
+                    result["rows"]["EAR-Net-GM"][key], abs=1e-5)
+    renamed = evaluators.name_models([model, model])
+    assert [m.name for m in renamed] == [f"EAR-Net ({checkpoint})"] * 2
+    cmd = [*cmd[:6], "--setup", "corrupted"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "takes one --checkpoint" in proc.stderr

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import checkpointing, evaluation, pair_protocol
+from earnet_jax import checkpointing, evaluation, evaluators, pair_protocol
 from earnet_jax import model as model_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -181,8 +181,9 @@ def test_pairs_setup_cli(pairs_case, checkpoint, tmp_path):
     pairs_file, root, gts = pairs_case
     out = tmp_path / "eval"
     cmd = [sys.executable, str(REPO / "evaluate.py"), "--checkpoint", str(checkpoint),
-           "--setup", "pairs", "--pairs_file", str(pairs_file), "--pairs_root", str(root),
-           "--classical_features", "1000", "--out", str(out)]
+           "--setup", "pairs", f"--config.evals.pairs_file={pairs_file}",
+           f"--config.evals.pairs_root={root}", "--config.evals.classical_features=1000",
+           "--out", str(out)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| identity |" in proc.stdout and "AUC@20 (%)" in proc.stdout
@@ -196,7 +197,7 @@ def test_pairs_setup_cli(pairs_case, checkpoint, tmp_path):
     assert "missing image" in skipped[nt + 3] and "non-finite" in skipped[nt + 4]
 
     rows, records = written["rows"], written["pairs"]
-    names = (evaluation.PAIR_MODEL_NAME, evaluation.PAIR_CLASSICAL_NAME, evaluation.IDENTITY_NAME)
+    names = (evaluators.PAIR_MODEL_NAME, evaluators.PAIR_CLASSICAL_NAME, evaluation.IDENTITY_NAME)
     assert list(rows) == list(names)
     assert all(rows[n]["nt"] == nt for n in names)
     errors = {n: np.array([np.inf if r["errors_deg"][n] is None else r["errors_deg"][n]
@@ -216,12 +217,12 @@ def test_pairs_setup_cli(pairs_case, checkpoint, tmp_path):
         for n in names:
             assert errors[n][len(FRAME_PAIRS) + k] == pytest.approx(errors[n][twin], abs=1e-3)
 
-    sift = rows[evaluation.PAIR_CLASSICAL_NAME]
+    sift = rows[evaluators.PAIR_CLASSICAL_NAME]
     assert sift["median"] < 3.0  # slow-motion frames: SIFT is accurate
     for n in names:
         for t in (5, 10, 20):
             assert rows[n][f"auc{t}"] == pytest.approx(_brute_force_auc(errors[n], t), abs=1e-6)
             assert rows[n][f"acc{t}"] == pytest.approx(np.mean(errors[n] < t))
-    model = rows[evaluation.PAIR_MODEL_NAME]
-    assert np.all(np.isfinite(errors[evaluation.PAIR_MODEL_NAME]))
+    model = rows[evaluators.PAIR_MODEL_NAME]
+    assert np.all(np.isfinite(errors[evaluators.PAIR_MODEL_NAME]))
     assert model["ns"] == nt and 0 <= model["mean"] <= 180 and model["time_s"] > 0

@@ -23,7 +23,7 @@ import pytest
 from absl import flags
 from jax.sharding import Mesh
 
-from earnet_jax import averaging, checkpointing, geometry, sharding, training
+from earnet_jax import averaging, checkpointing, evaluation, geometry, sharding, training
 from earnet_jax import model as model_lib
 from earnet_jax.data import pipeline
 
@@ -173,14 +173,18 @@ def overfit_check(root, workdir):
     tx = training.make_optimizer(config.e2e, config.e2e.num_steps)
     state = sharding.replicate(training.init_state(variables, tx, 0), mesh)
     step = training.make_train_step(model, tx, training.E2E, mesh)
-    batch = sharding.global_batch({k: batch[k] for k in ("images", "rotations")}, mesh)
+    host_batch = {k: batch[k] for k in ("images", "rotations")}
+    batch = sharding.global_batch(host_batch, mesh)
     for _ in range(120):
         state, _ = step(state, batch)
-    errors, ok = training.make_eval_step(model, "model", mesh)(
-        {"params": state.params, "batch_stats": state.batch_stats}, batch["images"],
-        batch["rotations"])
-    assert np.all(ok)
-    assert float(np.mean(errors)) < 2.0, np.asarray(errors)
+    # Scored by the evaluation engine with the model's own averaging, as training does.
+    tables, _ = evaluation.evaluate_sets(
+        evaluation.Predictor(model, mesh), {"params": state.params,
+                                            "batch_stats": state.batch_stats},
+        [host_batch], {"model": training.eval_methods(config.model)["model"]}, batch_size=4)
+    summary = tables["model"].summary()
+    assert summary["ns"] == summary["nt"] == 4
+    assert summary["mean"] < 2.0, summary
 
 
 def test_tiny_model_overfits_four_sets(tmp_path, tiny_dataset_root, subprocess_env):
