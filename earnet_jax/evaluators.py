@@ -474,8 +474,7 @@ class PairsEvaluator(Evaluator):
             raise ValueError("pairs setup needs evals.pairs_file and evals.pairs_root")
         pairs_list = pair_protocol.read_pairs(ev.pairs_file)
         methods = {
-            PAIR_MODEL_NAME: pair_protocol.model_method(
-                variables, ml_collections.ConfigDict(dict(model=model_config))),
+            PAIR_MODEL_NAME: pair_protocol.model_method(variables, model_config),
             PAIR_CLASSICAL_NAME: pair_protocol.sift_method(ev.classical_features),
             evaluation.IDENTITY_NAME: pair_protocol.identity_method,
         }

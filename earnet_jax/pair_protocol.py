@@ -32,7 +32,6 @@ import time
 
 import cv2
 import jax
-import ml_collections
 import numpy as np
 
 from earnet_jax import classical
@@ -155,20 +154,6 @@ def load_pair(pair, root):
 # ----------------------------------------------------------------------------- methods
 
 
-def checkpoint_input_size(config):
-    """`(H, W)` the network was trained at, from a checkpoint's run config:
-    `config.model.image_size`, else (a model that did not record its size)
-    `config.data.image_size` (an int is square)."""
-    size = config.model.get("image_size")
-    if size is None:
-        data = config.get("data")
-        if data is None or data.get("image_size") is None:
-            raise ValueError("the checkpoint's config has neither model.image_size nor "
-                             "data.image_size")
-        size = data.image_size
-    return (size, size) if isinstance(size, int) else tuple(size)
-
-
 def resize_for_model(images, size_hw, keep_aspect_ratio=False):
     """uint8 images `[H_k, W_k, 3]` -> uint8 `[len(images), H, W, 3]` at the model's size,
     as the training data was prepared (`data.prepare.resize_image`).
@@ -180,18 +165,15 @@ def resize_for_model(images, size_hw, keep_aspect_ratio=False):
                      for image in images])
 
 
-def model_method(variables, config):
+def model_method(variables, model_config):
     """The network's `R_01` (entry (0, 1) of `inference.make_predict_fn`'s relative
-    rotations) on the pair resized to `checkpoint_input_size(config)`. Compiles once
-    here, so that per-pair times exclude compilation."""
+    rotations) on the pair resized to the model's `image_size` (a model config
+    normalised by `run_dir.model_config_from`). Compiles once here, so that per-pair
+    times exclude compilation."""
     from earnet_jax import inference  # imports the model; keep this module light
 
-    size = checkpoint_input_size(config)
-    keep_aspect_ratio = bool(config.model.get("keep_aspect_ratio", False))
-    # The predictor resizes to its config's image_size (an identity here); a checkpoint
-    # whose model did not record its size must not get the default one.
-    model_config = ml_collections.ConfigDict(dict(
-        config.model.to_dict(), image_size=size, keep_aspect_ratio=keep_aspect_ratio))
+    size = prepare.image_hw(model_config.image_size)
+    keep_aspect_ratio = bool(model_config.keep_aspect_ratio)
     predict = inference.make_predict_fn(variables, model_config)
     jax.block_until_ready(predict(np.zeros((1, 2, *size, 3), np.uint8)))
 

@@ -146,30 +146,6 @@ def _normalize(module, images):
     return (images.float() / module.pixel_divisor - module.pixel_mean) / module.pixel_std
 
 
-class TorchEfficientNetLite0(nn.Module):
-    """The full EfficientNet-Lite0 ImageNet classifier; its state_dict keys are the
-    EfficientNet-PyTorch ones, so the package's weights load with `strict=True`."""
-
-    def __init__(self, num_classes=1000):
-        super().__init__()
-        num_blocks = len(efficientnet.LITE0_BLOCKS)
-        _add_lite0_encoder(self, num_blocks)
-        width = efficientnet.LITE0_BLOCKS[-1][-1]
-        self._conv_head = SameConv2d(width, efficientnet.HEAD_WIDTH, 1)
-        self._bn1 = _lite0_batch_norm(efficientnet.HEAD_WIDTH)
-        self._fc = nn.Linear(efficientnet.HEAD_WIDTH, num_classes)
-        _register_normalization(self, "efficientnet_lite0")
-
-    def features(self, images):
-        """RGB images `[M, 3, H, W]` in [0, 255] -> `[M, 320, ceil(H/32), ceil(W/32)]`."""
-        return _lite0_features(self, _normalize(self, images))
-
-    def forward(self, images):
-        """RGB images `[M, 3, H, W]` in [0, 255] -> logits `[M, num_classes]`."""
-        x = F.relu6(self._bn1(self._conv_head(self.features(images))))
-        return self._fc(x.mean((2, 3)))
-
-
 def _euler_to_matrix(angles):
     """`(yaw, pitch, roll)` `[..., 3]` -> `Rz Ry Rx` `[..., 3, 3]` (as geometry.euler_to_matrix)."""
     cy, cp, cr = (torch.cos(angles[..., i]) for i in range(3))

@@ -12,6 +12,32 @@ torch = pytest.importorskip("torch")
 from earnet_jax import convert, efficientnet, run_dir, torch_model  # noqa: E402
 from earnet_jax import model as model_lib  # noqa: E402
 
+
+class TorchEfficientNetLite0(torch.nn.Module):
+    """The full EfficientNet-Lite0 ImageNet classifier from torch_model's encoder parts;
+    its state_dict keys are the EfficientNet-PyTorch ones, so the package's weights load
+    with `strict=True`."""
+
+    def __init__(self, num_classes=1000):
+        super().__init__()
+        num_blocks = len(efficientnet.LITE0_BLOCKS)
+        torch_model._add_lite0_encoder(self, num_blocks)
+        width = efficientnet.LITE0_BLOCKS[-1][-1]
+        self._conv_head = torch_model.SameConv2d(width, efficientnet.HEAD_WIDTH, 1)
+        self._bn1 = torch_model._lite0_batch_norm(efficientnet.HEAD_WIDTH)
+        self._fc = torch.nn.Linear(efficientnet.HEAD_WIDTH, num_classes)
+        torch_model._register_normalization(self, "efficientnet_lite0")
+
+    def features(self, images):
+        """RGB images `[M, 3, H, W]` in [0, 255] -> `[M, 320, ceil(H/32), ceil(W/32)]`."""
+        return torch_model._lite0_features(self, torch_model._normalize(self, images))
+
+    def forward(self, images):
+        """RGB images `[M, 3, H, W]` in [0, 255] -> logits `[M, num_classes]`."""
+        x = torch.nn.functional.relu6(self._bn1(self._conv_head(self.features(images))))
+        return self._fc(x.mean((2, 3)))
+
+
 # Non-square, not multiples of 32: stride-2 layers see odd sizes (asymmetric SAME padding).
 SIZE = (120, 160)
 N = 3
@@ -52,7 +78,7 @@ def _randomise_torch(module, seed):
 @pytest.fixture(scope="module")
 def classifier():
     """(randomised TorchEfficientNetLite0 in eval mode, its state_dict imported to Flax)."""
-    module = _randomise_torch(torch_model.TorchEfficientNetLite0(), 0)
+    module = _randomise_torch(TorchEfficientNetLite0(), 0)
     variables = efficientnet.efficientnet_lite0_to_encoder(
         module.state_dict(), num_blocks=16, include_head=True)
     return module, variables
@@ -182,7 +208,7 @@ def test_earnet_state_dict_has_efficientnet_pytorch_keys(earnet):
 def test_load_pretrained_encoder_from_path(earnet, tmp_path):
     _, variables, _, _ = earnet
     pth = tmp_path / "lite0.pth"
-    state = _randomise_torch(torch_model.TorchEfficientNetLite0(), 5).state_dict()
+    state = _randomise_torch(TorchEfficientNetLite0(), 5).state_dict()
     torch.save(state, pth)
     out = torch_model.load_pretrained_encoder(str(pth), variables, "efficientnet_lite0")
     np.testing.assert_array_equal(out["batch_stats"]["encoder"]["blocks_7"]["bn1"]["var"],
@@ -209,7 +235,7 @@ def test_convert_exports_and_imports_lite0(earnet, tmp_path):
     for key, value in reference.items():
         torch.testing.assert_close(state[key], value, rtol=0, atol=0)
     pth = tmp_path / "lite0.pth"
-    weights = _randomise_torch(torch_model.TorchEfficientNetLite0(), 6).state_dict()
+    weights = _randomise_torch(TorchEfficientNetLite0(), 6).state_dict()
     torch.save(weights, pth)
     convert.import_encoder_weights(pth, tmp_path / "model", tmp_path / "imported")
     loaded_cfg, loaded = run_dir.load_model(tmp_path / "imported")
@@ -252,7 +278,7 @@ def test_imagenet_weights_classify_cat_and_espresso(imagenet_state_dict, photos)
 
 
 def test_imagenet_weights_load_strictly_into_torch_classifier(imagenet_state_dict, photos):
-    module = torch_model.TorchEfficientNetLite0()
+    module = TorchEfficientNetLite0()
     module.load_state_dict(imagenet_state_dict, strict=True)
     with torch.no_grad():
         logits = module.eval()(_nchw(photos)).numpy()

@@ -117,17 +117,6 @@ def checkpoint(tmp_path_factory):
     return directory
 
 
-def test_checkpoint_input_size():
-    def config(**parts):
-        return ml_collections.ConfigDict(dict(dict(model={}, data={}), **parts))
-
-    assert pair_protocol.checkpoint_input_size(config(data=dict(image_size=96))) == (96, 96)
-    assert pair_protocol.checkpoint_input_size(
-        config(model=dict(image_size=[64, 80]), data=dict(image_size=96))) == (64, 80)
-    with pytest.raises(ValueError, match="image_size"):
-        pair_protocol.checkpoint_input_size(config())
-
-
 def test_rotate_view_matches_np_rot90():
     """A 3D point's pixel, marked in an image and turned by np.rot90, lands where K' P X
     projects, for every turn (non-square image, fx != fy, off-centre principal point)."""
