@@ -25,11 +25,14 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from earnet_jax import evaluators, run_dir
+from earnet_jax import config_cli, evaluators, run_dir
 
 _DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parent / "configs" / "default.py"
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", str(_DEFAULT_CONFIG), "Config file: data keys and evaluation options (evals).")
+try:  # a default config file is loaded, overrides and all, as the flag is defined
+    _CONFIG = config_flags.DEFINE_config_file(
+        "config", str(_DEFAULT_CONFIG), "Config file: data keys and evaluation options (evals).")
+except (AttributeError, KeyError):  # an override of a key the config lacks
+    sys.exit(config_cli.unknown_overrides_message(sys.argv, _DEFAULT_CONFIG))
 _CHECKPOINT = flags.DEFINE_multi_string(
     "checkpoint", None, "Workdir, exported model dir or checkpoint dir (repeatable).",
     required=True)
@@ -70,4 +73,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=config_cli.flags_parser(_DEFAULT_CONFIG))

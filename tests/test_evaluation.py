@@ -317,3 +317,14 @@ def test_several_checkpoints_in_one_table(model, checkpoint, tmp_path):
     cmd = [*cmd[:6], "--setup", "corrupted"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "takes one --checkpoint" in proc.stderr
+
+
+def test_unknown_evals_key_is_rejected_with_valid_keys(tmp_path):
+    """Before any checkpoint is read, a misspelt --config.evals key exits naming the valid
+    keys (from configs/default.py, the config evaluate.py uses by default)."""
+    cmd = [sys.executable, str(REPO / "evaluate.py"), "--checkpoint", str(tmp_path / "none"),
+           "--config.evals.max_set=3"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "unknown config key(s): evals.max_set" in proc.stderr
+    assert "evals.max_sets" in proc.stderr and "evals.pairs_root" in proc.stderr
