@@ -69,6 +69,9 @@ flags.DEFINE_bool("torch", True, "Also time the PyTorch module.")
 flags.DEFINE_integer("matmul_n", 2048, "Size of the square float32 matmul giving the machine's "
                      "rate.")
 flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
+flags.DEFINE_string("profile_dir", None, "Also record one JAX train step per (stage, shapes) "
+                    "with jax.profiler into DIR/<shapes>_<stage> (open with TensorBoard / "
+                    "XProf).")
 flags.DEFINE_enum("worker", None, ["jax", "torch", "matmul"], "Internal: run one measurement.")
 flags.DEFINE_string("shape", "synthetic", "Internal: shape preset of a worker.")
 flags.DEFINE_string("stage", "pretrain", "Internal: stage of a worker.")
@@ -183,6 +186,11 @@ def jax_worker(shape, stage, steps):
         jax.block_until_ready(holder)
 
     result["step_times"] = _times(train_step, WARMUP_STEPS, steps)
+    if FLAGS.profile_dir:  # after the timings, so that tracing does not slow them
+        trace_dir = os.path.join(FLAGS.profile_dir, f"{shape}_{stage}")
+        with jax.profiler.trace(trace_dir):
+            train_step()
+        result["profile"] = trace_dir
     result["loss"] = float(holder[1]["loss"])
     result["finite"] = bool(holder[1]["finite"])
     if stage == training.E2E:
@@ -385,8 +393,10 @@ def main(argv):
         for stage in FLAGS.stages:
             for framework in frameworks:
                 start = time.perf_counter()
+                extra = (dict(profile_dir=FLAGS.profile_dir)
+                         if FLAGS.profile_dir and framework == "jax" else {})
                 worker = _run_worker(framework, shape=shape, stage=stage,
-                                     worker_steps=shape_steps)
+                                     worker_steps=shape_steps, **extra)
                 worker["worker_wall_s"] = time.perf_counter() - start
                 results["rows"].append(_row(framework, stage, shape, info, shape_steps, worker))
                 print(f"done {framework} {stage} {shape} ({worker['worker_wall_s']:.0f} s)",
