@@ -23,6 +23,8 @@ import numpy as np
 from absl import app, flags
 from jax import lax
 
+import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
+
 flags.DEFINE_integer("pairs", 42, "PFA batch: image pairs (2 sets of 7 give 42).")
 flags.DEFINE_integer("images", 56, "Encoder batch: images (8 sets of 7).")
 flags.DEFINE_integer("reps", 3, "Timed rounds per variant.")
