@@ -7,6 +7,7 @@ import resource
 import runpy
 import subprocess
 import sys
+import time
 
 # Benchmarks run as scripts (sys.path[0] is benchmarks/): the checkout's root makes its
 # configs (which import their base from `configs`) and, uninstalled, earnet_jax importable.
@@ -60,3 +61,21 @@ def cpu_name():
     except OSError:
         pass
     return "unknown"
+
+
+def call_times(fn, warmup, calls, max_seconds=None):
+    """Seconds of each of `calls` calls of `fn()` (which must block until done) after
+    `warmup` untimed ones; with `max_seconds`, stops once that much timed time has passed
+    (after at least 2 calls)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    start_all = time.perf_counter()
+    while len(times) < max(calls, 1):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+        if (max_seconds is not None and len(times) >= 2
+                and time.perf_counter() - start_all > max_seconds):
+            break
+    return times

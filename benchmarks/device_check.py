@@ -119,22 +119,6 @@ def _counts():
     return (1, 3) if FLAGS.quick else (FLAGS.warmup, FLAGS.iters)
 
 
-def _times(fn, warmup, iters, max_seconds):
-    """Seconds of up to `iters` calls of `fn()` (each blocking) after `warmup` untimed calls;
-    stops once `max_seconds` of timed calls have passed (at least 2 calls)."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    start_all = time.perf_counter()
-    while len(times) < max(iters, 1):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-        if len(times) >= 2 and time.perf_counter() - start_all > max_seconds:
-            break
-    return times
-
-
 def _scaled(value):
     return max(1, int(round(value * FLAGS.width_scale)))
 
@@ -248,7 +232,7 @@ def infer_worker(batch, dtype):
         last[0] = jax.block_until_ready(compiled(variables, images))
 
     warmup, iters = _counts()
-    result["times"] = _times(call, warmup, iters, FLAGS.max_seconds)
+    result["times"] = common.call_times(call, warmup, iters, FLAGS.max_seconds)
     rotations, _, confidences, ok = (np.asarray(x, np.float32) for x in last[0])
     result.update(finite=bool(np.isfinite(rotations).all() and np.isfinite(confidences).all()),
                   ok_fraction=float(ok.mean()), memory=_memory(device))
@@ -293,7 +277,7 @@ def train_worker(stage, dtype):
         jax.block_until_ready(holder)
 
     warmup, iters = _counts()
-    result["times"] = _times(call, warmup, iters, FLAGS.max_seconds)
+    result["times"] = common.call_times(call, warmup, iters, FLAGS.max_seconds)
     result.update(loss=float(holder[1]["loss"]), finite=bool(holder[1]["finite"]),
                   memory=_memory(device))
     return result

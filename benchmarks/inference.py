@@ -49,16 +49,10 @@ flags.DEFINE_integer("batch", 1, "Internal: batch size of a jax/torch worker.")
 
 
 
+
 def _timed(fn, repeats):
     """Median seconds of `fn()` over `repeats` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
+    return statistics.median(common.call_times(fn, 1, repeats))
 
 def _model_config(widths):
     from earnet_jax import model as model_lib

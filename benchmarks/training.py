@@ -126,18 +126,6 @@ def _batch(config, stage):
 
 
 
-def _times(fn, warmup, steps):
-    """Seconds of each of `steps` calls of `fn()` after `warmup` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(steps):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
-
-
 def _flops(compiled):
     """"flops" of a compiled computation's XLA cost analysis (a dict, or a list of dicts)."""
     analysis = compiled.cost_analysis()
@@ -185,7 +173,7 @@ def jax_worker(shape, stage, steps):
         holder[0], holder[1] = step(holder[0], batch)
         jax.block_until_ready(holder)
 
-    result["step_times"] = _times(train_step, WARMUP_STEPS, steps)
+    result["step_times"] = common.call_times(train_step, WARMUP_STEPS, steps)
     if FLAGS.profile_dir:  # after the timings, so that tracing does not slow them
         trace_dir = os.path.join(FLAGS.profile_dir, f"{shape}_{stage}")
         with jax.profiler.trace(trace_dir):
@@ -213,11 +201,12 @@ def jax_worker(shape, stage, steps):
             forward_flops=_flops(fwd), forward_backward_flops=_flops(fwd_bwd),
             cara_flops=_flops(cara),
             split_compile_s=fwd_compile_s + fwd_bwd_compile_s + cara_compile_s,
-            forward_times=_times(lambda: block(fwd(variables, batch["images"])), 1, steps),
-            forward_backward_times=_times(lambda: block(fwd_bwd(
+            forward_times=common.call_times(
+                lambda: block(fwd(variables, batch["images"])), 1, steps),
+            forward_backward_times=common.call_times(lambda: block(fwd_bwd(
                 variables["params"], variables["batch_stats"], batch, rng)), 1, steps),
-            cara_times=_times(lambda: block(cara(out.relative_rotations, out.confidences)),
-                              1, max(steps, 5)))
+            cara_times=common.call_times(
+                lambda: block(cara(out.relative_rotations, out.confidences)), 1, max(steps, 5)))
     return result
 
 
@@ -264,7 +253,7 @@ def torch_worker(shape, stage, steps):
         optimizer.step()
         last[0] = loss
 
-    result = dict(step_times=_times(train_step, WARMUP_STEPS, steps),
+    result = dict(step_times=common.call_times(train_step, WARMUP_STEPS, steps),
                   torch_threads=torch.get_num_threads())
     result["loss"] = float(last[0].detach())
     result["finite"] = bool(math.isfinite(result["loss"]))
@@ -277,8 +266,8 @@ def torch_worker(shape, stage, steps):
             optimizer.zero_grad(set_to_none=True)
             loss_fn().backward()
 
-        result.update(forward_times=_times(forward, 1, steps),
-                      forward_backward_times=_times(forward_backward, 1, steps))
+        result.update(forward_times=common.call_times(forward, 1, steps),
+                      forward_backward_times=common.call_times(forward_backward, 1, steps))
     return result
 
 
@@ -290,11 +279,11 @@ def matmul_worker():
     n = FLAGS.matmul_n
     a, b = jax.random.normal(jax.random.PRNGKey(0), (2, n, n), jnp.float32)
     matmul = jax.jit(jnp.matmul)
-    jax_s = statistics.median(_times(lambda: matmul(a, b).block_until_ready(), 2,
+    jax_s = statistics.median(common.call_times(lambda: matmul(a, b).block_until_ready(), 2,
                                      MATMUL_REPEATS))
     torch.set_num_threads(os.cpu_count())
     ta, tb = torch.from_numpy(np.asarray(a)), torch.from_numpy(np.asarray(b))
-    torch_s = statistics.median(_times(lambda: torch.mm(ta, tb), 2, MATMUL_REPEATS))
+    torch_s = statistics.median(common.call_times(lambda: torch.mm(ta, tb), 2, MATMUL_REPEATS))
     flop = 2 * n**3
     return dict(jax_gflops=flop / jax_s / 1e9, torch_gflops=flop / torch_s / 1e9)
 
