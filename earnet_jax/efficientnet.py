@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from earnet_jax import batch_norm
 from earnet_jax.normalization import normalize_images
 from earnet_jax.variables import with_encoder
 
@@ -104,8 +105,8 @@ class DepthwiseConv(nn.Module):
 
 
 def _batch_norm(x, train, dtype, name):
-    return nn.BatchNorm(use_running_average=not train, momentum=_BN_MOMENTUM,
-                        epsilon=_BN_EPSILON, dtype=dtype, name=name)(x)
+    return batch_norm.BatchNorm(use_running_average=not train, momentum=_BN_MOMENTUM,
+                                epsilon=_BN_EPSILON, dtype=dtype, name=name)(x)
 
 
 class MBConvBlock(nn.Module):

@@ -28,8 +28,9 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from earnet_jax import averaging, efficientnet, geometry
+from earnet_jax import averaging, batch_norm, convolution, efficientnet, geometry, pooling
 from earnet_jax.averaging_options import CaraOptions
+from earnet_jax.materialize import materialize
 from earnet_jax.normalization import normalize_images
 from earnet_jax.pairs import pair_indices
 
@@ -103,7 +104,7 @@ class ModelOutput(NamedTuple):
 
 
 def _batch_norm(train, dtype, name):
-    return nn.BatchNorm(
+    return batch_norm.BatchNorm(
         use_running_average=not train,
         momentum=_BN_MOMENTUM,
         epsilon=_BN_EPSILON,
@@ -122,17 +123,18 @@ class BasicBlock(nn.Module):
     @nn.compact
     def __call__(self, x, train):
         """`[M, h, w, C_in]` -> `[M, h / strides, w / strides, features]`."""
-        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype, kernel_init=_conv_init)
+        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype, kernel_init=_conv_init,
+                       conv_general_dilated=convolution.conv_general_dilated)
         pad1 = ((1, 1), (1, 1))  # symmetric, as torchvision (not XLA 'SAME')
         y = conv(self.features, (3, 3), strides=self.strides, padding=pad1, name="conv1")(x)
-        y = nn.relu(_batch_norm(train, self.dtype, "bn1")(y))
+        y = materialize(nn.relu(_batch_norm(train, self.dtype, "bn1")(y)))
         y = conv(self.features, (3, 3), padding=pad1, name="conv2")(y)
         y = _batch_norm(train, self.dtype, "bn2")(y)
         if self.strides != 1 or x.shape[-1] != self.features:
             x = conv(self.features, (1, 1), strides=self.strides, padding="VALID",
                      name="downsample_conv")(x)
             x = _batch_norm(train, self.dtype, "downsample_bn")(x)
-        return nn.relu(x + y)
+        return materialize(nn.relu(x + y))
 
 
 class ResNetEncoder(nn.Module):
@@ -160,7 +162,7 @@ class ResNetEncoder(nn.Module):
         x = nn.Conv(self.widths[0], (7, 7), strides=2, padding=((3, 3), (3, 3)), use_bias=False,
                     dtype=self.dtype, kernel_init=_conv_init, name="conv1")(x)
         x = nn.relu(_batch_norm(train and not frozen, self.dtype, "bn1")(x))
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # pads with -inf
+        x = pooling.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))  # pads with -inf
         x = jax.lax.stop_gradient(x) if frozen else x
         unit = 1
         for layer, (width, stride) in enumerate(zip(self.widths, (1, 2, 2), strict=True), 1):

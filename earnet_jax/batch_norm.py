@@ -1,0 +1,94 @@
+"""BatchNorm with a hand-written backward pass.
+
+Same variables, statistics and outputs as `flax.linen.BatchNorm` (float32
+statistics, E[x^2] - E[x]^2 variance clipped at 0, running averages with Flax's
+momentum). Autodiff of Flax's version leaves XLA:CPU about twice the reductions
+it needs; here the backward is the textbook one, two channel sums (of g and
+g * x_hat, one pass) and one elementwise pass:
+
+    dx = scale * rstd * (g - mean(g) - x_hat * mean(g * x_hat))
+
+On `[40, 64, 64, 64]` that is 0.11 -> 0.08 s forward + backward on the 2-core
+CPU of benchmarks/training.py; the paper-shape pretraining step has 21 of them.
+"""
+
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def _channel_mean(x):
+    """`[..., C]` -> `[C]` mean over all other axes (float32)."""
+    return jnp.mean(x.reshape(-1, x.shape[-1]), axis=0)
+
+
+def _statistics(x):
+    mean = _channel_mean(x)
+    var = jnp.maximum(_channel_mean(x * x) - mean * mean, 0.0)
+    return mean, var
+
+
+def _normalize(x, mean, var, scale, bias, epsilon):
+    # Flax's expression order: (x - mean) * (rsqrt(var + eps) * scale) + bias.
+    return (x - mean) * (jax.lax.rsqrt(var + epsilon) * scale) + bias
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _train_norm(x, scale, bias, epsilon):
+    """float32 `x [..., C]`, `scale, bias [C]` -> (normalised x, batch mean `[C]`, var `[C]`)."""
+    mean, var = _statistics(x)
+    return _normalize(x, mean, var, scale, bias, epsilon), mean, var
+
+
+def _train_norm_fwd(x, scale, bias, epsilon):
+    mean, var = _statistics(x)
+    return (_normalize(x, mean, var, scale, bias, epsilon), mean, var), (x, mean, var, scale)
+
+
+def _train_norm_bwd(epsilon, residuals, cotangents):
+    x, mean, var, scale = residuals
+    g, g_mean, g_var = cotangents
+    rstd = jax.lax.rsqrt(var + epsilon)
+    x_hat = (x - mean) * rstd
+    g_bias = jnp.sum(g.reshape(-1, g.shape[-1]), axis=0)
+    g_scale = jnp.sum((g * x_hat).reshape(-1, g.shape[-1]), axis=0)
+    count = x.size // x.shape[-1]
+    g_x = (scale * rstd) * (g - g_bias / count - x_hat * (g_scale / count))
+    # The statistics outputs feed only the running averages; their cotangents (zero in
+    # training) are kept so that the rule is exact: d mean / dx = 1/m, d var / dx =
+    # 2 (x - mean) / m (the clip at 0 aside).
+    g_x = g_x + (g_mean + 2.0 * g_var * (x - mean)) / count
+    return g_x, g_scale, g_bias
+
+
+_train_norm.defvjp(_train_norm_fwd, _train_norm_bwd)
+
+
+class BatchNorm(nn.Module):
+    """`flax.linen.BatchNorm` over the last axis (params `scale`, `bias`; batch_stats
+    `mean`, `var`) with the backward pass above. `[..., C]` -> `[..., C]` in `dtype`."""
+
+    use_running_average: bool
+    momentum: float = 0.99
+    epsilon: float = 1e-5
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        features = x.shape[-1]
+        ra_mean = self.variable("batch_stats", "mean", jnp.zeros, (features,), jnp.float32)
+        ra_var = self.variable("batch_stats", "var", jnp.ones, (features,), jnp.float32)
+        scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
+        x = x.astype(jnp.float32)
+        if self.use_running_average:
+            y = _normalize(x, ra_mean.value, ra_var.value, scale, bias, self.epsilon)
+        else:
+            y, mean, var = _train_norm(x, scale, bias, self.epsilon)
+            if not self.is_initializing():
+                ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+                ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+        return y.astype(self.dtype)
