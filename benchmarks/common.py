@@ -1,5 +1,5 @@
-"""Pieces shared by the benchmark scripts: the checkout on sys.path, configs, worker
-subprocesses, peak memory, output."""
+"""Pieces shared by the benchmark scripts: the checkout on sys.path, configs and training
+shape presets, worker subprocesses, peak memory, output."""
 
 import json
 import pathlib
@@ -19,6 +19,65 @@ if str(ROOT) not in sys.path:
 def load_config(name):
     """`get_config()` of configs/<name>.py."""
     return runpy.run_path(str(ROOT / "configs" / f"{name}.py"))["get_config"]()
+
+
+def training_config(shape):
+    """Training config of a shape preset: "paper" (configs/default.py), "synthetic"
+    (configs/synthetic.py) or "tiny" (synthetic, 32x32 and tiny widths: a smoke test)."""
+    if shape == "paper":
+        return load_config("default")
+    config = load_config("synthetic")
+    if shape == "tiny":
+        config.model.update(widths=(8, 8, 16), pfa_width=16, rotation_hidden=16,
+                            confidence_hidden=(16, 8), num_bins=36)
+        config.data.update(image_size=(32, 32), set_size=3)
+        config.pretrain.batch_size = 4
+        config.e2e.batch_size = 2
+    elif shape != "synthetic":
+        raise ValueError(f"unknown shape preset {shape!r}")
+    return config
+
+
+def random_batch(config, stage):
+    """Random images (uint8 values as float32) `[B, N, H, W, 3]` and rotations `[B, N, 3, 3]`
+    for one `stage` batch of `config`."""
+    import jax
+    import numpy as np
+
+    from earnet_jax import geometry
+    from earnet_jax.data import prepare
+
+    n = 2 if stage == "pretrain" else config.data.set_size
+    b = config[stage].batch_size
+    h, w = prepare.image_hw(config.data.image_size)
+    images = np.random.default_rng(0).integers(0, 256, (b, n, h, w, 3)).astype(np.float32)
+    rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (b, n)))
+    return dict(images=images, rotations=rotations)
+
+
+def train_step_setup(shape, stage):
+    """`training.make_train_step` for a shape preset and stage, not yet compiled, with its
+    inputs: `(net, step_fn, state, batch, variables)` on a mesh of all local devices."""
+    import jax
+
+    from earnet_jax import model as model_lib
+    from earnet_jax import sharding as sharding_lib
+    from earnet_jax import training
+    from earnet_jax.data import prepare
+
+    config = training_config(shape)
+    net = model_lib.build_model(config.model)
+    host = random_batch(config, stage)
+    # rbg key: threefry initialisers are slow to compile on CPU; weights do not matter.
+    variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"),
+                                         host["images"].shape[1],
+                                         prepare.image_hw(config.data.image_size))
+    mesh = sharding_lib.make_mesh()
+    batch = sharding_lib.global_batch(host, mesh)
+    tx = training.make_optimizer(config[stage], config[stage].num_steps)
+    # From host copies: the state is donated, `variables` stays usable by the caller.
+    state = sharding_lib.replicate(training.init_state(jax.device_get(variables), tx, 0), mesh)
+    return net, training.make_train_step(net, tx, stage, mesh), state, batch, variables
 
 
 def peak_rss_mb():

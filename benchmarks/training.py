@@ -81,26 +81,10 @@ WARMUP_STEPS = 2
 MATMUL_REPEATS = 10
 
 
-def _config(shape):
-    """Training config of a shape preset."""
-    if shape == "paper":
-        return common.load_config("default")
-    config = common.load_config("synthetic")
-    if shape == "tiny":
-        config.model.update(widths=(8, 8, 16), pfa_width=16, rotation_hidden=16,
-                            confidence_hidden=(16, 8), num_bins=36)
-        config.data.update(image_size=(32, 32), set_size=3)
-        config.pretrain.batch_size = 4
-        config.e2e.batch_size = 2
-    elif shape != "synthetic":
-        raise ValueError(f"unknown shape preset {shape!r}")
-    return config
-
-
 def _shape_info(shape):
     from earnet_jax.data import prepare
 
-    config = _config(shape)
+    config = common.training_config(shape)
     m = config.model
     return dict(image_size=list(prepare.image_hw(config.data.image_size)), widths=list(m.widths),
                 pfa_width=m.pfa_width, rotation_hidden=m.rotation_hidden,
@@ -108,22 +92,6 @@ def _shape_info(shape):
                 pretrain_pairs=config.pretrain.batch_size, e2e_sets=config.e2e.batch_size,
                 set_size=config.data.set_size,
                 pretrain_lr=config.pretrain.learning_rate, e2e_lr=config.e2e.learning_rate)
-
-
-def _batch(config, stage):
-    """Random images (uint8 values as float32) `[B, N, H, W, 3]` and rotations `[B, N, 3, 3]`."""
-    import jax
-
-    from earnet_jax import geometry
-    from earnet_jax.data import prepare
-
-    n = 2 if stage == "pretrain" else config.data.set_size
-    b = config[stage].batch_size
-    h, w = prepare.image_hw(config.data.image_size)
-    images = np.random.default_rng(0).integers(0, 256, (b, n, h, w, 3)).astype(np.float32)
-    rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (b, n)))
-    return dict(images=images, rotations=rotations)
-
 
 
 def _flops(compiled):
@@ -149,23 +117,10 @@ def jax_worker(shape, stage, steps):
     import jax
 
     from earnet_jax import averaging, training
-    from earnet_jax import model as model_lib
-    from earnet_jax import sharding as sharding_lib
-    from earnet_jax.data import prepare
 
-    config = _config(shape)
-    net = model_lib.build_model(config.model)
-    host = _batch(config, stage)
-    n = host["images"].shape[1]
-    # rbg key: threefry initialisers are slow to compile on CPU; weights do not matter.
-    variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"), n,
-                                         prepare.image_hw(config.data.image_size))
-    mesh = sharding_lib.make_mesh()
-    batch = sharding_lib.global_batch(host, mesh)
-    tx = training.make_optimizer(config[stage], config[stage].num_steps)
-    # From host copies: the state is donated, `variables` stays usable for the split below.
-    state = sharding_lib.replicate(training.init_state(jax.device_get(variables), tx, 0), mesh)
-    step, compile_s = _compile(training.make_train_step(net, tx, stage, mesh), state, batch)
+    config = common.training_config(shape)
+    net, step_fn, state, batch, variables = common.train_step_setup(shape, stage)
+    step, compile_s = _compile(step_fn, state, batch)
     result = dict(flops=_flops(step), compile_s=compile_s)
     holder = [state, None]
 
@@ -219,12 +174,12 @@ def torch_worker(shape, stage, steps):
 
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)
-    config = _config(shape)
+    config = common.training_config(shape)
     h, w = prepare.image_hw(config.data.image_size)
     module = torch_model.build_torch_model(config.model, math.ceil(h / 16) * math.ceil(w / 16))
     module.train()
     optimizer = torch.optim.Adam(module.parameters(), lr=config[stage].learning_rate)
-    host = _batch(config, stage)
+    host = common.random_batch(config, stage)
     x = torch.from_numpy(host["images"]).permute(0, 1, 4, 2, 3).contiguous()
     relative_gt = losses.relative_targets(host["rotations"])  # [B, P, 3, 3], outside timing
     num_bins = config.model.num_bins
