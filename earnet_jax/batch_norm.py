@@ -8,8 +8,8 @@ g * x_hat, one pass) and one elementwise pass:
 
     dx = scale * rstd * (g - mean(g) - x_hat * mean(g * x_hat))
 
-On `[40, 64, 64, 64]` that is 0.11 -> 0.08 s forward + backward on the 2-core
-CPU of benchmarks/training.py; the paper-shape pretraining step has 21 of them.
+With a ReLU, forward + backward on the stem's `[40, 128, 128, 64]`: 0.52 -> 0.43 s
+on a 2-core CPU (benchmarks/layers.py); the paper-shape pretraining step has 18.
 """
 
 from functools import partial
