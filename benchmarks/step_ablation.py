@@ -9,7 +9,8 @@ Variants: "model" (as it is); "flax max_pool" (`nn.max_pool` for `pooling.max_po
 (identity for `materialize`); "lax strided conv" (`lax.conv_general_dilated` for
 `convolution.conv_general_dilated`); "all Flax / lax" (all four). Each is
 `training.make_train_step` of the shape preset (benchmarks/common.py), traced with
-the swap in place. Every round times one step of each variant in turn; the table
+the swap in place. Every round times one step of each variant, in a new random order;
+the table
 gives the median and the minimum over rounds, and each variant's first loss (equal
 to rounding: the swaps change no value).
 """
@@ -70,8 +71,11 @@ def main(argv):
         steps[variant] = dict(step=step, state=state, batch=batch, loss=float(metrics["loss"]),
                               times=[])
         print(f"compiled {variant}", flush=True)
+    order = np.random.default_rng(0)
     for round_index in range(FLAGS.rounds):
-        for entry in steps.values():
+        # A new order each round: the step timed first in a round ran up to 1.12x slower.
+        for variant in order.permutation(VARIANTS):
+            entry = steps[variant]
             def call(entry=entry):  # the state is donated: always step from the latest one
                 entry["state"], _ = entry["step"](entry["state"], entry["batch"])
                 jax.block_until_ready(entry["state"])

@@ -12,16 +12,23 @@ cannot be fused, so the consumers read the stored activation.
 import jax
 import jax.numpy as jnp
 
+# Below this many elements (4 MB of float32) the recomputed reads stay in cache and the
+# conditional's fixed cost wins: at the synthetic config's shapes (at most 256k
+# elements) materialising every block made the pretraining step 1.17x slower (median
+# of 40 interleaved steps, this threshold against none).
+MIN_ELEMENTS = 1 << 20
+
 
 def materialize(x):
-    """`x` as a stored array that later fusions read instead of recomputing (on the CPU
-    backend; elsewhere `x` itself: other backends' fusions do not have this problem).
+    """`x` as a stored array that later fusions read instead of recomputing, on the CPU
+    backend and for at least `MIN_ELEMENTS` elements; otherwise `x` itself (other
+    backends' fusions do not have this problem).
 
     The predicate (x's first element is not NaN) is one XLA cannot fold. When it
     is NaN the result is all NaN; in this network a NaN reaches every output
     through the next BatchNorm's statistics anyway, and training skips the step.
     """
-    if jax.default_backend() != "cpu":
+    if jax.default_backend() != "cpu" or x.size < MIN_ELEMENTS:
         return x
     first = x[(0,) * x.ndim]
     return jax.lax.cond(first == first, lambda x: x, lambda x: jnp.full_like(x, jnp.nan), x)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from earnet_jax import batch_norm, convolution, pooling
-from earnet_jax.materialize import materialize
+from earnet_jax.materialize import MIN_ELEMENTS, materialize
 
 WINDOW, STRIDES, PADDING = (3, 3), (2, 2), ((1, 1), (1, 1))
 
@@ -133,12 +133,14 @@ def test_batch_norm_train_matches_float64_closed_form():
     np.testing.assert_allclose(g_x, want_gx, atol=1e-5)
 
 
-def test_materialize_is_the_identity_and_keeps_its_gradient():
-    x = jnp.asarray(np.random.default_rng(4).normal(size=(2, 3, 4, 5)), jnp.float32)
+@pytest.mark.parametrize("shape", [(2, 3, 4, 5), (16, 64, 32, 32)])  # below / at MIN_ELEMENTS
+def test_materialize_is_the_identity_and_keeps_its_gradient(shape):
+    x = jnp.asarray(np.random.default_rng(4).normal(size=shape), jnp.float32)
     out, vjp = jax.vjp(jax.jit(materialize), x)
     np.testing.assert_array_equal(out, x)
     np.testing.assert_array_equal(vjp(2 * x)[0], 2 * x)
-    assert np.isnan(materialize(x.at[0, 0, 0, 0].set(jnp.nan))).all()
+    first_nan = jax.jit(materialize)(x.at[0, 0, 0, 0].set(jnp.nan))
+    assert np.isnan(first_nan).sum() == (1 if x.size < MIN_ELEMENTS else x.size)
 
 
 @pytest.mark.parametrize("shape, kernel, stride, pad", [
