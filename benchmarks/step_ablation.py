@@ -73,7 +73,7 @@ def main(argv):
         print(f"compiled {variant}", flush=True)
     order = np.random.default_rng(0)
     for round_index in range(FLAGS.rounds):
-        # A new order each round: the step timed first in a round ran up to 1.12x slower.
+        # A new order each round: the step timed first in a round ran 1.13x slower.
         for variant in order.permutation(VARIANTS):
             entry = steps[variant]
             def call(entry=entry):  # the state is donated: always step from the latest one
