@@ -7,7 +7,8 @@ model as it is, and with each layer swapped back for the Flax / lax version it r
 Variants: "model" (as it is); "flax max_pool" (`nn.max_pool` for `pooling.max_pool`);
 "flax BatchNorm" (`nn.BatchNorm` for `batch_norm.BatchNorm`); "no materialize"
 (identity for `materialize`); "lax strided conv" (`lax.conv_general_dilated` for
-`convolution.conv_general_dilated`); "all Flax / lax" (all four). Each is
+`convolution.conv_general_dilated`); "all Flax / lax" (all four); "materialize all
+sizes" (`materialize` also below its `MIN_ELEMENTS`). Each is
 `training.make_train_step` of the shape preset (benchmarks/common.py), traced with
 the swap in place. Every round times one step of each variant, in a new random order;
 the table
@@ -24,6 +25,7 @@ import numpy as np
 from absl import app, flags
 
 from earnet_jax import batch_norm, convolution, pooling
+from earnet_jax import materialize as materialize_lib
 from earnet_jax import model as model_lib
 
 flags.DEFINE_enum("shape", "paper", ["paper", "synthetic", "tiny"], "Shape preset.")
@@ -45,6 +47,8 @@ _SWAPS = {
     "lax strided conv": [(convolution, "conv_general_dilated", jax.lax.conv_general_dilated)],
 }
 _SWAPS["all Flax / lax"] = [swap for swaps in _SWAPS.values() for swap in swaps]
+# Not a Flax version: `materialize` on every activation, small ones included.
+_SWAPS["materialize all sizes"] = [(materialize_lib, "MIN_ELEMENTS", 0)]
 VARIANTS = ["model", *_SWAPS]
 
 
@@ -93,9 +97,9 @@ def _table(results):
     base = results["rows"][0]["median_s"]
     lines = [f"CPU: {results['cpu']}; {results['stage']} step, {results['shape']} shapes, "
              f"{results['rounds']} interleaved rounds",
-             f"{'variant':18} {'median s':>9} {'min s':>7} {'vs model':>9} {'first loss':>11}"]
+             f"{'variant':22} {'median s':>9} {'min s':>7} {'vs model':>9} {'first loss':>11}"]
     for r in results["rows"]:
-        lines.append(f"{r['variant']:18} {r['median_s']:>9.3f} {r['min_s']:>7.3f} "
+        lines.append(f"{r['variant']:22} {r['median_s']:>9.3f} {r['min_s']:>7.3f} "
                      f"{r['median_s'] / base:>8.2f}x {r['first_loss']:>11.5f}")
     return "\n".join(lines)
 
