@@ -14,8 +14,8 @@ import jax.numpy as jnp
 
 # Below this many elements (4 MB of float32) the recomputed reads stay in cache and the
 # conditional's fixed cost wins: at the synthetic config's shapes (at most 256k
-# elements) materialising every block made the pretraining step 1.17x and 1.25x slower
-# in two runs (benchmarks/step_ablation.py --shape=synthetic --rounds=40).
+# elements) materialising every block made the pretraining step 1.25x slower
+# (benchmarks/step_ablation.py --shape=synthetic --rounds=40; 1.17x in an earlier run).
 MIN_ELEMENTS = 1 << 20
 
 
