@@ -40,9 +40,8 @@ def _strided_conv_bwd(strides, padding, residuals, g):
     kh, kw, c_in, _ = w.shape
     # [M, ho, wo, kh * kw * C_in]: row-major taps, the order scatter_taps expects.
     tap_grads = jnp.einsum("mhwo,abio->mhwabi", g, w).reshape(*g.shape[:3], kh * kw, c_in)
-    padded_hw = tuple(x.shape[1 + d] + sum(padding[d]) for d in range(2))
     g_x = scatter_taps([tap_grads[:, :, :, t] for t in range(kh * kw)], (kh, kw), strides,
-                       padded_hw, padding, x.shape)
+                       padding, x.shape)
     if (kh, kw) == (1, 1):
         x_padded = jnp.pad(x, ((0, 0), *padding, (0, 0)))
         (x_tap,) = window_taps(x_padded, (1, 1), strides, g.shape[1:3])

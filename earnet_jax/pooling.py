@@ -20,10 +20,6 @@ def _output_hw(shape, window, strides, padding):
     return tuple((shape[1 + d] + sum(padding[d]) - window[d]) // strides[d] + 1 for d in range(2))
 
 
-def _padded_hw(shape, padding):
-    return tuple(shape[1 + d] + sum(padding[d]) for d in range(2))
-
-
 def _pool_with_argmax(x, window, strides, padding):
     x_padded = jnp.pad(x, ((0, 0), *padding, (0, 0)), constant_values=-jnp.inf)
     taps = window_taps(x_padded, window, strides, _output_hw(x.shape, window, strides, padding))
@@ -58,7 +54,7 @@ def _max_pool_bwd(window, strides, padding, residuals, g):
     argmax, shape = residuals
     zero = jnp.zeros((), g.dtype)
     parts = [jnp.where(argmax == t, g, zero) for t in range(window[0] * window[1])]
-    return (scatter_taps(parts, window, strides, _padded_hw(shape, padding), padding, shape),)
+    return (scatter_taps(parts, window, strides, padding, shape),)
 
 
 max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)

@@ -18,11 +18,12 @@ def window_taps(x_padded, window, strides, out_hw):
             for a in range(window[0]) for b in range(window[1])]
 
 
-def scatter_taps(parts, window, strides, padded_hw, padding, out_shape):
+def scatter_taps(parts, window, strides, padding, out_shape):
     """Adjoint of `window_taps` followed by cropping the padding: sums the row-major
-    `parts` (each `[M, ho, wo, C]`) back onto the padded grid `padded_hw` and returns the
+    `parts` (each `[M, ho, wo, C]`) back onto the padded grid and returns its
     `out_shape` `[M, H, W, C]` interior, `padding` = `((top, bottom), (left, right))`."""
     ho, wo = parts[0].shape[1:3]
+    padded_hw = [out_shape[1 + d] + sum(padding[d]) for d in range(2)]
     zero = jax.numpy.zeros((), parts[0].dtype)
     total = None
     for t, part in enumerate(parts):
