@@ -22,10 +22,15 @@ defaults to `<first checkpoint>/eval`. See `earnet_jax/evaluators.py`.
 import pathlib
 import sys
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+from earnet_jax import host_memory
 
-from earnet_jax import config_cli, evaluators, run_dir
+if __name__ == "__main__":  # before the imports below allocate anything
+    host_memory.reexec_with_huge_pages()
+
+from absl import app, flags, logging  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from earnet_jax import config_cli, evaluators, run_dir  # noqa: E402
 
 _DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parent / "configs" / "default.py"
 try:  # a default config file is loaded, overrides and all, as the flag is defined

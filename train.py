@@ -4,10 +4,15 @@
     python train.py --config configs/synthetic.py --config.e2e.num_steps=100 --workdir runs/x
 """
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+from earnet_jax import host_memory
 
-from earnet_jax import config_cli, training
+if __name__ == "__main__":  # before the imports below allocate anything
+    host_memory.reexec_with_huge_pages()
+
+from absl import app, flags, logging  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from earnet_jax import config_cli, training  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py); override fields with --config.key=value.")

@@ -80,6 +80,29 @@ def train_step_setup(shape, stage):
     return net, training.make_train_step(net, tx, stage, mesh), state, batch, variables
 
 
+def run(main):
+    """`absl.app.run(main)` in a process with glibc's huge pages, as train.py and
+    evaluate.py have them (`earnet_jax.host_memory`); worker subprocesses, JAX and
+    PyTorch alike, inherit the setting (`GLIBC_TUNABLES=glibc.malloc.hugetlb=0` measures
+    without)."""
+    from absl import app
+
+    from earnet_jax import host_memory
+
+    host_memory.reexec_with_huge_pages()
+    app.run(main)
+
+
+def host_memory_setting():
+    """What `run` set, for a benchmark's header: GLIBC_TUNABLES and the kernel's THP mode."""
+    import os
+
+    from earnet_jax import host_memory
+
+    return (f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, "
+            f"THP {host_memory.transparent_huge_pages_mode()}")
+
+
 def peak_rss_mb():
     """Peak resident memory of this process, MB."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB

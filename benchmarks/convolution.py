@@ -20,7 +20,7 @@ import common
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import flags
 from jax import lax
 
 import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
@@ -136,4 +136,4 @@ def _table(results):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

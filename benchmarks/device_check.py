@@ -62,7 +62,7 @@ import time
 
 import common
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 FLAGS = flags.FLAGS
 flags.DEFINE_integer("image_size", 256, "Square image size (paper: 256).")
@@ -474,4 +474,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

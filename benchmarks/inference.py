@@ -29,7 +29,7 @@ import time
 
 import common
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 FLAGS = flags.FLAGS
 flags.DEFINE_integer("num_images", 7, "Images per set (N).")
@@ -194,7 +194,7 @@ def _table(results):
     lines = [f"Image sets of N={n} at {results['image_size']}x{results['image_size']}, "
              f"widths {results['widths']}, {results['cores']} cores "
              f"(torch threads = cores), median of {results['repeats']} calls at batch 1, "
-             f"{results['repeats_large']} above",
+             f"{results['repeats_large']} above; {results['host_memory']}",
              f"{'framework':9} {'batch':>5} {'sets/s':>8} {'model s':>9} {'avg s':>8} "
              f"{'total s':>9} {'encoder s':>10} {'pairs s':>9} {'peak RSS MB':>12}"]
     for row in results["sets"]:
@@ -228,6 +228,7 @@ def main(argv):
 
     results = dict(num_images=FLAGS.num_images, image_size=FLAGS.image_size,
                    widths=[int(w) for w in FLAGS.widths], cores=os.cpu_count(),
+                   host_memory=common.host_memory_setting(),
                    repeats=FLAGS.repeats, repeats_large=FLAGS.repeats_large,
                    memory="peak ru_maxrss of a fresh process, MB",
                    scene_image_size=FLAGS.scene_image_size,
@@ -247,4 +248,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

@@ -17,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 from earnet_jax import batch_norm, convolution, pooling
 from earnet_jax.materialize import materialize
@@ -130,4 +130,4 @@ def _table(results):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

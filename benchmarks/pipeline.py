@@ -19,7 +19,7 @@ import time
 
 import common
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 from earnet_jax import augment
 from earnet_jax.data import make_sets, overlap, pipeline, prepare, scannet, synthetic
@@ -114,4 +114,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

@@ -8,7 +8,8 @@ Variants: "model" (as it is); "flax max_pool" (`nn.max_pool` for `pooling.max_po
 "flax BatchNorm" (`nn.BatchNorm` for `batch_norm.BatchNorm`); "no materialize"
 (identity for `materialize`); "lax strided conv" (`lax.conv_general_dilated` for
 `convolution.conv_general_dilated`); "all Flax / lax" (all four); "materialize all
-sizes" (`materialize` also below its `MIN_ELEMENTS`). Each is
+sizes" (`materialize` also below its `MIN_ELEMENTS`); "BatchNorm column sums" (the
+statistics as plain column sums of `[R, C]`, not `batch_norm._channel_sum`'s rows). Each is
 `training.make_train_step` of the shape preset (benchmarks/common.py), traced with
 the swap in place. Every round times one step of each variant, in a new random order;
 the table
@@ -21,6 +22,7 @@ import contextlib
 import common
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
@@ -30,6 +32,7 @@ from earnet_jax import model as model_lib
 
 flags.DEFINE_enum("shape", "paper", ["paper", "synthetic", "tiny"], "Shape preset.")
 flags.DEFINE_enum("stage", "pretrain", ["pretrain", "e2e"], "Training stage.")
+flags.DEFINE_list("variants", None, "Variants to time (default: all); 'model' is always timed.")
 flags.DEFINE_integer("rounds", 5, "Timed rounds (one step of each variant per round).")
 flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
 FLAGS = flags.FLAGS
@@ -49,6 +52,8 @@ _SWAPS = {
 _SWAPS["all Flax / lax"] = [swap for swaps in _SWAPS.values() for swap in swaps]
 # Not a Flax version: `materialize` on every activation, small ones included.
 _SWAPS["materialize all sizes"] = [(materialize_lib, "MIN_ELEMENTS", 0)]
+_SWAPS["BatchNorm column sums"] = [
+    (batch_norm, "_channel_sum", lambda x: jnp.sum(x.reshape(-1, x.shape[-1]), axis=0))]
 VARIANTS = ["model", *_SWAPS]
 
 
@@ -66,8 +71,12 @@ def _swapped(variant):
 
 def main(argv):
     del argv
+    unknown = set(FLAGS.variants or []) - set(VARIANTS)
+    if unknown:
+        raise app.UsageError(f"unknown variants {sorted(unknown)}; valid: {VARIANTS}")
+    variants = ["model", *[v for v in VARIANTS[1:] if v in (FLAGS.variants or VARIANTS)]]
     steps = {}
-    for variant in VARIANTS:
+    for variant in variants:
         with _swapped(variant):  # the swaps act while the step is traced
             _, step_fn, state, batch, _ = common.train_step_setup(FLAGS.shape, FLAGS.stage)
             step = step_fn.lower(state, batch).compile()
@@ -78,14 +87,15 @@ def main(argv):
     order = np.random.default_rng(0)
     for round_index in range(FLAGS.rounds):
         # A new order each round: the step timed first in a round ran 1.13x slower.
-        for variant in order.permutation(VARIANTS):
+        for variant in order.permutation(variants):
             entry = steps[variant]
             def call(entry=entry):  # the state is donated: always step from the latest one
                 entry["state"], _ = entry["step"](entry["state"], entry["batch"])
                 jax.block_until_ready(entry["state"])
             # One more untimed step each in the first round: later steps reuse buffers.
             entry["times"] += common.call_times(call, int(round_index == 0), 1)
-    results = dict(cpu=common.cpu_name(), shape=FLAGS.shape, stage=FLAGS.stage,
+    results = dict(cpu=common.cpu_name(), host_memory=common.host_memory_setting(),
+                   shape=FLAGS.shape, stage=FLAGS.stage,
                    rounds=FLAGS.rounds, rows=[
                        dict(variant=v, median_s=float(np.median(e["times"])),
                             min_s=float(np.min(e["times"])), first_loss=e["loss"],
@@ -96,7 +106,7 @@ def main(argv):
 def _table(results):
     base = results["rows"][0]["median_s"]
     lines = [f"CPU: {results['cpu']}; {results['stage']} step, {results['shape']} shapes, "
-             f"{results['rounds']} interleaved rounds",
+             f"{results['rounds']} interleaved rounds; {results['host_memory']}",
              f"{'variant':22} {'median s':>9} {'min s':>7} {'vs model':>9} {'first loss':>11}"]
     for r in results["rows"]:
         lines.append(f"{r['variant']:22} {r['median_s']:>9.3f} {r['min_s']:>7.3f} "
@@ -105,4 +115,4 @@ def _table(results):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

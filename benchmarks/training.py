@@ -256,7 +256,8 @@ def _table(results):
     lines = [f"Training throughput on {results['cpu']} ({results['cores']} cores, torch "
              f"threads = cores), 1-min load average {results['load_average_start']:.2f} at start, "
              f"{results['load_average_end']:.2f} at end; "
-             f"median of the timed steps (compile and {WARMUP_STEPS} warm-up steps excluded)",
+             f"median of the timed steps (compile and {WARMUP_STEPS} warm-up steps excluded); "
+             f"{results['host_memory']}",
              f"Matmul {mm['n']}^3 float32: JAX {mm['jax_gflops_start']:.1f} / "
              f"{mm['jax_gflops_end']:.1f} GFLOP/s (before / after), reference "
              f"{mm['reference_gflops']:.1f}; PyTorch {mm['torch_gflops_start']:.1f} / "
@@ -328,6 +329,7 @@ def main(argv):
     frameworks = ["jax", "torch"] if FLAGS.torch else ["jax"]
     wall_start = time.perf_counter()
     results = dict(cpu=common.cpu_name(), cores=os.cpu_count(),
+                   host_memory=common.host_memory_setting(),
                    load_average_start=os.getloadavg()[0], warmup_steps=WARMUP_STEPS,
                    shapes={shape: _shape_info(shape) for shape in FLAGS.shapes}, rows=[])
     mm_start = _run_worker("matmul", matmul_n=FLAGS.matmul_n)
@@ -385,4 +387,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run(main)

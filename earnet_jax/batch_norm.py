@@ -19,10 +19,28 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+# Floats per row of the view `_channel_sum` reduces over.
+_ROW = 1024
+
+
+def _channel_sum(x):
+    """`[..., C]` -> `[C]` sum over all other axes, as the column sum of a `[R / k, k * C]`
+    view (k * C up to `_ROW`) and a sum over its k channel groups.
+
+    XLA:CPU turns the column sum of `[R, C]` into a tree of reduce-windows whose inner
+    loops read with a stride of C floats; rows of about 1024 floats read contiguously.
+    The stem's `[40, 128, 128, 64]` sum and sum of squares: 69 -> 31 ms on a 2-core CPU
+    (and closer to a float64 sum).
+    """
+    c = x.shape[-1]
+    rows = x.size // c
+    k = max(d for d in range(1, max(1, _ROW // c) + 1) if rows % d == 0)
+    return jnp.sum(x.reshape(rows // k, k * c), axis=0).reshape(k, c).sum(axis=0)
+
 
 def _channel_mean(x):
     """`[..., C]` -> `[C]` mean over all other axes (float32)."""
-    return jnp.mean(x.reshape(-1, x.shape[-1]), axis=0)
+    return _channel_sum(x) / (x.size // x.shape[-1])
 
 
 def _statistics(x):
@@ -53,8 +71,8 @@ def _train_norm_bwd(epsilon, residuals, cotangents):
     g, g_mean, g_var = cotangents
     rstd = jax.lax.rsqrt(var + epsilon)
     x_hat = (x - mean) * rstd
-    g_bias = jnp.sum(g.reshape(-1, g.shape[-1]), axis=0)
-    g_scale = jnp.sum((g * x_hat).reshape(-1, g.shape[-1]), axis=0)
+    g_bias = _channel_sum(g)
+    g_scale = _channel_sum(g * x_hat)
     count = x.size // x.shape[-1]
     g_x = (scale * rstd) * (g - g_bias / count - x_hat * (g_scale / count))
     # The statistics outputs feed only the running averages; their cotangents (zero in
