@@ -63,9 +63,12 @@ def _train_args(root, workdir, num_steps=3):
     # The layouts sum gradients in other orders, so they agree to rounding only, and Adam
     # turns a near-zero gradient's rounding into a step of up to the learning rate: a
     # small one keeps such steps far below the 1e-5 the parameters are compared at.
+    # No colour jitter: its clipping at 255 makes flat patches whose max-pooling ties each
+    # layout's rounding breaks its own way, a different subgradient (3e-4 in conv1's
+    # gradient on an Intel Xeon). The shard test checks the jitter factors across processes.
     return ["train.py", "--config", TINY, f"--config.data.root={root}", "--config.stages=e2e",
             "--config.e2e.batch_size=8", f"--config.e2e.num_steps={num_steps}",
-            "--config.e2e.learning_rate=1e-4",
+            "--config.e2e.learning_rate=1e-4", "--config.data.augment=False",
             "--config.eval_batch_size=8", "--config.checkpoint_every_steps=1",
             "--config.final_eval=False", "--workdir", workdir]
 
@@ -96,14 +99,16 @@ def test_two_processes_train_like_one_process_with_all_devices(tmp_path, tiny_da
 
 
 def shard_worker(root, workdir, out, *argv):
-    """One process of the shard check: writes the set ids of its first pass to `out`."""
+    """One process of the shard check: writes the set ids of its first pass to `out`, and
+    the jitter factors of its training sets."""
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
     config = runpy.run_path(str(TINY))["get_config"]()
     config.data.root = root
     kwargs = dict(a.removeprefix("--config.").split("=", 1) for a in argv)
-    training.sharding_lib.initialize_distributed(
-        True, kwargs["coordinator_address"], int(kwargs["num_processes"]),
-        int(kwargs["process_id"]))
+    if kwargs:  # launched as one of several processes
+        training.sharding_lib.initialize_distributed(
+            True, kwargs["coordinator_address"], int(kwargs["num_processes"]),
+            int(kwargs["process_id"]))
     training.prepare_data(config, workdir)
     index = training._prepared_index(config, workdir, "train")
     all_sets = make_sets.load_index(index)["rotations"].astype(np.float32)
@@ -120,6 +125,8 @@ def shard_worker(root, workdir, out, *argv):
                 break
             match = np.all(all_sets == batch["rotations"][0][None], axis=(1, 2, 3))
             ids.append(int(np.flatnonzero(match)[0]))
+            if train:
+                seen.setdefault("jitter", []).append(batch["jitter"][0].tolist())
         seen["train" if train else "eval"] = ids
     pathlib.Path(f"{out}.{jax.process_index()}.json").write_text(
         json.dumps(dict(seen, total=len(all_sets))))
@@ -131,6 +138,13 @@ def test_grain_shards_of_two_processes_are_disjoint_and_cover(tmp_path, tiny_dat
     _launch([__file__, "shard_worker", tiny_dataset_root, tmp_path / "w", out], subprocess_env,
             2, 1)
     parts = [json.loads(pathlib.Path(f"{out}.{k}.json").read_text()) for k in (0, 1)]
+    # Each training set carries the jitter factors it has in one process's stream.
+    _launch([__file__, "shard_worker", tiny_dataset_root, tmp_path / "w1", tmp_path / "one"],
+            subprocess_env, 1, 1)
+    one = json.loads(pathlib.Path(f"{tmp_path / 'one'}.0.json").read_text())
+    factors = dict(zip(one["train"], map(tuple, one["jitter"]), strict=True))
+    for part in parts:
+        assert [factors[i] for i in part["train"]] == list(map(tuple, part["jitter"]))
     total = parts[0]["total"]
     assert total >= 2
     for kind in ("train", "eval"):  # one shuffled epoch, and the eval pass
