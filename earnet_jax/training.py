@@ -67,7 +67,7 @@ class TrainState:
     params: Any
     batch_stats: Any
     opt_state: Any
-    rng: jax.Array  # uint32 [2], raw PRNG key
+    rng: jax.Array  # uint32 [2], raw PRNG key; step k's key is fold_in(rng, k)
     nonfinite_total: jax.Array  # int32, skipped updates in this stage
     nonfinite_run: jax.Array  # int32, consecutive skipped updates up to now
 
@@ -133,7 +133,10 @@ def train_step(model, tx, stage, state, batch):
     Returns `(new_state, metrics)` with scalar loss, grad_norm, finite and the
     new state's nonfinite_total / nonfinite_run (so the loop need not fetch the state).
     """
-    rng, step_rng = jax.random.split(state.rng)
+    # A key derived from the step, not a split carried in the state: XLA drops it when no
+    # layer draws from it (the model has no dropout), and CPU's threefry, a rolled loop,
+    # cost 7 ms per step at the synthetic config's shapes.
+    step_rng = jax.random.fold_in(state.rng, state.step)
     if "jitter" in batch:
         batch = dict(batch, images=augment_lib.apply_colour_jitter(batch["images"],
                                                                    batch["jitter"]))
@@ -152,7 +155,7 @@ def train_step(model, tx, stage, state, batch):
         params=keep_if_finite(params, state.params),
         batch_stats=keep_if_finite(batch_stats, state.batch_stats),
         opt_state=keep_if_finite(opt_state, state.opt_state),
-        rng=rng,
+        rng=state.rng,
         nonfinite_total=state.nonfinite_total + skipped,
         nonfinite_run=jnp.where(finite, 0, state.nonfinite_run + 1))
     return new_state, dict(loss=loss, grad_norm=optax.tree.norm(grads), finite=finite,
