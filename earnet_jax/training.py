@@ -135,7 +135,7 @@ def train_step(model, tx, stage, state, batch):
     """
     # A key derived from the step, not a split carried in the state: XLA drops it when no
     # layer draws from it (the model has no dropout), and CPU's threefry, a rolled loop,
-    # cost 7 ms per step at the synthetic config's shapes.
+    # cost 2-7 ms per step at the synthetic config's shapes (profile and A/B, Intel Xeon).
     step_rng = jax.random.fold_in(state.rng, state.step)
     if "jitter" in batch:
         batch = dict(batch, images=augment_lib.apply_colour_jitter(batch["images"],
