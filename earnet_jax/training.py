@@ -142,19 +142,23 @@ def train_step(model, tx, stage, state, batch):
                                                                    batch["jitter"]))
     grad_fn = jax.value_and_grad(partial(stage_loss, model, stage), has_aux=True)
     (loss, batch_stats), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
     finite = jnp.isfinite(loss) & _all_finite(grads)
 
-    def keep_if_finite(new, old):
-        return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    def update():
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        return optax.apply_updates(state.params, updates), batch_stats, opt_state
 
+    # One branch, not a select per leaf of params, statistics and Adam moments: 1.13-1.17x
+    # per pretraining step at the synthetic config's shapes (Intel Xeon), neutral at the
+    # paper's.
+    params, batch_stats, opt_state = jax.lax.cond(
+        finite, update, lambda: (state.params, state.batch_stats, state.opt_state))
     skipped = (~finite).astype(jnp.int32)
     new_state = TrainState(
         step=state.step + 1,
-        params=keep_if_finite(params, state.params),
-        batch_stats=keep_if_finite(batch_stats, state.batch_stats),
-        opt_state=keep_if_finite(opt_state, state.opt_state),
+        params=params,
+        batch_stats=batch_stats,
+        opt_state=opt_state,
         rng=state.rng,
         nonfinite_total=state.nonfinite_total + skipped,
         nonfinite_run=jnp.where(finite, 0, state.nonfinite_run + 1))
