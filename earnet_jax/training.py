@@ -154,12 +154,8 @@ def train_step(model, tx, stage, state, batch):
     params, batch_stats, opt_state = jax.lax.cond(
         finite, update, lambda: (state.params, state.batch_stats, state.opt_state))
     skipped = (~finite).astype(jnp.int32)
-    new_state = TrainState(
-        step=state.step + 1,
-        params=params,
-        batch_stats=batch_stats,
-        opt_state=opt_state,
-        rng=state.rng,
+    new_state = state.replace(
+        step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state,
         nonfinite_total=state.nonfinite_total + skipped,
         nonfinite_run=jnp.where(finite, 0, state.nonfinite_run + 1))
     return new_state, dict(loss=loss, grad_norm=optax.tree.norm(grads), finite=finite,

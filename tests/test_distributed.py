@@ -119,15 +119,17 @@ def shard_worker(root, workdir, out, *argv):
         take = total // count if train else len(range(jax.process_index(), total, count))
         ds = pipeline.make_dataset(index, image_size=config.data.image_size, batch_size=1,
                                    seed=3, train=train)
-        ids = []
+        ids, jitter = [], []
         for k, batch in enumerate(ds):
             if k == take:
                 break
             match = np.all(all_sets == batch["rotations"][0][None], axis=(1, 2, 3))
             ids.append(int(np.flatnonzero(match)[0]))
             if train:
-                seen.setdefault("jitter", []).append(batch["jitter"][0].tolist())
+                jitter.append(batch["jitter"][0].tolist())
         seen["train" if train else "eval"] = ids
+        if train:
+            seen["jitter"] = jitter
     pathlib.Path(f"{out}.{jax.process_index()}.json").write_text(
         json.dumps(dict(seen, total=len(all_sets))))
 
