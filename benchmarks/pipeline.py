@@ -4,6 +4,11 @@ fly (0 and 2 workers), and the former host path (float32 + NumPy colour jitter p
 set, as the pipeline did before jitter moved into the jitted step) as the baseline
 of the same run; plus overlap pairs scored per second.
 
+Rows use the pipeline's read-ahead defaults (`read_threads`, `prefetch_batches` of
+configs/default.py) unless they say otherwise: "Grain's default read-ahead" is
+`grain.ReadOptions()` (16 threads, 500 batches ahead), and the "1 read thread" rows
+decode with one thread per process, so that they show what worker processes add.
+
     python benchmarks/pipeline.py [--root DIR] [--training_json FILE] [--json_out FILE]
 
 Without --root a small synthetic dataset is generated in a temporary folder.
@@ -18,6 +23,7 @@ import tempfile
 import time
 
 import common
+import grain
 import numpy as np
 from absl import flags
 
@@ -30,6 +36,7 @@ flags.DEFINE_string("training_json", None, "benchmarks/training.py JSON, for con
 flags.DEFINE_list("image_sizes", ["80", "256"], "Square resolutions (synthetic, paper).")
 flags.DEFINE_integer("batch_size", 8, "Sets per batch.")
 flags.DEFINE_integer("batches", 40, "Timed batches per configuration.")
+flags.DEFINE_list("render_size", ["640", "480"], "Size (W, H) of the generated JPEGs.")
 FLAGS = flags.FLAGS
 
 SHAPES = {80: "synthetic", 256: "paper"}  # benchmarks/training.py's shape names
@@ -49,9 +56,9 @@ def _host_jitter(batch, rng):
     return dict(batch, images=out)
 
 
-def _sets_per_second(index_file, size, num_workers, host_jitter=False):
+def _sets_per_second(index_file, size, num_workers, host_jitter=False, **read_ahead):
     it = pipeline.make_dataset(index_file, image_size=size, batch_size=FLAGS.batch_size,
-                               seed=0, train=True, num_workers=num_workers)
+                               seed=0, train=True, num_workers=num_workers, **read_ahead)
     if host_jitter:
         it = it.map(functools.partial(_host_jitter, rng=np.random.default_rng(0)))
     it = iter(it)
@@ -79,8 +86,10 @@ def main(argv):
         root = pathlib.Path(FLAGS.root or tmp)
         if FLAGS.root is None:
             start = time.perf_counter()
-            synthetic.generate_dataset(root, num_scans=4, num_frames=100, size=(320, 240), seed=0)
-            print(f"generated 4 synthetic scans (320x240) in {time.perf_counter() - start:.1f} s")
+            render = tuple(map(int, FLAGS.render_size))
+            synthetic.generate_dataset(root, num_scans=4, num_frames=100, size=render, seed=0)
+            print(f"generated 4 synthetic scans ({render[0]}x{render[1]}) in "
+                  f"{time.perf_counter() - start:.1f} s")
         scan = scannet.read_scan(scannet.scan_dir(root, scannet.split_scans(root, "train")[0]))
         clouds = overlap.frame_clouds(scan)
         i, j = np.triu_indices(clouds.num_frames, 1)
@@ -91,6 +100,7 @@ def main(argv):
 
         index = make_sets.build_index("scannet", root, "train", root / "sets.npz",
                                       sets_per_scan=20, seed=0)
+        grain_default = grain.ReadOptions()
         for size in map(int, FLAGS.image_sizes):
             prepared = prepare.prepare(index, root / f"prepared_{size}", size)
             rows = {"prepared, host float32 + NumPy jitter (former path), 0 workers":
@@ -98,6 +108,12 @@ def main(argv):
             for name, path in (("prepared", prepared), ("decode JPEG", index)):
                 for workers in (0, 2):
                     rows[f"{name}, {workers} workers"] = _sets_per_second(path, size, workers)
+                rows[f"{name}, Grain's default read-ahead, 0 workers"] = _sets_per_second(
+                    path, size, 0, read_threads=grain_default.num_threads,
+                    prefetch_batches=grain_default.prefetch_buffer_size)
+            for workers in (0, 1, 2):
+                rows[f"decode JPEG, 1 read thread, {workers} workers"] = _sets_per_second(
+                    index, size, workers, read_threads=1)
             rows["prepared, 0 workers / former path"] = (
                 rows["prepared, 0 workers"]
                 / rows["prepared, host float32 + NumPy jitter (former path), 0 workers"])

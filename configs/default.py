@@ -65,6 +65,8 @@ def get_config():
             index_seed=0,
             augment=True,
             num_workers=0,  # Grain worker processes (0 = in the main process)
+            read_threads=2,  # threads per process reading batches (0 = in the consumer)
+            prefetch_batches=4,  # batches read ahead per process (0 = none)
             # Rendered when dataset == "synthetic" and root holds no dataset; the
             # last num_scans // 5 scans are the test split.
             synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),

@@ -1,6 +1,8 @@
 """Grain pipeline: shapes, determinism, exact resume, eval pass, pairs, workers, mixtures,
 aspect-ratio-keeping preparation."""
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -79,6 +81,36 @@ def test_pairs_and_workers(prepared):
     for a, b in zip(serial, parallel, strict=True):
         np.testing.assert_array_equal(a["images"], b["images"])
         np.testing.assert_array_equal(a["rotations"], b["rotations"])
+
+
+@pytest.mark.parametrize("read_threads, prefetch_batches", [(2, 3), (0, 0)])
+def test_reads_at_most_prefetch_batches_ahead(prepared, monkeypatch, read_threads,
+                                              prefetch_batches):
+    """The sets read while the consumer waits are bounded by the read-ahead settings,
+    and the stream is the same as with no read-ahead (Grain's defaults would read up
+    to 500 batches ahead)."""
+    reads = []
+    original = pipeline.SetSource.__getitem__
+    monkeypatch.setattr(pipeline.SetSource, "__getitem__",
+                        lambda self, i: reads.append(i) or original(self, i))
+    batch_size = 2
+    it = iter(pipeline.make_dataset(prepared, image_size=32, batch_size=batch_size, seed=3,
+                                    train=True, read_threads=read_threads,
+                                    prefetch_batches=prefetch_batches))
+    first = next(it)
+    time.sleep(0.5)  # let the read-ahead threads run as far as they may
+    ahead = len(reads) / batch_size - 1  # batches read beyond the consumed one
+    if read_threads and prefetch_batches:  # the buffer, plus one batch per thread in flight
+        assert 1 <= ahead <= prefetch_batches + read_threads
+    else:
+        assert ahead == 0
+    serial = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=batch_size,
+                                             seed=3, train=True, read_threads=0,
+                                             prefetch_batches=0)))
+    np.testing.assert_array_equal(first["images"], serial["images"])
+    with pytest.raises(ValueError, match="read_threads"):
+        pipeline.make_dataset(prepared, image_size=32, batch_size=2, seed=0, train=True,
+                              read_threads=-1)
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,13 @@
 
 Order of operations: source -> (train: global shuffle + repeat) -> (several
 indexes: weighted mixture) -> per-example random map (pair choice, decode, jitter factors)
--> shard `[process_index::process_count]` -> batch ->
+-> shard `[process_index::process_count]` -> batch -> read-ahead threads ->
 optional worker processes. (The map is lazy: a process decodes only its own shard.)
+
+Each process reads `read_threads` batches at a time and at most `prefetch_batches`
+ahead of its consumer (`grain.ReadOptions`). Grain's defaults (16 threads, 500
+elements) would hold up to 500 batches: at the paper's shapes 5.5 GB of images per
+process, growing for as long as the training step is the slower side.
 
 A training mixture (`make_dataset([a, b, c], weights=[2, 1, 1], ...)`) shuffles
 and repeats every index on its own, then interleaves them deterministically
@@ -104,7 +109,8 @@ class _MakeExample(grain.transforms.RandomMap):
 
 def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: bool,
                  weights=None, images_per_example: int | None = None, num_workers: int = 0,
-                 augment: bool = True, keep_aspect_ratio: bool = False):
+                 read_threads: int = 2, prefetch_batches: int = 4, augment: bool = True,
+                 keep_aspect_ratio: bool = False):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
     index_files: one index path, or several for a training mixture.
@@ -114,6 +120,9 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         pairs for the pretraining stage).
     num_workers: worker processes (0 = in-process). Outside `absl.app.run`,
         call `flags.FLAGS(sys.argv, known_only=True)` before using workers.
+    read_threads: threads of each process that read (decode, gather) batches in
+        parallel; 0 = read in the consuming thread.
+    prefetch_batches: batches each process reads ahead of its consumer (0 = none).
     augment: draw colour-jitter factors per set (train only; the step applies them).
     keep_aspect_ratio: how raw indexes resize (prepared ones are checked).
     """
@@ -123,6 +132,9 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         raise ValueError(f"{len(weights)} mixture weights for {len(index_files)} indexes")
     if weights is not None and (min(weights) < 0 or sum(weights) <= 0):
         raise ValueError(f"mixture weights must be >= 0 with a positive sum, got {weights}")
+    if read_threads < 0 or prefetch_batches < 0:
+        raise ValueError(f"read_threads and prefetch_batches must be >= 0, got "
+                         f"{read_threads} and {prefetch_batches}")
     if len(index_files) > 1 and not train:
         raise ValueError("a mixture of indexes is for training; evaluate each index on its own")
     sources = [SetSource(f, image_size, keep_aspect_ratio) for f in index_files]
@@ -136,7 +148,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
-    it = ds.to_iter_dataset()
+    it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
+                                              prefetch_buffer_size=prefetch_batches))
     if num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
     return it
