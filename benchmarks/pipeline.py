@@ -8,6 +8,8 @@ Rows use the pipeline's read-ahead defaults (`read_threads`, `prefetch_batches` 
 configs/default.py) unless they say otherwise: "Grain's default read-ahead" is
 `grain.ReadOptions()` (16 threads, 500 batches ahead), and the "1 read thread" rows
 decode with one thread per process, so that they show what worker processes add.
+"MB held after a 3 s wait" is the resident memory the process adds while its consumer
+waits 3 s after the first batch (what the read-ahead buffers fill).
 
     python benchmarks/pipeline.py [--root DIR] [--training_json FILE] [--json_out FILE]
 
@@ -70,6 +72,21 @@ def _sets_per_second(index_file, size, num_workers, host_jitter=False, **read_ah
     return FLAGS.batches * FLAGS.batch_size / (time.perf_counter() - start)
 
 
+def _resident_mb():
+    return int(pathlib.Path("/proc/self/statm").read_text().split()[1]) * 4096 / 2**20
+
+
+def _read_ahead_growth_mb(index_file, size, seconds=3.0, **read_ahead):
+    """Resident memory added while the consumer waits `seconds` after its first batch:
+    what the read-ahead buffers hold."""
+    it = iter(pipeline.make_dataset(index_file, image_size=size, batch_size=FLAGS.batch_size,
+                                    seed=0, train=True, **read_ahead))
+    next(it)
+    before = _resident_mb()
+    time.sleep(seconds)
+    return _resident_mb() - before
+
+
 def _training_consumption(size):
     """Training sets/s (e2e) and pairs/s (pretraining) at `size`, from --training_json."""
     if not FLAGS.training_json or size not in SHAPES:
@@ -117,6 +134,10 @@ def main(argv):
             rows["prepared, 0 workers / former path"] = (
                 rows["prepared, 0 workers"]
                 / rows["prepared, host float32 + NumPy jitter (former path), 0 workers"])
+            rows["prepared, MB held after a 3 s wait"] = _read_ahead_growth_mb(prepared, size)
+            rows["prepared, MB held after a 3 s wait, Grain's default read-ahead"] = (
+                _read_ahead_growth_mb(prepared, size, read_threads=grain_default.num_threads,
+                                      prefetch_batches=grain_default.prefetch_buffer_size))
             rows.update(_training_consumption(size))
             results["rows"][f"{size}x{size}"] = rows
     overlap_key = "overlap pairs scored / s (symmetric, 40x30 grid)"
