@@ -1,19 +1,23 @@
-"""Where the CPU training step loses to PyTorch: the paper model's convolutions one by one,
-as XLA's convolution against the same convolution written as im2col + one matmul, forward
-and forward + backward (the gradient with respect to input and kernel), float32 and
-bfloat16, with the machine's 2048^3 matmul rate measured in the same run.
+"""Where the CPU training step loses to PyTorch: the model's convolutions one by one, as
+XLA's convolution against the same convolution written as im2col + one matmul, in
+bfloat16, and in PyTorch (`torch.nn.functional.conv2d`, NCHW, `set_num_threads(cores)`),
+forward and forward + backward (the gradient with respect to input and kernel), with the
+machine's 2048^3 matmul rate measured in the same run.
 
-    python benchmarks/convolution.py [--pairs=42 --images=56 --reps=3 --json_out=FILE]
+    python benchmarks/convolution.py [--shapes=paper --pairs=42 --images=56 --reps=3]
 
-Shapes are those of `configs/default.py` (ResNet18 at full width, 256x256, PFA
-512): the encoder's 3x3 / 1x1 convolutions on --images images and the PFA
-block's on --pairs image pairs. The variants of one shape are timed in turn,
+--shapes=paper is `configs/default.py` (ResNet18 at full width, 256x256, PFA 512),
+--shapes=synthetic is `configs/synthetic.py` (quarter width, 80x80, PFA 128): the
+encoder's convolutions on --images images and the PFA block's on --pairs image pairs
+(the end-to-end batch: 8 sets of 7 give 56 images and 168 pairs; the paper preset's
+default of 42 pairs is 2 sets). The variants of one shape are timed in turn,
 --reps rounds, and each figure is a median, so load on a shared machine
 falls on all of them alike. XLA flags (for example
 `XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_convolution`) apply
 to the whole run: run the script once per setting to compare them.
 """
 
+import os
 import time
 
 import common
@@ -25,9 +29,11 @@ from jax import lax
 
 import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
 
-flags.DEFINE_integer("pairs", 42, "PFA batch: image pairs (2 sets of 7 give 42).")
+flags.DEFINE_enum("shapes", "paper", ["paper", "synthetic"], "Model whose convolutions run.")
+flags.DEFINE_integer("pairs", None, "PFA batch, image pairs (default: paper 42, synthetic 168).")
 flags.DEFINE_integer("images", 56, "Encoder batch: images (8 sets of 7).")
 flags.DEFINE_integer("reps", 3, "Timed rounds per variant.")
+flags.DEFINE_bool("torch", True, "Also time the PyTorch convolution.")
 flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
 FLAGS = flags.FLAGS
 
@@ -55,13 +61,44 @@ def im2col_conv(x, w, stride):
 
 
 def _shapes():
-    """(name, batch, spatial size, C_in, C_out, kernel, stride) of the paper model."""
-    b, p = FLAGS.images, FLAGS.pairs
-    return [("layer1 3x3", b, 64, 64, 64, 3, 1), ("layer2 3x3 s2", b, 64, 64, 128, 3, 2),
-            ("layer2 3x3", b, 32, 128, 128, 3, 1), ("layer2 1x1 s2", b, 64, 64, 128, 1, 2),
-            ("layer3 3x3 s2", b, 32, 128, 256, 3, 2), ("layer3 3x3", b, 16, 256, 256, 3, 1),
-            ("PFA conv1 3x3", p, 16, 256, 512, 3, 1), ("PFA conv2 3x3", p, 16, 512, 512, 3, 1),
-            ("PFA 1x1", p, 16, 256, 512, 1, 1)]
+    """(name, batch, spatial size, C_in, C_out, kernel, stride) of the chosen model."""
+    b = FLAGS.images
+    if FLAGS.shapes == "paper":
+        p, size, (w1, w2, w3), pfa = FLAGS.pairs or 42, 256, (64, 128, 256), 512
+    else:
+        p, size, (w1, w2, w3), pfa = FLAGS.pairs or 168, 80, (16, 32, 64), 128
+    s1, s2, s3 = size // 4, size // 8, size // 16  # layer1..3 feature sizes
+    q = s3 * s3  # correlation channels
+    return [("stem 7x7 s2", b, size, 3, w1, 7, 2), ("layer1 3x3", b, s1, w1, w1, 3, 1),
+            ("layer2 3x3 s2", b, s1, w1, w2, 3, 2), ("layer2 3x3", b, s2, w2, w2, 3, 1),
+            ("layer2 1x1 s2", b, s1, w1, w2, 1, 2), ("layer3 3x3 s2", b, s2, w2, w3, 3, 2),
+            ("layer3 3x3", b, s3, w3, w3, 3, 1), ("PFA conv1 3x3", p, s3, q, pfa, 3, 1),
+            ("PFA conv2 3x3", p, s3, pfa, pfa, 3, 1), ("PFA 1x1", p, s3, q, pfa, 1, 1)]
+
+
+def _torch_times(x32, w32, stride):
+    """Median forward and forward + backward seconds of the same convolution in PyTorch."""
+    import torch
+
+    x = torch.from_numpy(x32).permute(0, 3, 1, 2).contiguous().requires_grad_()
+    w = torch.from_numpy(w32).permute(3, 2, 0, 1).contiguous().requires_grad_()
+    pad = w32.shape[0] // 2
+
+    def forward():
+        with torch.no_grad():
+            torch.nn.functional.conv2d(x, w, stride=stride, padding=pad)
+
+    def backward():
+        y = torch.nn.functional.conv2d(x, w, stride=stride, padding=pad)
+        torch.autograd.grad((y * y).sum(), (x, w))
+
+    def timed(fn):
+        start = time.perf_counter()
+        fn()
+        return time.perf_counter() - start
+
+    forward(), backward()  # warm-up
+    return [timed(forward) for _ in range(FLAGS.reps)], [timed(backward) for _ in range(FLAGS.reps)]
 
 
 def _median_time(fn, *args):
@@ -82,7 +119,12 @@ def main(argv):
     rng = np.random.default_rng(0)
     variants = {"xla f32": (xla_conv, jnp.float32), "im2col f32": (im2col_conv, jnp.float32),
                 "xla bf16": (xla_conv, jnp.bfloat16)}
-    results = dict(cpu=common.cpu_name(), matmul_gflops=_matmul_gflops(), rows=[])
+    if FLAGS.torch:
+        import torch
+
+        torch.set_num_threads(os.cpu_count())
+    results = dict(cpu=common.cpu_name(), shapes=FLAGS.shapes, matmul_gflops=_matmul_gflops(),
+                   rows=[])
     for name, b, h, cin, cout, k, stride in _shapes():
         x32 = rng.random((b, h, h, cin), np.float32)
         w32 = (0.01 * rng.standard_normal((k, k, cin, cout))).astype(np.float32)
@@ -101,6 +143,8 @@ def main(argv):
             for variant, (forward, backward, x, w) in fns.items():
                 times[variant][0].append(_median_time(forward, x, w))
                 times[variant][1].append(_median_time(backward, x, w))
+        if FLAGS.torch:
+            times["torch f32"] = _torch_times(x32, w32, stride)
         reference = fns["xla f32"][0](*fns["xla f32"][2:])
         im2col = fns["im2col f32"][0](*fns["im2col f32"][2:])
         error = float(jnp.max(jnp.abs(im2col - reference)) / jnp.max(jnp.abs(reference)))
@@ -118,20 +162,27 @@ def main(argv):
 
 def _table(results):
     rate = results["matmul_gflops"]
-    lines = [f"CPU: {results['cpu']}; 2048^3 matmul {rate:.0f} GFLOP/s (XLA, float32)",
-             "seconds (GFLOP/s); fwd+bwd = forward + gradients w.r.t. input and kernel "
-             "(3x the forward FLOPs)",
+    variants = [v for v in ("xla f32", "im2col f32", "xla bf16", "torch f32")
+                if v in results["rows"][0]]
+    lines = [f"CPU: {results['cpu']}; {results['shapes']} shapes; 2048^3 matmul {rate:.0f} "
+             "GFLOP/s (XLA, float32)",
+             "milliseconds (GFLOP/s); fwd+bwd = forward + gradients w.r.t. input and kernel "
+             "(3x the forward FLOPs); JAX/PT = torch time / xla f32 time",
              f"{'layer':15} {'GFLOP':>6} " + " ".join(
-                 f"{v + ' fwd':>18} {v + ' fwd+bwd':>20}" for v in ("xla f32", "im2col f32",
-                                                                     "xla bf16"))]
+                 f"{v + ' fwd':>16} {v + ' fwd+bwd':>18}" for v in variants)
+             + ("  JAX/PT fwd, fwd+bwd" if "torch f32" in variants else "")]
     for r in results["rows"]:
         cells = []
-        for v in ("xla f32", "im2col f32", "xla bf16"):
+        for v in variants:
             f, fb = r[v]["forward_s"], r[v]["forward_backward_s"]
-            cells.append(f"{f:>9.3f} ({r['forward_gflop'] / f:>5.0f}) "
-                         f"{fb:>11.3f} ({3 * r['forward_gflop'] / fb:>5.0f})")
-        lines.append(f"{r['layer']:15} {r['forward_gflop']:>6.1f} " + " ".join(cells)
-                     + f"  im2col err {r['im2col_max_rel_error']:.0e}")
+            cells.append(f"{1e3 * f:>8.2f} ({r['forward_gflop'] / f:>5.0f}) "
+                         f"{1e3 * fb:>9.2f} ({3 * r['forward_gflop'] / fb:>5.0f})")
+        line = f"{r['layer']:15} {r['forward_gflop']:>6.2f} " + " ".join(cells)
+        if "torch f32" in variants:
+            pt, xla = r["torch f32"], r["xla f32"]
+            line += (f"  {pt['forward_s'] / xla['forward_s']:5.2f}, "
+                     f"{pt['forward_backward_s'] / xla['forward_backward_s']:5.2f}")
+        lines.append(line + f"  im2col err {r['im2col_max_rel_error']:.0e}")
     return "\n".join(lines)
 
 
