@@ -77,6 +77,9 @@ def make_optimizer(stage_config, num_steps):
     clipping."""
     lr = stage_config.learning_rate
     if stage_config.schedule == "cosine":
+        if stage_config.warmup_steps >= max(num_steps, 2):
+            raise ValueError(f"warmup_steps ({stage_config.warmup_steps}) must be below the "
+                             f"stage's num_steps ({num_steps}) for the cosine schedule")
         lr = optax.warmup_cosine_decay_schedule(
             0.0, lr, max(stage_config.warmup_steps, 1), max(num_steps, 2),
             end_value=lr * stage_config.final_lr_fraction)

@@ -18,6 +18,7 @@ import sys
 
 import grain
 import jax
+import ml_collections
 import numpy as np
 import pytest
 from absl import flags
@@ -279,3 +280,14 @@ def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root):
     config.e2e.weighting = "huber"
     with pytest.raises(ValueError, match="e2e.weighting must be one of"):
         training.record_model_settings(config)
+
+
+def test_cosine_schedule_needs_steps_after_warmup():
+    """A warmup as long as the stage stops with a message naming both, before optax's own
+    error about decay_steps."""
+    stage = ml_collections.ConfigDict(dict(
+        learning_rate=1e-3, schedule="cosine", warmup_steps=50, final_lr_fraction=0.05,
+        encoder_lr_scale=1.0, grad_clip_norm=0.0))
+    with pytest.raises(ValueError, match=r"warmup_steps \(50\).*num_steps \(50\)"):
+        training.make_optimizer(stage, 50)
+    training.make_optimizer(stage, 51)  # one decay step after the warmup: builds
