@@ -1,4 +1,4 @@
-"""Grain pipeline: shapes, determinism, exact resume, eval pass, pairs, workers, mixtures,
+"""Grain pipeline: shapes, determinism, exact resume, eval pass, pairs, workers, read-ahead,
 aspect-ratio-keeping preparation."""
 
 import time
