@@ -1,5 +1,5 @@
 """Grain pipeline: shapes, determinism, exact resume, eval pass, pairs, workers, read-ahead,
-aspect-ratio-keeping preparation."""
+mixtures, aspect-ratio-keeping preparation."""
 
 import time
 
