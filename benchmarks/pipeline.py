@@ -6,8 +6,10 @@ of the same run; plus overlap pairs scored per second.
 
 Rows use the pipeline's read-ahead defaults (`read_threads`, `prefetch_batches` of
 configs/default.py) unless they say otherwise: "Grain's default read-ahead" is
-`grain.ReadOptions()` (16 threads, 500 batches ahead), and the "1 read thread" rows
-decode with one thread per process, so that they show what worker processes add.
+`grain.ReadOptions()` (16 threads, 500 batches ahead; its 16 threads start their
+batches before the clock does, so with few --batches those rows are upper bounds), and
+the "1 read thread" rows decode with one thread per process, so that they show what
+worker processes add.
 "MB held after a 3 s wait" is the resident memory the process adds while its consumer
 waits 3 s after the first batch (what the read-ahead buffers fill).
 
@@ -69,7 +71,9 @@ def _sets_per_second(index_file, size, num_workers, host_jitter=False, **read_ah
     start = time.perf_counter()
     for _ in range(FLAGS.batches):
         next(it)
-    return FLAGS.batches * FLAGS.batch_size / (time.perf_counter() - start)
+    sets_per_second = FLAGS.batches * FLAGS.batch_size / (time.perf_counter() - start)
+    it.close()  # stop its read-ahead threads and workers before the next measurement
+    return sets_per_second
 
 
 def _resident_mb():
@@ -84,7 +88,9 @@ def _read_ahead_growth_mb(index_file, size, seconds=3.0, **read_ahead):
     next(it)
     before = _resident_mb()
     time.sleep(seconds)
-    return _resident_mb() - before
+    held = _resident_mb() - before
+    it.close()
+    return held
 
 
 def _training_consumption(size):
