@@ -92,13 +92,9 @@ def _torch_times(x32, w32, stride):
         y = torch.nn.functional.conv2d(x, w, stride=stride, padding=pad)
         torch.autograd.grad((y * y).sum(), (x, w))
 
-    def timed(fn):
-        start = time.perf_counter()
-        fn()
-        return time.perf_counter() - start
-
     forward(), backward()  # warm-up
-    return [timed(forward) for _ in range(FLAGS.reps)], [timed(backward) for _ in range(FLAGS.reps)]
+    return ([_median_time(forward) for _ in range(FLAGS.reps)],
+            [_median_time(backward) for _ in range(FLAGS.reps)])
 
 
 def _median_time(fn, *args):

@@ -60,9 +60,13 @@ def _host_jitter(batch, rng):
     return dict(batch, images=out)
 
 
+def _train_batches(index_file, size, **options):
+    return pipeline.make_dataset(index_file, image_size=size, batch_size=FLAGS.batch_size,
+                                 seed=0, train=True, **options)
+
+
 def _sets_per_second(index_file, size, num_workers, host_jitter=False, **read_ahead):
-    it = pipeline.make_dataset(index_file, image_size=size, batch_size=FLAGS.batch_size,
-                               seed=0, train=True, num_workers=num_workers, **read_ahead)
+    it = _train_batches(index_file, size, num_workers=num_workers, **read_ahead)
     if host_jitter:
         it = it.map(functools.partial(_host_jitter, rng=np.random.default_rng(0)))
     it = iter(it)
@@ -83,8 +87,7 @@ def _resident_mb():
 def _read_ahead_growth_mb(index_file, size, seconds=3.0, **read_ahead):
     """Resident memory added while the consumer waits `seconds` after its first batch:
     what the read-ahead buffers hold."""
-    it = iter(pipeline.make_dataset(index_file, image_size=size, batch_size=FLAGS.batch_size,
-                                    seed=0, train=True, **read_ahead))
+    it = iter(_train_batches(index_file, size, **read_ahead))
     next(it)
     before = _resident_mb()
     time.sleep(seconds)
@@ -123,7 +126,9 @@ def main(argv):
 
         index = make_sets.build_index("scannet", root, "train", root / "sets.npz",
                                       sets_per_scan=20, seed=0)
-        grain_default = grain.ReadOptions()
+        grain_options = grain.ReadOptions()  # Grain's defaults, for comparison
+        grain_read_ahead = dict(read_threads=grain_options.num_threads,
+                                prefetch_batches=grain_options.prefetch_buffer_size)
         for size in map(int, FLAGS.image_sizes):
             prepared = prepare.prepare(index, root / f"prepared_{size}", size)
             rows = {"prepared, host float32 + NumPy jitter (former path), 0 workers":
@@ -132,8 +137,7 @@ def main(argv):
                 for workers in (0, 2):
                     rows[f"{name}, {workers} workers"] = _sets_per_second(path, size, workers)
                 rows[f"{name}, Grain's default read-ahead, 0 workers"] = _sets_per_second(
-                    path, size, 0, read_threads=grain_default.num_threads,
-                    prefetch_batches=grain_default.prefetch_buffer_size)
+                    path, size, 0, **grain_read_ahead)
             for workers in (0, 1, 2):
                 rows[f"decode JPEG, 1 read thread, {workers} workers"] = _sets_per_second(
                     index, size, workers, read_threads=1)
@@ -142,8 +146,7 @@ def main(argv):
                 / rows["prepared, host float32 + NumPy jitter (former path), 0 workers"])
             rows["prepared, MB held after a 3 s wait"] = _read_ahead_growth_mb(prepared, size)
             rows["prepared, MB held after a 3 s wait, Grain's default read-ahead"] = (
-                _read_ahead_growth_mb(prepared, size, read_threads=grain_default.num_threads,
-                                      prefetch_batches=grain_default.prefetch_buffer_size))
+                _read_ahead_growth_mb(prepared, size, **grain_read_ahead))
             rows.update(_training_consumption(size))
             results["rows"][f"{size}x{size}"] = rows
     overlap_key = "overlap pairs scored / s (symmetric, 40x30 grid)"

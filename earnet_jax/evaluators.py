@@ -202,8 +202,7 @@ class Evaluator:
                 str(index_file), image_size=self.config.data.image_size,
                 keep_aspect_ratio=self.config.data.get("keep_aspect_ratio", False),
                 batch_size=ev.batch_size, seed=0, train=False,
-                read_threads=self.config.data.get("read_threads", 2),
-                prefetch_batches=self.config.data.get("prefetch_batches", 4))
+                **pipeline.read_ahead(self.config.data))
             accumulators, model_extras = evaluation.evaluate_sets(
                 predictor_for(model_config), variables, batches, methods,
                 batch_size=ev.batch_size, max_sets=ev.max_sets, num_images=num_images,

@@ -423,8 +423,8 @@ def train_dataset(config, workdir, stage, batch_size):
         image_size=config.data.image_size, keep_aspect_ratio=config.data.keep_aspect_ratio,
         batch_size=batch_size, seed=config.seed + STAGES.index(stage), train=True,
         images_per_example=2 if stage == PRETRAIN else None,
-        num_workers=config.data.num_workers, read_threads=config.data.read_threads,
-        prefetch_batches=config.data.prefetch_batches, augment=config.data.augment)
+        num_workers=config.data.num_workers, augment=config.data.augment,
+        **pipeline.read_ahead(config.data))
 
 
 def eval_dataset(config, workdir, batch_size, name=None):
@@ -433,8 +433,7 @@ def eval_dataset(config, workdir, batch_size, name=None):
     return pipeline.make_dataset(
         _prepared_index(config, workdir, "test", name), image_size=config.data.image_size,
         keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
-        seed=config.seed, train=False, read_threads=config.data.read_threads,
-        prefetch_batches=config.data.prefetch_batches)
+        seed=config.seed, train=False, **pipeline.read_ahead(config.data))
 
 
 def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn):

@@ -43,6 +43,15 @@ from earnet_jax import augment as augment_lib
 from earnet_jax.data.make_sets import load_index
 from earnet_jax.data.prepare import image_hw, load_image
 
+# make_dataset's read-ahead when the caller names none (configs/default.py sets the same).
+READ_AHEAD = dict(read_threads=2, prefetch_batches=4)
+
+
+def read_ahead(data_config):
+    """make_dataset's `read_threads` / `prefetch_batches` from a config's `data`, with
+    `READ_AHEAD` for keys it lacks (run configs written before the keys existed)."""
+    return {key: data_config.get(key, default) for key, default in READ_AHEAD.items()}
+
 
 class SetSource(grain.sources.RandomAccessDataSource):
     """Random access to the image sets of an index file.
@@ -109,7 +118,8 @@ class _MakeExample(grain.transforms.RandomMap):
 
 def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: bool,
                  weights=None, images_per_example: int | None = None, num_workers: int = 0,
-                 read_threads: int = 2, prefetch_batches: int = 4, augment: bool = True,
+                 read_threads: int = READ_AHEAD["read_threads"],
+                 prefetch_batches: int = READ_AHEAD["prefetch_batches"], augment: bool = True,
                  keep_aspect_ratio: bool = False):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
