@@ -1,8 +1,10 @@
 """Where the CPU training step loses to PyTorch: the model's convolutions one by one, as
-XLA's convolution against the same convolution written as im2col + one matmul, in
-bfloat16, and in PyTorch (`torch.nn.functional.conv2d`, NCHW, `set_num_threads(cores)`),
-forward and forward + backward (the gradient with respect to input and kernel), with the
-machine's 2048^3 matmul rate measured in the same run.
+XLA's convolution against the model's own (`convolution.conv_general_dilated`, with
+`direct_conv` where it supports the shape: the "direct" column), the same convolution
+written as im2col + one matmul, in bfloat16, and in PyTorch
+(`torch.nn.functional.conv2d`, NCHW, `set_num_threads(cores)`), forward and forward +
+backward (the gradient with respect to input and kernel), with the machine's 2048^3
+matmul rate measured in the same run.
 
     python benchmarks/convolution.py [--shapes=paper --pairs=42 --images=56 --reps=3]
 
@@ -28,6 +30,7 @@ from absl import flags
 from jax import lax
 
 import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
+from earnet_jax import convolution, direct_conv
 
 flags.DEFINE_enum("shapes", "paper", ["paper", "synthetic"], "Model whose convolutions run.")
 flags.DEFINE_integer("pairs", None, "PFA batch, image pairs (default: paper 42, synthetic 168).")
@@ -45,6 +48,14 @@ def xla_conv(x, w, stride):
     p = w.shape[0] // 2
     return lax.conv_general_dilated(x, w, (stride, stride), [(p, p)] * 2,
                                     dimension_numbers=_DN)
+
+
+def model_conv(x, w, stride):
+    """The model's convolution, same padding."""
+    p = w.shape[0] // 2
+    dims = lax.conv_dimension_numbers(x.shape, w.shape, _DN)
+    return convolution.conv_general_dilated(x, w, (stride, stride), [(p, p)] * 2,
+                                            dimension_numbers=dims)
 
 
 def im2col_conv(x, w, stride):
@@ -113,7 +124,8 @@ def _matmul_gflops():
 def main(argv):
     del argv
     rng = np.random.default_rng(0)
-    variants = {"xla f32": (xla_conv, jnp.float32), "im2col f32": (im2col_conv, jnp.float32),
+    variants = {"xla f32": (xla_conv, jnp.float32), "model f32": (model_conv, jnp.float32),
+                "im2col f32": (im2col_conv, jnp.float32),
                 "xla bf16": (xla_conv, jnp.bfloat16)}
     if FLAGS.torch:
         import torch
@@ -147,7 +159,8 @@ def main(argv):
         out_hw = (h - 1) // stride + 1
         gflop = 2 * b * out_hw * out_hw * k * k * cin * cout / 1e9
         row = dict(layer=name, batch=b, size=h, c_in=cin, c_out=cout, kernel=k, stride=stride,
-                   forward_gflop=gflop, im2col_max_rel_error=error)
+                   forward_gflop=gflop, im2col_max_rel_error=error,
+                   direct=direct_conv.supports(x32.shape, w32.shape, np.float32, (stride,) * 2))
         for variant, (fwd, both) in times.items():
             row[variant] = dict(forward_s=float(np.median(fwd)), forward_backward_s=float(
                 np.median(both)))
@@ -158,13 +171,14 @@ def main(argv):
 
 def _table(results):
     rate = results["matmul_gflops"]
-    variants = [v for v in ("xla f32", "im2col f32", "xla bf16", "torch f32")
+    variants = [v for v in ("xla f32", "model f32", "im2col f32", "xla bf16", "torch f32")
                 if v in results["rows"][0]]
     lines = [f"CPU: {results['cpu']}; {results['shapes']} shapes; 2048^3 matmul {rate:.0f} "
              "GFLOP/s (XLA, float32)",
              "milliseconds (GFLOP/s); fwd+bwd = forward + gradients w.r.t. input and kernel "
-             "(3x the forward FLOPs); JAX/PT = torch time / xla f32 time",
-             f"{'layer':15} {'GFLOP':>6} " + " ".join(
+             "(3x the forward FLOPs); JAX/PT = torch time / model f32 time; direct: the model's "
+             "forward is direct_conv's",
+             f"{'layer':15} {'direct':>6} {'GFLOP':>6} " + " ".join(
                  f"{v + ' fwd':>16} {v + ' fwd+bwd':>18}" for v in variants)
              + ("  JAX/PT fwd, fwd+bwd" if "torch f32" in variants else "")]
     for r in results["rows"]:
@@ -173,11 +187,12 @@ def _table(results):
             f, fb = r[v]["forward_s"], r[v]["forward_backward_s"]
             cells.append(f"{1e3 * f:>8.2f} ({r['forward_gflop'] / f:>5.0f}) "
                          f"{1e3 * fb:>9.2f} ({3 * r['forward_gflop'] / fb:>5.0f})")
-        line = f"{r['layer']:15} {r['forward_gflop']:>6.2f} " + " ".join(cells)
+        line = (f"{r['layer']:15} {'yes' if r['direct'] else 'no':>6} "
+                f"{r['forward_gflop']:>6.2f} " + " ".join(cells))
         if "torch f32" in variants:
-            pt, xla = r["torch f32"], r["xla f32"]
-            line += (f"  {pt['forward_s'] / xla['forward_s']:5.2f}, "
-                     f"{pt['forward_backward_s'] / xla['forward_backward_s']:5.2f}")
+            pt, ours = r["torch f32"], r["model f32"]
+            line += (f"  {pt['forward_s'] / ours['forward_s']:5.2f}, "
+                     f"{pt['forward_backward_s'] / ours['forward_backward_s']:5.2f}")
         lines.append(line + f"  im2col err {r['im2col_max_rel_error']:.0e}")
     return "\n".join(lines)
 

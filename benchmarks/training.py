@@ -31,9 +31,11 @@ Main table columns:
                              sets x N images (e2e)
   throughput                 pairs/s (pretrain) or sets/s (e2e) = batch / s/step
   s/step                     median seconds of one full train step (update included)
-  GFLOP/step                 XLA cost analysis ("flops") of the compiled JAX step;
-                             PyTorch pretrain rows reuse the JAX count (same
-                             network, loss and optimiser), PyTorch e2e rows show "-"
+  GFLOP/step                 XLA cost analysis ("flops") of the JAX step, traced
+                             with XLA's convolutions for direct_conv's custom
+                             calls (which it counts as 0); PyTorch pretrain
+                             rows reuse the JAX count (same network, loss and
+                             optimiser), PyTorch e2e rows show "-"
   GFLOP/s, % mm              GFLOP/step / s/step, and its share of the measured
                              JAX matmul rate
   JAX/PT                     on JAX rows: JAX throughput / PyTorch throughput
@@ -94,9 +96,19 @@ def _shape_info(shape):
                 pretrain_lr=config.pretrain.learning_rate, e2e_lr=config.e2e.learning_rate)
 
 
-def _flops(compiled):
-    """"flops" of a compiled computation's XLA cost analysis (a dict, or a list of dicts)."""
-    analysis = compiled.cost_analysis()
+def _flops(fn, *args):
+    """"flops" of XLA's cost analysis of `fn(*args)`, traced with XLA's convolutions in
+    place of `direct_conv`'s (a custom call counts 0 flops)."""
+    from unittest import mock
+
+    import jax
+
+    from earnet_jax import direct_conv
+
+    jax.clear_caches()  # trace again, and leave no trace of the swap behind
+    with mock.patch.object(direct_conv, "supports", lambda *args: False):
+        analysis = jax.jit(fn).lower(*args).cost_analysis()
+    jax.clear_caches()
     if isinstance(analysis, dict):
         analysis = [analysis]
     return float(sum(a.get("flops", 0.0) for a in analysis or []))
@@ -121,7 +133,7 @@ def jax_worker(shape, stage, steps):
     config = common.training_config(shape)
     net, step_fn, state, batch, variables = common.train_step_setup(shape, stage)
     step, compile_s = _compile(step_fn, state, batch)
-    result = dict(flops=_flops(step), compile_s=compile_s)
+    result = dict(compile_s=compile_s)
     holder = [state, None]
 
     def train_step():
@@ -153,8 +165,6 @@ def jax_worker(shape, stage, steps):
             out.relative_rotations, out.confidences)
         block = jax.block_until_ready
         result.update(
-            forward_flops=_flops(fwd), forward_backward_flops=_flops(fwd_bwd),
-            cara_flops=_flops(cara),
             split_compile_s=fwd_compile_s + fwd_bwd_compile_s + cara_compile_s,
             forward_times=common.call_times(
                 lambda: block(fwd(variables, batch["images"])), 1, steps),
@@ -162,6 +172,13 @@ def jax_worker(shape, stage, steps):
                 variables["params"], variables["batch_stats"], batch, rng)), 1, steps),
             cara_times=common.call_times(
                 lambda: block(cara(out.relative_rotations, out.confidences)), 1, max(steps, 5)))
+        result.update(
+            forward_flops=_flops(forward, variables, batch["images"]),
+            forward_backward_flops=_flops(loss_grad, variables["params"],
+                                          variables["batch_stats"], batch, rng),
+            cara_flops=_flops(partial(averaging.cara, num_iterations=config.model.num_iterations),
+                              out.relative_rotations, out.confidences))
+    result["flops"] = _flops(step_fn, holder[0], batch)  # after the timings: it retraces
     return result
 
 

@@ -6,8 +6,10 @@ or more (ResNet18 layer2's 3x3 stride-2 convolution on 40 images of 256x256:
 forward 0.04 s, input gradient 0.15 s). Here that gradient is the matmul
 `g @ W^T` (all kernel taps at once) followed by `windows.scatter_taps`: 0.08 s.
 The kernel gradient of a 1x1 strided convolution (XLA: 0.05 s, transposing its
-input) is the matmul of the strided input with `g` (0.02 s). Everything else is
-XLA's. Values are `lax.conv_general_dilated`'s; gradients equal to rounding.
+input) is the matmul of the strided input with `g` (0.02 s). Convolutions
+of images with few channels (the stem) go to `direct_conv` on CPU. Everything
+else is XLA's. Values are `lax.conv_general_dilated`'s; gradients equal to
+rounding.
 """
 
 from functools import partial
@@ -15,6 +17,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from earnet_jax import direct_conv
 from earnet_jax.windows import scatter_taps, window_taps
 
 # flax.linen.Conv's dimension numbers for NHWC inputs and HWIO kernels.
@@ -26,45 +29,70 @@ def _lax_conv(x, w, strides, padding):
     return jax.lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=_NHWC)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _strided_conv(x, w, strides, padding):
+def _forward(x, w, strides, padding):
+    if direct_conv.supports(x.shape, w.shape, x.dtype, strides):
+        return direct_conv.forward(x, w, strides[0], padding)
     return _lax_conv(x, w, strides, padding)
 
 
-def _strided_conv_fwd(x, w, strides, padding):
-    return _lax_conv(x, w, strides, padding), (x, w)
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv(x, w, strides, padding):
+    return _forward(x, w, strides, padding)
 
 
-def _strided_conv_bwd(strides, padding, residuals, g):
-    x, w = residuals
+def _conv_fwd(x, w, strides, padding):
+    return _forward(x, w, strides, padding), (x, w)
+
+
+def _input_grad(x, w, g, strides, padding):
     kh, kw, c_in, _ = w.shape
+    if strides == (1, 1):
+        # The adjoint of a stride-1 convolution: the flipped, transposed kernel over g.
+        adjoint_padding = tuple((k - 1 - a, k - 1 - b)
+                                for k, (a, b) in zip((kh, kw), padding, strict=True))
+        w_adjoint = jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
+        if (min(min(p) for p in adjoint_padding) >= 0
+                and direct_conv.supports(g.shape, w_adjoint.shape, g.dtype, strides)):
+            return direct_conv.forward(g, w_adjoint, 1, adjoint_padding)
+        return jax.vjp(lambda x: _lax_conv(x, w, strides, padding), x)[1](g)[0]
     # [M, ho, wo, kh * kw * C_in]: row-major taps, the order scatter_taps expects.
     tap_grads = jnp.einsum("mhwo,abio->mhwabi", g, w).reshape(*g.shape[:3], kh * kw, c_in)
-    g_x = scatter_taps([tap_grads[:, :, :, t] for t in range(kh * kw)], (kh, kw), strides,
-                       padding, x.shape)
-    if (kh, kw) == (1, 1):
+    return scatter_taps([tap_grads[:, :, :, t] for t in range(kh * kw)], (kh, kw), strides,
+                        padding, x.shape)
+
+
+def _kernel_grad(x, w, g, strides, padding):
+    if direct_conv.supports_kernel_grad(x.shape, w.shape, x.dtype, strides, g.shape[1:3]):
+        return direct_conv.kernel_grad(x, g, w.shape[:2], strides[0], padding)
+    if w.shape[:2] == (1, 1) and strides != (1, 1):
         x_padded = jnp.pad(x, ((0, 0), *padding, (0, 0)))
         (x_tap,) = window_taps(x_padded, (1, 1), strides, g.shape[1:3])
-        g_w = jnp.einsum("mhwi,mhwo->io", x_tap, g)[None, None]
-    else:
-        g_w = jax.vjp(lambda w: _lax_conv(x, w, strides, padding), w)[1](g)[0]
-    return g_x, g_w
+        return jnp.einsum("mhwi,mhwo->io", x_tap, g)[None, None]
+    return jax.vjp(lambda w: _lax_conv(x, w, strides, padding), w)[1](g)[0]
 
 
-_strided_conv.defvjp(_strided_conv_fwd, _strided_conv_bwd)
+def _conv_bwd(strides, padding, residuals, g):
+    x, w = residuals
+    return (_input_grad(x, w, g, strides, padding), _kernel_grad(x, w, g, strides, padding))
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
                          precision=None):
-    """`lax.conv_general_dilated` with the backward pass above for strided NHWC/HWIO
-    convolutions with explicit padding (anything else goes to lax as it is); pass it as
+    """`lax.conv_general_dilated` for NHWC/HWIO convolutions with explicit padding,
+    computed by `direct_conv` where it `supports` them and with the backward pass
+    above where they are strided; anything else goes to lax as it is. Pass it as
     `nn.Conv(conv_general_dilated=...)`."""
     strides = tuple(window_strides)
     plain = all(d in (None, 1) for d in (*(lhs_dilation or ()), *(rhs_dilation or ())))
-    if (strides != (1, 1) and plain and feature_group_count == 1 and precision is None
+    if (plain and feature_group_count == 1 and precision is None
             and dimension_numbers == _NHWC and not isinstance(padding, str)):
-        return _strided_conv(lhs, rhs, strides, tuple(tuple(p) for p in padding))
+        padding = tuple(tuple(p) for p in padding)
+        if strides != (1, 1) or direct_conv.supports(lhs.shape, rhs.shape, lhs.dtype, strides):
+            return _conv(lhs, rhs, strides, padding)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation,
                                         rhs_dilation, dimension_numbers, feature_group_count,
                                         precision=precision)

@@ -160,7 +160,8 @@ class ResNetEncoder(nn.Module):
         x = normalize_images(images, "resnet18").astype(self.dtype)
         frozen = self.frozen_blocks > 0
         x = nn.Conv(self.widths[0], (7, 7), strides=2, padding=((3, 3), (3, 3)), use_bias=False,
-                    dtype=self.dtype, kernel_init=_conv_init, name="conv1")(x)
+                    dtype=self.dtype, kernel_init=_conv_init, name="conv1",
+                    conv_general_dilated=convolution.conv_general_dilated)(x)
         x = nn.relu(_batch_norm(train and not frozen, self.dtype, "bn1")(x))
         x = pooling.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))  # pads with -inf
         x = jax.lax.stop_gradient(x) if frozen else x

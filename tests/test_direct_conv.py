@@ -1,0 +1,157 @@
+"""The direct convolution (native/direct_conv.cc through `convolution.conv_general_dilated`)
+against `lax.conv_general_dilated`'s values and gradients, split over 8 CPU devices, and
+XLA's convolution taking over where the library cannot be built."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from earnet_jax import convolution, direct_conv
+
+_DIMS = ("NHWC", "HWIO", "NHWC")
+
+
+def _lax(x, w, stride, padding):
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=_DIMS)
+
+
+def _ours(x, w, stride, padding):
+    dims = jax.lax.conv_dimension_numbers(x.shape, w.shape, _DIMS)
+    return convolution.conv_general_dilated(x, w, (stride, stride), padding,
+                                            dimension_numbers=dims)
+
+
+@pytest.fixture(scope="module")
+def built():
+    if direct_conv.library() is None:
+        pytest.skip("no C++ compiler here: XLA's convolution is used (see the fallback test)")
+
+
+@pytest.mark.parametrize("x_shape, kernel, stride, padding, c_out", [
+    ((2, 17, 15, 3), 7, 2, ((3, 3), (3, 3)), 16),   # the stem, odd sizes
+    ((3, 12, 10, 3), 3, 2, ((1, 0), (2, 1)), 32),   # asymmetric padding
+    ((2, 9, 9, 16), 3, 1, ((1, 1), (1, 1)), 16),    # a residual block's conv
+    ((2, 6, 7, 32), 3, 1, ((1, 1), (1, 1)), 32),
+    ((2, 9, 9, 16), 3, 2, ((1, 1), (1, 1)), 32),    # strided: scatter input gradient
+    ((1, 11, 13, 4), 5, 3, ((2, 2), (0, 1)), 64),
+])
+def test_matches_lax_values_and_gradients(built, x_shape, kernel, stride, padding, c_out):
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(kernel, kernel, x_shape[-1], c_out)), jnp.float32)
+    assert direct_conv.supports(x.shape, w.shape, x.dtype, (stride, stride))
+    hlo = jax.jit(_ours, static_argnums=(2, 3)).lower(x, w, stride, padding).as_text()
+    assert "earnet_direct_conv_forward" in hlo
+    y, vjp = jax.vjp(lambda x, w: _ours(x, w, stride, padding), x, w)
+    r_y, r_vjp = jax.vjp(lambda x, w: _lax(x, w, stride, padding), x, w)
+    np.testing.assert_allclose(y, r_y, rtol=1e-5, atol=1e-4)
+    g = jnp.asarray(rng.normal(size=y.shape), jnp.float32)
+    for ours, reference in zip(vjp(g), r_vjp(g), strict=True):
+        np.testing.assert_allclose(ours, reference, rtol=1e-5, atol=1e-4)
+
+
+def test_kernel_gradient_of_many_images_matches_lax(built):
+    """Enough output pixels for the direct kernel gradient; the per-image sums are XLA's."""
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=(5, 24, 20, 3)), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(5, 12, 10, 16)), jnp.float32)
+    padding = ((3, 3), (3, 3))
+    assert direct_conv.supports_kernel_grad(x.shape, (7, 7, 3, 16), x.dtype, (2, 2), (12, 10))
+    ours = direct_conv.kernel_grad(x, g, (7, 7), 2, padding)
+    reference = jax.vjp(lambda w: _lax(x, w, 2, padding), jnp.zeros((7, 7, 3, 16)))[1](g)[0]
+    np.testing.assert_allclose(ours, reference, rtol=1e-5, atol=1e-4)
+
+
+def test_other_convolutions_stay_with_xla():
+    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 5), jnp.float32, (1, 1))  # 5 out
+    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.bfloat16, (1, 1))
+    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.float32, (1, 2))
+    assert not direct_conv.supports((2, 8, 8, 64), (3, 3, 64, 128), jnp.float32, (1, 1))
+
+
+_SPLIT_SCRIPT = textwrap.dedent("""
+    import json
+    import jax, jax.numpy as jnp, numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    from earnet_jax import convolution
+
+    dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))
+    pad = ((3, 3), (3, 3))
+    def loss(conv, x, w):
+        return (conv(x, w, (2, 2), pad, dimension_numbers=dims) ** 2).sum()
+    mesh = Mesh(np.array(jax.devices()), ("data",))
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(16, 32, 32, 3)).astype(np.float32)
+    w = rng.normal(size=(7, 7, 3, 16)).astype(np.float32)
+    xs = jax.device_put(x, NamedSharding(mesh, P("data")))
+    ws = jax.device_put(w, NamedSharding(mesh, P()))
+    grad = jax.jit(jax.grad(lambda x, w: loss(convolution.conv_general_dilated, x, w), 1))
+    forward = jax.jit(lambda x, w: convolution.conv_general_dilated(x, w, (2, 2), pad,
+                                                                    dimension_numbers=dims))
+    reference = jax.grad(lambda x, w: loss(jax.lax.conv_general_dilated, x, w), 1)
+    y = forward(xs, ws)
+    print(json.dumps(dict(
+        devices=jax.device_count(),
+        grad_error=float(np.abs(grad(xs, ws) - reference(x, w)).max()),
+        grad_scale=float(np.abs(reference(x, w)).max()),
+        forward_error=float(np.abs(y - jax.lax.conv_general_dilated(
+            x, w, (2, 2), pad, dimension_numbers=dims)).max()),
+        output_spec=list(y.sharding.spec),
+        local_shape=list(y.addressable_shards[0].data.shape),
+        hlo=forward.lower(xs, ws).compile().as_text() + grad.lower(xs, ws).compile().as_text())))
+""")
+
+
+def _run(script, **env):
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300, env=dict(os.environ, **env))
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+def test_batch_stays_split_over_devices(built):
+    """8 CPU devices, batch split on 'data': each device convolves its own 2 images (no
+    all-gather of the images); values and kernel gradient equal one device's."""
+    result = json.loads(_run(_SPLIT_SCRIPT, JAX_NUM_CPU_DEVICES="8").stdout.splitlines()[-1])
+    assert result["devices"] == 8
+    assert "earnet_direct_conv_forward" in result["hlo"]
+    assert "earnet_direct_conv_kernel_grad" in result["hlo"]
+    assert "all-gather" not in result["hlo"]
+    assert result["output_spec"] == ["data"]
+    assert result["local_shape"] == [2, 16, 16, 16]
+    assert result["forward_error"] < 1e-4
+    assert result["grad_error"] < 1e-5 * result["grad_scale"]
+
+
+_FALLBACK_SCRIPT = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    from earnet_jax import convolution, direct_conv
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 9, 3)), jnp.float32)
+    w = jnp.ones((7, 7, 3, 16), jnp.float32)
+    dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))
+    args = ((2, 2), ((3, 3), (3, 3)))
+    y = convolution.conv_general_dilated(x, w, *args, dimension_numbers=dims)
+    r = jax.lax.conv_general_dilated(x, w, *args, dimension_numbers=dims)
+    print(direct_conv.supports(x.shape, w.shape, x.dtype, (2, 2)), float(np.abs(y - r).max()))
+""")
+
+
+def test_without_a_compiler_xla_convolves_and_says_why(tmp_path):
+    out = _run(_FALLBACK_SCRIPT, CXX=str(tmp_path / "no-such-compiler"),
+               EARNET_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    supported, error = out.stdout.split()
+    assert supported == "False" and float(error) < 1e-4
+    assert "direct convolution not built" in out.stderr
+    assert "no-such-compiler" in out.stderr
+
+
+def test_disabled_by_environment():
+    out = _run(_FALLBACK_SCRIPT, EARNET_JAX_DIRECT_CONV="0")
+    assert out.stdout.split()[0] == "False"
