@@ -160,7 +160,8 @@ def main(argv):
         gflop = 2 * b * out_hw * out_hw * k * k * cin * cout / 1e9
         row = dict(layer=name, batch=b, size=h, c_in=cin, c_out=cout, kernel=k, stride=stride,
                    forward_gflop=gflop, im2col_max_rel_error=error,
-                   direct=direct_conv.supports(x32.shape, w32.shape, np.float32, (stride,) * 2))
+                   direct=direct_conv.supports(x32.shape, w32.shape, np.float32, (stride,) * 2,
+                                              ((k // 2, k // 2),) * 2))
         for variant, (fwd, both) in times.items():
             row[variant] = dict(forward_s=float(np.median(fwd)), forward_backward_s=float(
                 np.median(both)))

@@ -30,7 +30,7 @@ def _lax_conv(x, w, strides, padding):
 
 
 def _forward(x, w, strides, padding):
-    if direct_conv.supports(x.shape, w.shape, x.dtype, strides):
+    if direct_conv.supports(x.shape, w.shape, x.dtype, strides, padding):
         return direct_conv.forward(x, w, strides[0], padding)
     return _lax_conv(x, w, strides, padding)
 
@@ -52,7 +52,8 @@ def _input_grad(x, w, g, strides, padding):
                                 for k, (a, b) in zip((kh, kw), padding, strict=True))
         w_adjoint = jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
         if (min(min(p) for p in adjoint_padding) >= 0
-                and direct_conv.supports(g.shape, w_adjoint.shape, g.dtype, strides)):
+                and direct_conv.supports(g.shape, w_adjoint.shape, g.dtype, strides,
+                                             adjoint_padding)):
             return direct_conv.forward(g, w_adjoint, 1, adjoint_padding)
         return jax.vjp(lambda x: _lax_conv(x, w, strides, padding), x)[1](g)[0]
     # [M, ho, wo, kh * kw * C_in]: row-major taps, the order scatter_taps expects.
@@ -62,7 +63,7 @@ def _input_grad(x, w, g, strides, padding):
 
 
 def _kernel_grad(x, w, g, strides, padding):
-    if direct_conv.supports_kernel_grad(x.shape, w.shape, x.dtype, strides, g.shape[1:3]):
+    if direct_conv.supports(x.shape, w.shape, x.dtype, strides, padding):
         return direct_conv.kernel_grad(x, g, w.shape[:2], strides[0], padding)
     if w.shape[:2] == (1, 1) and strides != (1, 1):
         x_padded = jnp.pad(x, ((0, 0), *padding, (0, 0)))
@@ -91,7 +92,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     if (plain and feature_group_count == 1 and precision is None
             and dimension_numbers == _NHWC and not isinstance(padding, str)):
         padding = tuple(tuple(p) for p in padding)
-        if strides != (1, 1) or direct_conv.supports(lhs.shape, rhs.shape, lhs.dtype, strides):
+        if (strides != (1, 1)
+                or direct_conv.supports(lhs.shape, rhs.shape, lhs.dtype, strides, padding)):
             return _conv(lhs, rhs, strides, padding)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation,
                                         rhs_dilation, dimension_numbers, feature_group_count,

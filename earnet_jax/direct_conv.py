@@ -43,12 +43,13 @@ _KERNEL_GRAD = "earnet_direct_conv_kernel_grad"
 # Which convolutions go here: those of images (few input channels), and those with
 # at most MAX_CHANNELS channels in and out (3x3, 40 images: at 16 and 32 channels
 # forward 2x and kernel gradient 2-4x XLA's speed, at 64 channels and 64x64 the same
-# forward and 2.3x; at 128 channels the forward is half XLA's). The kernel gradient
-# needs MIN_KERNEL_GRAD_PIXELS output pixels per image to pay for writing one kernel
-# gradient per image (at 5x5 it is slower than XLA's).
+# forward and 2.3x; at 128 channels the forward is half XLA's), each with at least
+# MIN_OUTPUT_PIXELS output pixels per image (at 5x5 both directions are slower than
+# XLA's: the per-image work no longer pays for padding each image and, in the kernel
+# gradient, for writing one kernel gradient per image).
 MAX_IMAGE_CHANNELS = 4
 MAX_CHANNELS = 64
-MIN_KERNEL_GRAD_PIXELS = 64
+MIN_OUTPUT_PIXELS = 64
 
 _lock = threading.Lock()
 _built = {}  # "library": ctypes.CDLL, or None once building failed or is disabled
@@ -123,13 +124,17 @@ def library():
         return _built["library"]
 
 
-def supports(x_shape, kernel_shape, dtype, strides):
-    """Whether `forward` computes this NHWC x HWIO convolution (else use XLA's)."""
+def supports(x_shape, kernel_shape, dtype, strides, padding):
+    """Whether `forward` and `kernel_grad` compute this NHWC x HWIO convolution with
+    explicit `padding` (else use XLA's)."""
     if (len(x_shape) != 4 or len(kernel_shape) != 4 or jnp.dtype(dtype) != jnp.float32
             or len(set(strides)) != 1 or jax.default_backend() != "cpu"):
         return False
     c_in, c_out = kernel_shape[2:]
-    if c_in > MAX_IMAGE_CHANNELS and max(c_in, c_out) > MAX_CHANNELS:
+    out_hw = [_output_size(x_shape[1 + d], kernel_shape[d], strides[0], padding[d])
+              for d in range(2)]
+    if ((c_in > MAX_IMAGE_CHANNELS and max(c_in, c_out) > MAX_CHANNELS)
+            or out_hw[0] * out_hw[1] < MIN_OUTPUT_PIXELS):
         return False
     lib = library()
     if lib is None:
@@ -137,12 +142,6 @@ def supports(x_shape, kernel_shape, dtype, strides):
     lanes = lib.EarnetDirectConvLanes()
     return (c_out % lanes == 0 and c_out // lanes in (1, 2, 4, 8)
             and c_out // lanes <= lib.EarnetDirectConvMaxVectors())
-
-
-def supports_kernel_grad(x_shape, kernel_shape, dtype, strides, out_hw):
-    """Whether `kernel_grad` should compute this convolution's kernel gradient."""
-    return (supports(x_shape, kernel_shape, dtype, strides)
-            and out_hw[0] * out_hw[1] >= MIN_KERNEL_GRAD_PIXELS)
 
 
 def _attributes(stride, padding):

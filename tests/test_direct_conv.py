@@ -36,17 +36,17 @@ def built():
 
 @pytest.mark.parametrize("x_shape, kernel, stride, padding, c_out", [
     ((2, 17, 15, 3), 7, 2, ((3, 3), (3, 3)), 16),   # the stem, odd sizes
-    ((3, 12, 10, 3), 3, 2, ((1, 0), (2, 1)), 32),   # asymmetric padding
+    ((3, 20, 18, 3), 3, 2, ((1, 0), (2, 1)), 32),   # asymmetric padding
     ((2, 9, 9, 16), 3, 1, ((1, 1), (1, 1)), 16),    # a residual block's conv
-    ((2, 6, 7, 32), 3, 1, ((1, 1), (1, 1)), 32),
-    ((2, 9, 9, 16), 3, 2, ((1, 1), (1, 1)), 32),    # strided: scatter input gradient
-    ((1, 11, 13, 4), 5, 3, ((2, 2), (0, 1)), 64),
+    ((2, 8, 9, 32), 3, 1, ((1, 1), (1, 1)), 32),
+    ((2, 17, 17, 16), 3, 2, ((1, 1), (1, 1)), 32),  # strided: scatter input gradient
+    ((1, 26, 29, 4), 5, 3, ((2, 2), (0, 1)), 64),
 ])
 def test_matches_lax_values_and_gradients(built, x_shape, kernel, stride, padding, c_out):
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
     w = jnp.asarray(rng.normal(size=(kernel, kernel, x_shape[-1], c_out)), jnp.float32)
-    assert direct_conv.supports(x.shape, w.shape, x.dtype, (stride, stride))
+    assert direct_conv.supports(x.shape, w.shape, x.dtype, (stride, stride), padding)
     hlo = jax.jit(_ours, static_argnums=(2, 3)).lower(x, w, stride, padding).as_text()
     assert "earnet_direct_conv_forward" in hlo
     y, vjp = jax.vjp(lambda x, w: _ours(x, w, stride, padding), x, w)
@@ -58,22 +58,25 @@ def test_matches_lax_values_and_gradients(built, x_shape, kernel, stride, paddin
 
 
 def test_kernel_gradient_of_many_images_matches_lax(built):
-    """Enough output pixels for the direct kernel gradient; the per-image sums are XLA's."""
+    """The per-image kernel gradients, summed by XLA."""
     rng = np.random.default_rng(4)
     x = jnp.asarray(rng.normal(size=(5, 24, 20, 3)), jnp.float32)
     g = jnp.asarray(rng.normal(size=(5, 12, 10, 16)), jnp.float32)
     padding = ((3, 3), (3, 3))
-    assert direct_conv.supports_kernel_grad(x.shape, (7, 7, 3, 16), x.dtype, (2, 2), (12, 10))
+    assert direct_conv.supports(x.shape, (7, 7, 3, 16), x.dtype, (2, 2), padding)
     ours = direct_conv.kernel_grad(x, g, (7, 7), 2, padding)
     reference = jax.vjp(lambda w: _lax(x, w, 2, padding), jnp.zeros((7, 7, 3, 16)))[1](g)[0]
     np.testing.assert_allclose(ours, reference, rtol=1e-5, atol=1e-4)
 
 
-def test_other_convolutions_stay_with_xla():
-    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 5), jnp.float32, (1, 1))  # 5 out
-    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.bfloat16, (1, 1))
-    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.float32, (1, 2))
-    assert not direct_conv.supports((2, 8, 8, 64), (3, 3, 64, 128), jnp.float32, (1, 1))
+def test_other_convolutions_stay_with_xla(built):
+    pad = ((1, 1), (1, 1))
+    assert direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.float32, (1, 1), pad)
+    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 5), jnp.float32, (1, 1), pad)
+    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.bfloat16, (1, 1), pad)
+    assert not direct_conv.supports((2, 8, 8, 3), (3, 3, 3, 16), jnp.float32, (1, 2), pad)
+    assert not direct_conv.supports((2, 8, 8, 64), (3, 3, 64, 128), jnp.float32, (1, 1), pad)
+    assert not direct_conv.supports((2, 7, 8, 3), (3, 3, 3, 16), jnp.float32, (1, 1), pad)
 
 
 _SPLIT_SCRIPT = textwrap.dedent("""
@@ -133,14 +136,24 @@ def test_batch_stays_split_over_devices(built):
 _FALLBACK_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     from earnet_jax import convolution, direct_conv
-    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 9, 3)), jnp.float32)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=FALLBACK_SHAPE), jnp.float32)
     w = jnp.ones((7, 7, 3, 16), jnp.float32)
     dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))
     args = ((2, 2), ((3, 3), (3, 3)))
     y = convolution.conv_general_dilated(x, w, *args, dimension_numbers=dims)
     r = jax.lax.conv_general_dilated(x, w, *args, dimension_numbers=dims)
-    print(direct_conv.supports(x.shape, w.shape, x.dtype, (2, 2)), float(np.abs(y - r).max()))
+    print(direct_conv.supports(x.shape, w.shape, x.dtype, *args), float(np.abs(y - r).max()))
 """)
+
+
+_FALLBACK_SHAPE = (2, 20, 20, 3)
+_FALLBACK_SCRIPT = _FALLBACK_SCRIPT.replace("FALLBACK_SHAPE", str(_FALLBACK_SHAPE))
+
+
+def test_fallback_shape_is_direct_when_built(built):
+    """The shape of the tests below takes the direct path where nothing stops it."""
+    assert direct_conv.supports(_FALLBACK_SHAPE, (7, 7, 3, 16), jnp.float32, (2, 2),
+                                ((3, 3), (3, 3)))
 
 
 def test_without_a_compiler_xla_convolves_and_says_why(tmp_path):
