@@ -46,9 +46,13 @@ def test_matches_lax_values_and_gradients(built, x_shape, kernel, stride, paddin
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
     w = jnp.asarray(rng.normal(size=(kernel, kernel, x_shape[-1], c_out)), jnp.float32)
-    assert direct_conv.supports(x.shape, w.shape, x.dtype, (stride, stride), padding)
+    # 64 output channels are 8 vectors of 8 floats on AVX2, which does not keep them in
+    # registers: XLA's convolution there.
+    lib = direct_conv.library()
+    fits = c_out // lib.EarnetDirectConvLanes() <= lib.EarnetDirectConvMaxVectors()
+    assert direct_conv.supports(x.shape, w.shape, x.dtype, (stride, stride), padding) == fits
     hlo = jax.jit(_ours, static_argnums=(2, 3)).lower(x, w, stride, padding).as_text()
-    assert "earnet_direct_conv_forward" in hlo
+    assert ("earnet_direct_conv_forward" in hlo) == fits
     y, vjp = jax.vjp(lambda x, w: _ours(x, w, stride, padding), x, w)
     r_y, r_vjp = jax.vjp(lambda x, w: _lax(x, w, stride, padding), x, w)
     np.testing.assert_allclose(y, r_y, rtol=1e-5, atol=1e-4)
