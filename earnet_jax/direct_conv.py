@@ -1,4 +1,5 @@
-"""A direct convolution on CPU for images with few channels (the ResNet stem).
+"""A direct convolution on CPU for few channels: the ResNet stem and the convolutions
+of up to 64 channels (which ones: `supports`).
 
 XLA:CPU runs a convolution with 3 input channels as a matmul whose inner dimension
 is the output channels, and its kernel gradient as a convolution over the batch:
@@ -6,7 +7,8 @@ the stem of the synthetic config (40 images of 80x80, 3 -> 16 channels, 7x7 stri
 2) took 4.8 ms forward and 8.5 ms for the kernel gradient, at 256x256 and 64
 channels 159 and 768 ms. `native/direct_conv.cc` keeps a block of outputs in
 vector registers instead (1.3 / 1.6 ms and 88 / 50 ms on the same 2-core Xeon;
-`python benchmarks/convolution.py` measures it).
+`python benchmarks/convolution.py` measures it); at 16 and 32 channels it runs the
+forward at twice XLA's speed.
 
 The library is compiled on first use with the machine's C++ compiler (`$CXX`, else
 `c++`) for this CPU (`-march=native`), into a cache folder keyed by the source,

@@ -1,10 +1,11 @@
-// Direct convolution for images with few channels (the ResNet stem): NHWC input,
-// HWIO kernel, float32, one stride for both axes, explicit zero padding.
+// Direct convolution for few channels (the ResNet stem, and up to 64 channels; see
+// direct_conv.py): NHWC input, HWIO kernel, float32, one stride for both axes,
+// explicit zero padding.
 //
 // XLA:CPU runs such a convolution as a matmul whose inner dimension is the output
 // channels (16 at the synthetic config's width), at a fraction of the machine's
-// rate, and its kernel gradient as a convolution over the batch (ten times the
-// forward's time at 256x256). Here both keep a block of output vectors in
+// rate, and the stem's kernel gradient as a convolution over the batch (ten times
+// the forward's time at 256x256). Here both keep a block of output vectors in
 // registers: the forward N output pixels x V channel vectors per kernel tap, the
 // kernel gradient N taps x V channel vectors per output pixel.
 #include <algorithm>
