@@ -1,4 +1,5 @@
-"""Strided convolutions whose input gradient is one matmul and a scatter.
+"""The model's convolutions: direct ones for few channels on CPU, and strided ones whose
+input gradient is one matmul and a scatter.
 
 XLA:CPU computes the input gradient of a strided convolution as a convolution
 over a zero-dilated copy of the output gradient, at twice the forward's time
@@ -7,9 +8,10 @@ forward 0.04 s, input gradient 0.15 s). Here that gradient is the matmul
 `g @ W^T` (all kernel taps at once) followed by `windows.scatter_taps`: 0.08 s.
 The kernel gradient of a 1x1 strided convolution (XLA: 0.05 s, transposing its
 input) is the matmul of the strided input with `g` (0.02 s). Convolutions
-of images with few channels (the stem) go to `direct_conv` on CPU. Everything
-else is XLA's. Values are `lax.conv_general_dilated`'s; gradients equal to
-rounding.
+with few channels (the stem, up to 64 channels: `direct_conv.supports`) go to
+`direct_conv` on CPU: forward, kernel gradient, and the input gradient where the
+stride is 1. Everything else is XLA's. Values and gradients are
+`lax.conv_general_dilated`'s, to rounding.
 """
 
 from functools import partial
@@ -53,7 +55,7 @@ def _input_grad(x, w, g, strides, padding):
         w_adjoint = jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
         if (min(min(p) for p in adjoint_padding) >= 0
                 and direct_conv.supports(g.shape, w_adjoint.shape, g.dtype, strides,
-                                             adjoint_padding)):
+                                         adjoint_padding)):
             return direct_conv.forward(g, w_adjoint, 1, adjoint_padding)
         return jax.vjp(lambda x: _lax_conv(x, w, strides, padding), x)[1](g)[0]
     # [M, ho, wo, kh * kw * C_in]: row-major taps, the order scatter_taps expects.
