@@ -53,9 +53,8 @@ def xla_conv(x, w, stride):
 def model_conv(x, w, stride):
     """The model's convolution, same padding."""
     p = w.shape[0] // 2
-    dims = lax.conv_dimension_numbers(x.shape, w.shape, _DN)
     return convolution.conv_general_dilated(x, w, (stride, stride), [(p, p)] * 2,
-                                            dimension_numbers=dims)
+                                            dimension_numbers=convolution._NHWC)
 
 
 def im2col_conv(x, w, stride):

@@ -193,6 +193,28 @@ ffi::Error make_geometry(ffi::Span<const int64_t> x, ffi::Span<const int64_t> ke
   return ffi::Error::Success();
 }
 
+// For each image b of x [batch, h, w, ci], split over the pool: pads it and calls
+// image(V, N, padded, b) with V = co / kLanes and N the balanced block of
+// `block_items` (output pixels of a row, or taps of a kernel row), both
+// integral_constants.
+template <class F>
+void for_each_padded_image(ffi::ThreadPool& pool, const float* x, int64_t batch,
+                           const Geometry& g, int64_t block_items, F&& image) {
+  std::vector<std::vector<float>> padded(pool.num_threads() + 1);
+  with_vectors(g.co, [&](auto v) {
+    constexpr int V = decltype(v)::value;
+    const int max_block = static_cast<int>(std::min<int64_t>(kMaxBlock<V>, block_items));
+    with_block<V>(balanced_block(block_items, max_block), [&](auto n) {
+      parallel_for(pool, batch, [&](int64_t b, int64_t worker) {
+        auto& xp = padded[worker];
+        xp.resize(g.hp * g.wp * g.ci);
+        pad_image(x + b * g.h * g.w * g.ci, g, xp.data());
+        image(v, n, xp.data(), b);
+      });
+    });
+  });
+}
+
 ffi::Error Forward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
                    ffi::ResultBuffer<ffi::F32> y, int64_t stride, int64_t pad_top,
                    int64_t pad_bottom, int64_t pad_left, int64_t pad_right) {
@@ -201,21 +223,12 @@ ffi::Error Forward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ff
                              pad_left, pad_right, g);
       e.failure())
     return e;
-  const float* xs = x.typed_data();
   const float* ws = w.typed_data();
   float* ys = y->typed_data();
-  std::vector<std::vector<float>> padded(pool.num_threads() + 1);
-  with_vectors(g.co, [&](auto v) {
-    constexpr int V = decltype(v)::value;
-    with_block<V>(balanced_block(g.wo, std::min<int64_t>(kMaxBlock<V>, g.wo)), [&](auto n) {
-      constexpr int N = decltype(n)::value;
-      parallel_for(pool, x.dimensions()[0], [&](int64_t b, int64_t worker) {
-        auto& xp = padded[worker];
-        xp.resize(g.hp * g.wp * g.ci);
-        pad_image(xs + b * g.h * g.w * g.ci, g, xp.data());
-        forward_image<V, N>(xp.data(), ws, g, ys + b * g.ho * g.wo * g.co);
-      });
-    });
+  for_each_padded_image(pool, x.typed_data(), x.dimensions()[0], g, g.wo,
+                        [&](auto v, auto n, const float* xp, int64_t b) {
+    forward_image<decltype(v)::value, decltype(n)::value>(xp, ws, g,
+                                                          ys + b * g.ho * g.wo * g.co);
   });
   return ffi::Error::Success();
 }
@@ -234,23 +247,12 @@ ffi::Error KernelGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
       e.failure())
     return e;
   const int64_t kernel_size = g.kh * g.kw * g.ci * g.co;
-  const float* xs = x.typed_data();
   const float* dys = dy.typed_data();
   float* dws = dw->typed_data();
-  std::vector<std::vector<float>> padded(pool.num_threads() + 1);
-  with_vectors(g.co, [&](auto v) {
-    constexpr int V = decltype(v)::value;
-    const int64_t taps = g.kw * g.ci;
-    with_block<V>(balanced_block(taps, std::min<int64_t>(kMaxBlock<V>, taps)), [&](auto n) {
-      constexpr int N = decltype(n)::value;
-      parallel_for(pool, x.dimensions()[0], [&](int64_t b, int64_t worker) {
-        auto& xp = padded[worker];
-        xp.resize(g.hp * g.wp * g.ci);
-        pad_image(xs + b * g.h * g.w * g.ci, g, xp.data());
-        kernel_grad_image<V, N>(xp.data(), dys + b * g.ho * g.wo * g.co, g,
-                                dws + b * kernel_size);
-      });
-    });
+  for_each_padded_image(pool, x.typed_data(), x.dimensions()[0], g, g.kw * g.ci,
+                        [&](auto v, auto n, const float* xp, int64_t b) {
+    kernel_grad_image<decltype(v)::value, decltype(n)::value>(
+        xp, dys + b * g.ho * g.wo * g.co, g, dws + b * kernel_size);
   });
   return ffi::Error::Success();
 }
