@@ -8,7 +8,8 @@ Variants: "model" (as it is); "flax max_pool" (`nn.max_pool` for `pooling.max_po
 "flax BatchNorm" (`nn.BatchNorm` for `batch_norm.BatchNorm`); "no materialize"
 (identity for `materialize`); "lax strided conv" (`lax.conv_general_dilated` for
 `convolution.conv_general_dilated`, the stem included); "XLA small convs" (XLA's
-convolutions for `direct_conv`'s); "all Flax / lax" (all five); "materialize all
+convolutions for `direct_conv`'s); "XLA 3x3 convs" (XLA's convolutions for
+`winograd`'s); "all Flax / lax" (all six); "materialize all
 sizes" (`materialize` also below its `MIN_ELEMENTS`); "BatchNorm column sums" (the
 statistics as plain column sums of `[R, C]`, not `batch_norm._channel_sum`'s rows). Each is
 `training.make_train_step` of the shape preset (benchmarks/common.py), traced with
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from earnet_jax import batch_norm, convolution, direct_conv, pooling
+from earnet_jax import batch_norm, convolution, direct_conv, pooling, winograd
 from earnet_jax import materialize as materialize_lib
 from earnet_jax import model as model_lib
 
@@ -50,6 +51,7 @@ _SWAPS = {
     "no materialize": [(model_lib, "materialize", lambda x: x)],
     "lax strided conv": [(convolution, "conv_general_dilated", jax.lax.conv_general_dilated)],
     "XLA small convs": [(direct_conv, "supports", lambda *args: False)],
+    "XLA 3x3 convs": [(winograd, "supports", lambda *args: False)],
 }
 _SWAPS["all Flax / lax"] = [swap for swaps in _SWAPS.values() for swap in swaps]
 # Not a Flax version: `materialize` on every activation, small ones included.

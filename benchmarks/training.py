@@ -98,15 +98,17 @@ def _shape_info(shape):
 
 def _flops(fn, *args):
     """"flops" of XLA's cost analysis of `fn(*args)`, traced with XLA's convolutions in
-    place of `direct_conv`'s (a custom call counts 0 flops)."""
+    place of `direct_conv`'s (a custom call counts 0 flops) and `winograd`'s (which
+    multiply less: the model's FLOPs are the convolutions')."""
     from unittest import mock
 
     import jax
 
-    from earnet_jax import direct_conv
+    from earnet_jax import direct_conv, winograd
 
     jax.clear_caches()  # trace again, and leave no trace of the swap behind
-    with mock.patch.object(direct_conv, "supports", lambda *args: False):
+    with (mock.patch.object(direct_conv, "supports", lambda *args: False),
+          mock.patch.object(winograd, "supports", lambda *args: False)):
         analysis = jax.jit(fn).lower(*args).cost_analysis()
     jax.clear_caches()
     if isinstance(analysis, dict):

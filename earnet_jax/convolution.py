@@ -1,5 +1,5 @@
-"""The model's convolutions: direct ones for few channels on CPU, and strided ones whose
-input gradient is one matmul and a scatter.
+"""The model's convolutions: direct ones for few channels and Winograd's for many on CPU,
+and strided ones whose input gradient is one matmul and a scatter.
 
 XLA:CPU computes the input gradient of a strided convolution as a convolution
 over a zero-dilated copy of the output gradient, at twice the forward's time
@@ -10,7 +10,10 @@ The kernel gradient of a 1x1 strided convolution (XLA: 0.05 s, transposing its
 input) is the matmul of the strided input with `g` (0.02 s). Convolutions
 with few channels (the stem, up to 64 channels: `direct_conv.supports`) go to
 `direct_conv` on CPU: forward, kernel gradient, and the input gradient where the
-stride is 1. Everything else is XLA's. Values and gradients are
+stride is 1. Stride-1 3x3 convolutions of at least 256 channels (layer3 and the
+PFA: `winograd.supports`) run their forward and input gradient as Winograd's
+F(4x4, 3x3) matmuls on CPU; their kernel gradient stays XLA's (through Winograd it
+was slower). Everything else is XLA's. Values and gradients are
 `lax.conv_general_dilated`'s, to rounding.
 """
 
@@ -19,7 +22,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from earnet_jax import direct_conv
+from earnet_jax import direct_conv, winograd
 from earnet_jax.windows import scatter_taps, window_taps
 
 # flax.linen.Conv's dimension numbers for NHWC inputs and HWIO kernels.
@@ -34,6 +37,8 @@ def _lax_conv(x, w, strides, padding):
 def _forward(x, w, strides, padding):
     if direct_conv.supports(x.shape, w.shape, x.dtype, strides, padding):
         return direct_conv.forward(x, w, strides[0], padding)
+    if winograd.supports(x.shape, w.shape, x.dtype, strides, padding):
+        return winograd.conv3x3(x, w, padding)
     return _lax_conv(x, w, strides, padding)
 
 
@@ -53,10 +58,8 @@ def _input_grad(x, w, g, strides, padding):
         adjoint_padding = tuple((k - 1 - a, k - 1 - b)
                                 for k, (a, b) in zip((kh, kw), padding, strict=True))
         w_adjoint = jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
-        if (min(min(p) for p in adjoint_padding) >= 0
-                and direct_conv.supports(g.shape, w_adjoint.shape, g.dtype, strides,
-                                         adjoint_padding)):
-            return direct_conv.forward(g, w_adjoint, 1, adjoint_padding)
+        if min(min(p) for p in adjoint_padding) >= 0:
+            return _forward(g, w_adjoint, strides, adjoint_padding)
         return jax.vjp(lambda x: _lax_conv(x, w, strides, padding), x)[1](g)[0]
     # [M, ho, wo, kh * kw * C_in]: row-major taps, the order scatter_taps expects.
     tap_grads = jnp.einsum("mhwo,abio->mhwabi", g, w).reshape(*g.shape[:3], kh * kw, c_in)
@@ -86,8 +89,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
                          precision=None):
     """`lax.conv_general_dilated` for NHWC/HWIO convolutions with explicit padding,
-    computed by `direct_conv` where it `supports` them and with the backward pass
-    above where they are strided; anything else goes to lax as it is. Pass it as
+    computed by `direct_conv` or `winograd` where they `supports` them and with the
+    backward pass above where they are strided; anything else goes to lax as it is. Pass it as
     `nn.Conv(conv_general_dilated=...)`."""
     strides = tuple(window_strides)
     plain = all(d in (None, 1) for d in (*(lhs_dilation or ()), *(rhs_dilation or ())))
@@ -95,7 +98,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             and dimension_numbers == _NHWC and not isinstance(padding, str)):
         padding = tuple(tuple(p) for p in padding)
         if (strides != (1, 1)
-                or direct_conv.supports(lhs.shape, rhs.shape, lhs.dtype, strides, padding)):
+                or direct_conv.supports(lhs.shape, rhs.shape, lhs.dtype, strides, padding)
+                or winograd.supports(lhs.shape, rhs.shape, lhs.dtype, strides, padding)):
             return _conv(lhs, rhs, strides, padding)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation,
                                         rhs_dilation, dimension_numbers, feature_group_count,

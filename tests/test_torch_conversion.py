@@ -13,7 +13,7 @@ from absl.testing import flagsaver
 
 torch = pytest.importorskip("torch")
 
-from earnet_jax import averaging, convert, run_dir, torch_model  # noqa: E402
+from earnet_jax import averaging, convert, run_dir, torch_model, winograd  # noqa: E402
 from earnet_jax import model as model_lib  # noqa: E402
 
 N, SIZE, WIDTHS = 3, 32, (8, 16, 32)
@@ -80,6 +80,34 @@ def test_torch_module_reproduces_jax_outputs(converted):
     torch_rot = averaging.cara(jnp.asarray(rel.numpy()), jnp.asarray(conf.numpy()),
                                num_iterations=cfg.num_iterations).rotations
     np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
+
+
+def test_torch_module_reproduces_jax_outputs_at_paper_widths(monkeypatch):
+    """The paper's widths at 256x256: layer3 and the PFA run on Winograd's matmuls
+    (on CPU), and the outputs still match PyTorch's convolutions."""
+    cfg = model_lib.default_model_config()
+    cfg.confidence_init, cfg.confidence_scale = "scaled", 4.0
+    net = model_lib.build_model(cfg)
+    variables = _randomised(
+        model_lib.init_variables(net, jax.random.key(1, impl="rbg"), 2, (256, 256)), 1)
+    module = torch_model.build_torch_model(cfg, torch_model.feature_positions(variables))
+    module.load_state_dict(torch_model.jax_to_torch_state_dict(variables), strict=True)
+    winograd_inputs = []
+    conv3x3 = winograd.conv3x3
+    monkeypatch.setattr(winograd, "conv3x3",
+                        lambda x, w, p: winograd_inputs.append(x.shape) or conv3x3(x, w, p))
+    images = _images(2, (1, 2, 256, 256, 3))
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False, use_averaging=False))(
+        variables, images)
+    assert ((1, 16, 16, 256) in winograd_inputs) == (jax.default_backend() == "cpu")
+    with torch.no_grad():
+        logits, rel, conf = module.eval()(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
+    # Perturbed full-width weights drive the logits to O(1e3) (XLA's
+    # convolutions: 5e-7 of their largest value from PyTorch's; Winograd's: 9e-7).
+    logits = logits.numpy()
+    np.testing.assert_allclose(logits, out.euler_logits, atol=1e-5 * np.abs(logits).max())
+    np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
+    np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
 
 
 def test_state_dict_names_follow_torchvision(converted):
