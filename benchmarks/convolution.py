@@ -1,6 +1,7 @@
 """Where the CPU training step loses to PyTorch: the model's convolutions one by one, as
 XLA's convolution against the model's own (`convolution.conv_general_dilated`, with
-`direct_conv` where it supports the shape: the "direct" column), the same convolution
+`direct_conv` or `winograd` where they support the shape: the "path" column), the same
+convolution
 written as im2col + one matmul, in bfloat16, and in PyTorch
 (`torch.nn.functional.conv2d`, NCHW, `set_num_threads(cores)`), forward and forward +
 backward (the gradient with respect to input and kernel), with the machine's 2048^3
@@ -30,7 +31,7 @@ from absl import flags
 from jax import lax
 
 import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
-from earnet_jax import convolution, direct_conv
+from earnet_jax import convolution, direct_conv, winograd
 
 flags.DEFINE_enum("shapes", "paper", ["paper", "synthetic"], "Model whose convolutions run.")
 flags.DEFINE_integer("pairs", None, "PFA batch, image pairs (default: paper 42, synthetic 168).")
@@ -159,14 +160,20 @@ def main(argv):
         gflop = 2 * b * out_hw * out_hw * k * k * cin * cout / 1e9
         row = dict(layer=name, batch=b, size=h, c_in=cin, c_out=cout, kernel=k, stride=stride,
                    forward_gflop=gflop, im2col_max_rel_error=error,
-                   direct=direct_conv.supports(x32.shape, w32.shape, np.float32, (stride,) * 2,
-                                              ((k // 2, k // 2),) * 2))
+                   path=_model_path(x32.shape, w32.shape, stride, k // 2))
         for variant, (fwd, both) in times.items():
             row[variant] = dict(forward_s=float(np.median(fwd)), forward_backward_s=float(
                 np.median(both)))
         results["rows"].append(row)
         print(f"{name}: done", flush=True)
     common.emit(_table(results), results, FLAGS.json_out)
+
+
+def _model_path(x_shape, w_shape, stride, pad):
+    args = (x_shape, w_shape, np.float32, (stride,) * 2, ((pad, pad),) * 2)
+    if direct_conv.supports(*args):
+        return "direct"
+    return "winograd" if winograd.supports(*args) else "xla"
 
 
 def _table(results):
@@ -176,9 +183,9 @@ def _table(results):
     lines = [f"CPU: {results['cpu']}; {results['shapes']} shapes; 2048^3 matmul {rate:.0f} "
              "GFLOP/s (XLA, float32)",
              "milliseconds (GFLOP/s); fwd+bwd = forward + gradients w.r.t. input and kernel "
-             "(3x the forward FLOPs); JAX/PT = torch time / model f32 time; direct: the model's "
-             "forward is direct_conv's",
-             f"{'layer':15} {'direct':>6} {'GFLOP':>6} " + " ".join(
+             "(3x the forward FLOPs); JAX/PT = torch time / model f32 time; path: the model's "
+             "forward (direct_conv, winograd or xla)",
+             f"{'layer':15} {'path':>8} {'GFLOP':>6} " + " ".join(
                  f"{v + ' fwd':>16} {v + ' fwd+bwd':>18}" for v in variants)
              + ("  JAX/PT fwd, fwd+bwd" if "torch f32" in variants else "")]
     for r in results["rows"]:
@@ -187,7 +194,7 @@ def _table(results):
             f, fb = r[v]["forward_s"], r[v]["forward_backward_s"]
             cells.append(f"{1e3 * f:>8.2f} ({r['forward_gflop'] / f:>5.0f}) "
                          f"{1e3 * fb:>9.2f} ({3 * r['forward_gflop'] / fb:>5.0f})")
-        line = (f"{r['layer']:15} {'yes' if r['direct'] else 'no':>6} "
+        line = (f"{r['layer']:15} {r['path']:>8} "
                 f"{r['forward_gflop']:>6.2f} " + " ".join(cells))
         if "torch f32" in variants:
             pt, ours = r["torch f32"], r["model f32"]
