@@ -46,16 +46,20 @@ _OUTPUT_TRANSFORM = np.array([[1, 1, 1, 1, 1, 0],
 # Below it the matmuls' inner dimension is too short for XLA's matmul to beat
 # its own convolution (ResNet18's 128-channel layer2 at 32x32 was slower).
 MIN_CHANNELS = 256
+# An output smaller than a tile per side saves nothing (a 2x2 output still costs a
+# 6x6 tile: 36 products per channel pair, as many as the direct convolution).
+MIN_OUTPUT_SIZE = _TILE
 
 
 def supports(x_shape, kernel_shape, dtype, strides, padding):
     """Whether `conv3x3` should compute this NHWC x HWIO convolution with explicit
     `padding` on this backend (else XLA's convolution)."""
-    return (len(x_shape) == 4 and tuple(kernel_shape[:2]) == (3, 3)
-            and tuple(strides) == (1, 1) and jnp.dtype(dtype) == jnp.float32
-            and min(kernel_shape[2:]) >= MIN_CHANNELS
-            and all(p >= 0 for pads in padding for p in pads)
-            and jax.default_backend() == "cpu")
+    if (len(x_shape) != 4 or tuple(kernel_shape[:2]) != (3, 3) or tuple(strides) != (1, 1)
+            or jnp.dtype(dtype) != jnp.float32 or min(kernel_shape[2:]) < MIN_CHANNELS
+            or any(p < 0 for pads in padding for p in pads)):
+        return False
+    out_hw = [x_shape[1 + d] + sum(padding[d]) - 2 for d in range(2)]
+    return min(out_hw) >= MIN_OUTPUT_SIZE and jax.default_backend() == "cpu"
 
 
 def _combine(matrix, parts):
