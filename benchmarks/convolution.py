@@ -1,8 +1,7 @@
 """Where the CPU training step loses to PyTorch: the model's convolutions one by one, as
 XLA's convolution against the model's own (`convolution.conv_general_dilated`, with
 `direct_conv` or `winograd` where they support the shape: the "path" column), the same
-convolution
-written as im2col + one matmul, in bfloat16, and in PyTorch
+convolution written as im2col + one matmul, in bfloat16, and in PyTorch
 (`torch.nn.functional.conv2d`, NCHW, `set_num_threads(cores)`), forward and forward +
 backward (the gradient with respect to input and kernel), with the machine's 2048^3
 matmul rate measured in the same run.

@@ -16,6 +16,7 @@ XLA's 50 and 81, layer3's (7 images, 256 channels) 4.8 against 7.9. JAX's
 gradient through it (the transposed transforms, and the matmuls' gradients over
 the short tile dimension) was slower than XLA's, so the kernel gradient stays
 XLA's.
+
 Results differ from the direct convolution by rounding: about 1e-5 of the output's
 largest value in float32 (the transforms' constants 1/24 .. 8).
 """
