@@ -30,7 +30,7 @@ from absl import flags
 from jax import lax
 
 import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
-from earnet_jax import convolution, direct_conv, winograd
+from earnet_jax import convolution
 
 flags.DEFINE_enum("shapes", "paper", ["paper", "synthetic"], "Model whose convolutions run.")
 flags.DEFINE_integer("pairs", None, "PFA batch, image pairs (default: paper 42, synthetic 168).")
@@ -159,20 +159,14 @@ def main(argv):
         gflop = 2 * b * out_hw * out_hw * k * k * cin * cout / 1e9
         row = dict(layer=name, batch=b, size=h, c_in=cin, c_out=cout, kernel=k, stride=stride,
                    forward_gflop=gflop, im2col_max_rel_error=error,
-                   path=_model_path(x32.shape, w32.shape, stride, k // 2))
+                   path=convolution.forward_path(x32.shape, w32.shape, np.float32,
+                                                 (stride,) * 2, ((k // 2, k // 2),) * 2))
         for variant, (fwd, both) in times.items():
             row[variant] = dict(forward_s=float(np.median(fwd)), forward_backward_s=float(
                 np.median(both)))
         results["rows"].append(row)
         print(f"{name}: done", flush=True)
     common.emit(_table(results), results, FLAGS.json_out)
-
-
-def _model_path(x_shape, w_shape, stride, pad):
-    args = (x_shape, w_shape, np.float32, (stride,) * 2, ((pad, pad),) * 2)
-    if direct_conv.supports(*args):
-        return "direct"
-    return "winograd" if winograd.supports(*args) else "xla"
 
 
 def _table(results):

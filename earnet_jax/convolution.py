@@ -34,10 +34,21 @@ def _lax_conv(x, w, strides, padding):
     return jax.lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=_NHWC)
 
 
+def forward_path(x_shape, kernel_shape, dtype, strides, padding):
+    """Which computes the forward of this NHWC x HWIO convolution with explicit
+    `padding`: "direct" (`direct_conv`), "winograd" or "xla"."""
+    if direct_conv.supports(x_shape, kernel_shape, dtype, strides, padding):
+        return "direct"
+    if winograd.supports(x_shape, kernel_shape, dtype, strides, padding):
+        return "winograd"
+    return "xla"
+
+
 def _forward(x, w, strides, padding):
-    if direct_conv.supports(x.shape, w.shape, x.dtype, strides, padding):
+    path = forward_path(x.shape, w.shape, x.dtype, strides, padding)
+    if path == "direct":
         return direct_conv.forward(x, w, strides[0], padding)
-    if winograd.supports(x.shape, w.shape, x.dtype, strides, padding):
+    if path == "winograd":
         return winograd.conv3x3(x, w, padding)
     return _lax_conv(x, w, strides, padding)
 
@@ -98,8 +109,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             and dimension_numbers == _NHWC and not isinstance(padding, str)):
         padding = tuple(tuple(p) for p in padding)
         if (strides != (1, 1)
-                or direct_conv.supports(lhs.shape, rhs.shape, lhs.dtype, strides, padding)
-                or winograd.supports(lhs.shape, rhs.shape, lhs.dtype, strides, padding)):
+                or forward_path(lhs.shape, rhs.shape, lhs.dtype, strides, padding) != "xla"):
             return _conv(lhs, rhs, strides, padding)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation,
                                         rhs_dilation, dimension_numbers, feature_group_count,

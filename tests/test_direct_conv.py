@@ -2,12 +2,12 @@
 against `lax.conv_general_dilated`'s values and gradients, split over 8 CPU devices, and
 XLA's convolution taking over where the library cannot be built."""
 
-import json
 import os
 import subprocess
 import sys
 import textwrap
 
+import conv_split_check
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,39 +83,6 @@ def test_other_convolutions_stay_with_xla(built):
     assert not direct_conv.supports((2, 7, 8, 3), (3, 3, 3, 16), jnp.float32, (1, 1), pad)
 
 
-_SPLIT_SCRIPT = textwrap.dedent("""
-    import json
-    import jax, jax.numpy as jnp, numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-    from earnet_jax import convolution
-
-    dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))
-    pad = ((3, 3), (3, 3))
-    def loss(conv, x, w):
-        return (conv(x, w, (2, 2), pad, dimension_numbers=dims) ** 2).sum()
-    mesh = Mesh(np.array(jax.devices()), ("data",))
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(16, 32, 32, 3)).astype(np.float32)
-    w = rng.normal(size=(7, 7, 3, 16)).astype(np.float32)
-    xs = jax.device_put(x, NamedSharding(mesh, P("data")))
-    ws = jax.device_put(w, NamedSharding(mesh, P()))
-    grad = jax.jit(jax.grad(lambda x, w: loss(convolution.conv_general_dilated, x, w), 1))
-    forward = jax.jit(lambda x, w: convolution.conv_general_dilated(x, w, (2, 2), pad,
-                                                                    dimension_numbers=dims))
-    reference = jax.grad(lambda x, w: loss(jax.lax.conv_general_dilated, x, w), 1)
-    y = forward(xs, ws)
-    print(json.dumps(dict(
-        devices=jax.device_count(),
-        grad_error=float(np.abs(grad(xs, ws) - reference(x, w)).max()),
-        grad_scale=float(np.abs(reference(x, w)).max()),
-        forward_error=float(np.abs(y - jax.lax.conv_general_dilated(
-            x, w, (2, 2), pad, dimension_numbers=dims)).max()),
-        output_spec=list(y.sharding.spec),
-        local_shape=list(y.addressable_shards[0].data.shape),
-        hlo=forward.lower(xs, ws).compile().as_text() + grad.lower(xs, ws).compile().as_text())))
-""")
-
-
 def _run(script, **env):
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          timeout=300, env=dict(os.environ, **env))
@@ -126,15 +93,17 @@ def _run(script, **env):
 def test_batch_stays_split_over_devices(built):
     """8 CPU devices, batch split on 'data': each device convolves its own 2 images (no
     all-gather of the images); values and kernel gradient equal one device's."""
-    result = json.loads(_run(_SPLIT_SCRIPT, JAX_NUM_CPU_DEVICES="8").stdout.splitlines()[-1])
+    result = conv_split_check.run((16, 32, 32, 3), (7, 7, 3, 16), (2, 2), ((3, 3), (3, 3)),
+                                  grad_argnums=(1,))
+    hlo = result["forward_hlo"] + result["grad_hlo"]
     assert result["devices"] == 8
-    assert "earnet_direct_conv_forward" in result["hlo"]
-    assert "earnet_direct_conv_kernel_grad" in result["hlo"]
-    assert "all-gather" not in result["hlo"]
+    assert "earnet_direct_conv_forward" in hlo
+    assert "earnet_direct_conv_kernel_grad" in hlo
+    assert "all-gather" not in hlo
     assert result["output_spec"] == ["data"]
     assert result["local_shape"] == [2, 16, 16, 16]
     assert result["forward_error"] < 1e-4
-    assert result["grad_error"] < 1e-5 * result["grad_scale"]
+    assert result["grad_errors"][0] < 1e-5 * result["grad_scales"][0]
 
 
 _FALLBACK_SCRIPT = textwrap.dedent("""

@@ -2,12 +2,7 @@
 `convolution.conv_general_dilated` against `lax.conv_general_dilated`'s values and
 gradients, on one CPU device and split over 8."""
 
-import json
-import os
-import subprocess
-import sys
-import textwrap
-
+import conv_split_check
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,55 +81,18 @@ def test_model_convolution_uses_winograd_with_lax_gradients():
         np.testing.assert_allclose(got, expected, rtol=0, atol=2e-5 * np.abs(expected).max())
 
 
-_SPLIT_SCRIPT = textwrap.dedent("""
-    import json
-    import jax, jax.numpy as jnp, numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-    from earnet_jax import convolution, winograd
-
-    dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))
-    pad = ((1, 1), (1, 1))
-    def loss(conv, x, w):
-        return (conv(x, w, (1, 1), pad, dimension_numbers=dims) ** 2).sum()
-    mesh = Mesh(np.array(jax.devices()), ("data",))
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(16, 8, 8, 256)).astype(np.float32)
-    w = (rng.normal(size=(3, 3, 256, 256)) / 48).astype(np.float32)
-    xs = jax.device_put(x, NamedSharding(mesh, P("data")))
-    ws = jax.device_put(w, NamedSharding(mesh, P()))
-    grad = jax.jit(jax.grad(lambda x, w: loss(convolution.conv_general_dilated, x, w), (0, 1)))
-    forward = jax.jit(lambda x, w: convolution.conv_general_dilated(x, w, (1, 1), pad,
-                                                                    dimension_numbers=dims))
-    reference = jax.grad(lambda x, w: loss(jax.lax.conv_general_dilated, x, w), (0, 1))
-    y = forward(xs, ws)
-    y_ref = jax.lax.conv_general_dilated(x, w, (1, 1), pad, dimension_numbers=dims)
-    got, expected = grad(xs, ws), reference(x, w)
-    print(json.dumps(dict(
-        devices=jax.device_count(),
-        supported=winograd.supports(x.shape, w.shape, x.dtype, (1, 1), pad),
-        forward_error=float(np.abs(y - y_ref).max() / np.abs(y_ref).max()),
-        grad_errors=[float(np.abs(a - b).max() / np.abs(b).max())
-                     for a, b in zip(got, expected)],
-        grad_x_spec=list(got[0].sharding.spec),
-        output_spec=list(y.sharding.spec),
-        local_shape=list(y.addressable_shards[0].data.shape),
-        forward_hlo=forward.lower(xs, ws).compile().as_text(),
-        grad_hlo=grad.lower(xs, ws).compile().as_text())))
-""")
-
-
 def test_batch_stays_split_over_devices():
     """8 CPU devices, batch split on 'data': each device transforms and multiplies its
     own 2 images (no all-gather); values and gradients equal one device's lax ones."""
-    out = subprocess.run([sys.executable, "-c", _SPLIT_SCRIPT], capture_output=True, text=True,
-                         timeout=300, env=dict(os.environ, JAX_NUM_CPU_DEVICES="8"))
-    assert out.returncode == 0, out.stderr[-3000:]
-    result = json.loads(out.stdout.splitlines()[-1])
-    assert result["devices"] == 8 and result["supported"]
+    x_shape, kernel_shape, padding = (16, 8, 8, 256), (3, 3, 256, 256), ((1, 1), (1, 1))
+    assert winograd.supports(x_shape, kernel_shape, jnp.float32, (1, 1), padding)
+    result = conv_split_check.run(x_shape, kernel_shape, (1, 1), padding, kernel_scale=1 / 48)
+    assert result["devices"] == 8
     assert "convolution(" not in result["forward_hlo"]  # Winograd's matmuls
     assert "convolution(" in result["grad_hlo"]  # XLA's kernel gradient
     assert "all-gather" not in result["forward_hlo"] + result["grad_hlo"]
-    assert result["output_spec"] == ["data"] and result["grad_x_spec"] == ["data"]
+    assert result["output_spec"] == ["data"] and result["grad_specs"][0] == ["data"]
     assert result["local_shape"] == [2, 8, 8, 256]
-    assert result["forward_error"] < 2e-5
-    assert max(result["grad_errors"]) < 2e-5
+    assert result["forward_error"] < 2e-5 * result["forward_scale"]
+    for error, scale in zip(result["grad_errors"], result["grad_scales"], strict=True):
+        assert error < 2e-5 * scale
