@@ -16,21 +16,19 @@ config.json) and the evaluation options `evals` (default: configs/default.py's,
 overridden with `--config.evals.<key>=...`; without --config only those keys
 may be overridden); the model keys always come from each checkpoint. Writes
 `OUT/<setup>/results.json` and `results.md` (also printed) plus figures; OUT
-defaults to `<first checkpoint>/eval`. See `earnet_jax/evaluators.py`.
+defaults to `<first checkpoint>/eval`. See `earnet_jax/evaluation/setups.py`.
 """
 
 import pathlib
 import sys
 
-from earnet_jax import host_memory
+from absl import app, flags, logging
+from ml_collections import config_flags
 
-if __name__ == "__main__":  # before the imports below allocate anything
-    host_memory.reexec_with_huge_pages()
-
-from absl import app, flags, logging  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
-
-from earnet_jax import config_cli, evaluators, run_dir  # noqa: E402
+from earnet_jax import config_cli, run_dir
+from earnet_jax.cpu import process
+from earnet_jax.evaluation import setups as evaluators
+from earnet_jax.evaluation import trained
 
 _DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parent / "configs" / "default.py"
 try:  # a default config file is loaded, overrides and all, as the flag is defined
@@ -43,10 +41,15 @@ _CHECKPOINT = flags.DEFINE_multi_string(
     required=True)
 _SETUP = flags.DEFINE_enum("setup", "basic", list(evaluators.SETUPS), "Evaluation setup.")
 _OUT = flags.DEFINE_string("out", "", "Output directory (default: <first checkpoint>/eval).")
+_CPU_HOST_TUNING = flags.DEFINE_bool(
+    "cpu_host_tuning", True, "On CPU hosts: XLA's own CPU kernels and huge pages "
+    "(earnet_jax.cpu.process.tune_cpu_host); --nocpu_host_tuning leaves the process as is.")
 
 
 def main(argv):
     del argv
+    if _CPU_HOST_TUNING.value:
+        process.tune_cpu_host()  # before JAX computes; may re-execute this process
     logging.set_verbosity(logging.ERROR)  # orbax logs every restore step
     explicit = flags.FLAGS["config"].present
     data_overrides = [a for a in sys.argv[1:] if a.startswith("--config.")
@@ -63,8 +66,8 @@ def main(argv):
     if _SETUP.value == "pairs" and not (evals.pairs_file and evals.pairs_root):
         raise app.UsageError("--setup pairs needs --config.evals.pairs_file and "
                              "--config.evals.pairs_root")
-    models = evaluators.name_models([evaluators.load_checkpoint(c) for c in checkpoints])
-    config = evaluators.eval_config(models[0].run_config, evals,
+    models = trained.name_models([trained.load_checkpoint(c) for c in checkpoints])
+    config = trained.eval_config(models[0].run_config, evals,
                                     _CONFIG.value if explicit else None)
     out = _OUT.value or str(run_dir.eval_dir(checkpoints[0]))
     try:

@@ -4,25 +4,26 @@
     python train.py --config configs/synthetic.py --config.e2e.num_steps=100 --workdir runs/x
 """
 
-from earnet_jax import host_memory
+from absl import app, flags, logging
+from ml_collections import config_flags
 
-if __name__ == "__main__":  # before the imports below allocate anything
-    host_memory.reexec_with_huge_pages()
-
-from absl import app, flags, logging  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
-
-from earnet_jax import config_cli, training  # noqa: E402
+from earnet_jax import config_cli, training
+from earnet_jax.cpu import process
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py); override fields with --config.key=value.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Checkpoints, metrics and exported models.")
+_CPU_HOST_TUNING = flags.DEFINE_bool(
+    "cpu_host_tuning", True, "On CPU hosts: XLA's own CPU kernels and huge pages "
+    "(earnet_jax.cpu.process.tune_cpu_host); --nocpu_host_tuning leaves the process as is.")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if _CPU_HOST_TUNING.value:
+        process.tune_cpu_host()  # before JAX computes; may re-execute this process
     logging.set_verbosity(logging.WARNING)  # progress goes to stderr; orbax's INFO is noise
     training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 

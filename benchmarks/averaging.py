@@ -36,7 +36,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import averaging, metrics, pairs, sparse_averaging
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging import sparse as sparse_averaging
+from earnet_jax.evaluation import metrics
 
 SCENARIOS = [(2.0, 0.0), (2.0, 0.1), (5.0, 0.2), (3.0, 0.4)]  # (noise deg, outlier fraction)
 WEIGHTINGS = ("oracle", "noisy", "uniform")

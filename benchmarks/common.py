@@ -60,10 +60,10 @@ def train_step_setup(shape, stage):
     inputs: `(net, step_fn, state, batch, variables)` on a mesh of all local devices."""
     import jax
 
-    from earnet_jax import model as model_lib
     from earnet_jax import sharding as sharding_lib
     from earnet_jax import training
     from earnet_jax.data import prepare
+    from earnet_jax.models import earnet as model_lib
 
     config = training_config(shape)
     net = model_lib.build_model(config.model)
@@ -81,15 +81,14 @@ def train_step_setup(shape, stage):
 
 
 def run(main):
-    """`absl.app.run(main)` in a process with glibc's huge pages, as train.py and
-    evaluate.py have them (`earnet_jax.host_memory`); worker subprocesses, JAX and
-    PyTorch alike, inherit the setting (`GLIBC_TUNABLES=glibc.malloc.hugetlb=0` measures
-    without)."""
+    """`absl.app.run(main)` with the CPU host settings of train.py and evaluate.py
+    (`earnet_jax.cpu.process.tune_cpu_host`); worker subprocesses, JAX and PyTorch alike,
+    inherit them (`GLIBC_TUNABLES=glibc.malloc.hugetlb=0` measures without huge pages)."""
     from absl import app
 
-    from earnet_jax import host_memory
+    from earnet_jax.cpu import process
 
-    host_memory.reexec_with_huge_pages()
+    process.tune_cpu_host()
     app.run(main)
 
 
@@ -97,10 +96,11 @@ def host_memory_setting():
     """What `run` set, for a benchmark's header: GLIBC_TUNABLES and the kernel's THP mode."""
     import os
 
-    from earnet_jax import host_memory
+    from earnet_jax.cpu import process
 
     return (f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, "
-            f"THP {host_memory.transparent_huge_pages_mode()}")
+            f"THP {process.transparent_huge_pages_mode()}, "
+            f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
 
 
 def peak_rss_mb():

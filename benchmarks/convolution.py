@@ -30,7 +30,7 @@ from absl import flags
 from jax import lax
 
 import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
-from earnet_jax import convolution
+from earnet_jax.cpu import convolution
 
 flags.DEFINE_enum("shapes", "paper", ["paper", "synthetic"], "Model whose convolutions run.")
 flags.DEFINE_integer("pairs", None, "PFA batch, image pairs (default: paper 42, synthetic 168).")

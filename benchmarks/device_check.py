@@ -206,7 +206,7 @@ def _mesh(device):
 def infer_worker(batch, dtype):
     jax = _setup_jax()
 
-    from earnet_jax import model as model_lib
+    from earnet_jax.models import earnet as model_lib
 
     device = jax.devices()[0]
     n, size = FLAGS.num_images, FLAGS.image_size
@@ -242,9 +242,10 @@ def infer_worker(batch, dtype):
 def train_worker(stage, dtype):
     jax = _setup_jax()
 
-    from earnet_jax import augment, geometry, training
-    from earnet_jax import model as model_lib
+    from earnet_jax import geometry, training
     from earnet_jax import sharding as sharding_lib
+    from earnet_jax.data import augment
+    from earnet_jax.models import earnet as model_lib
 
     device = jax.devices()[0]
     size = FLAGS.image_size

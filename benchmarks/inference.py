@@ -55,7 +55,7 @@ def _timed(fn, repeats):
     return statistics.median(common.call_times(fn, 1, repeats))
 
 def _model_config(widths):
-    from earnet_jax import model as model_lib
+    from earnet_jax.models import earnet as model_lib
 
     cfg = model_lib.default_model_config()
     cfg.widths = tuple(int(w) for w in widths)
@@ -69,7 +69,7 @@ def _model_config(widths):
 def _variables(cfg, num_images, size):
     import jax
 
-    from earnet_jax import model as model_lib
+    from earnet_jax.models import earnet as model_lib
 
     net = model_lib.build_model(cfg)
     # rbg keys: threefry initialisers are slow to compile on CPU, weights are irrelevant here.
@@ -84,9 +84,10 @@ def _images(batch, n, size):
 def jax_worker(batch):
     import jax
 
-    from earnet_jax import averaging, inference
-    from earnet_jax import model as model_lib
-    from earnet_jax.pairs import pair_indices
+    from earnet_jax import inference
+    from earnet_jax.averaging import dense as averaging
+    from earnet_jax.models import earnet as model_lib
+    from earnet_jax.view_pairs import pair_indices
 
     n, size = FLAGS.num_images, FLAGS.image_size
     cfg = _model_config(FLAGS.widths)
@@ -118,7 +119,8 @@ def torch_worker(batch):
     import jax
     import torch
 
-    from earnet_jax import averaging, torch_model
+    from earnet_jax.averaging import dense as averaging
+    from earnet_jax.torch import modules as torch_model
 
     torch.set_num_threads(os.cpu_count())
     n, size = FLAGS.num_images, FLAGS.image_size
@@ -157,8 +159,8 @@ def _scene_edges(k, num_edges, rng):
 
 def scene_worker(k):
     from earnet_jax import inference
-    from earnet_jax.averaging_options import CaraOptions
-    from earnet_jax.sparse_averaging import sparse_cara
+    from earnet_jax.averaging.options import CaraOptions
+    from earnet_jax.averaging.sparse import sparse_cara
 
     size = FLAGS.scene_image_size
     cfg = _model_config(FLAGS.scene_widths)

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from absl import flags
 
-from earnet_jax import batch_norm, convolution, pooling
-from earnet_jax.materialize import materialize
+from earnet_jax.cpu import batch_norm, convolution, pooling
+from earnet_jax.cpu.barrier import materialize
 
 flags.DEFINE_integer("images", 40, "Encoder batch (20 pairs of the paper's pretraining).")
 flags.DEFINE_integer("reps", 5, "Timed rounds per variant.")

@@ -31,8 +31,7 @@ import grain
 import numpy as np
 from absl import flags
 
-from earnet_jax import augment
-from earnet_jax.data import make_sets, overlap, pipeline, prepare, scannet, synthetic
+from earnet_jax.data import augment, make_sets, overlap, pipeline, prepare, scannet, synthetic
 
 flags.DEFINE_string("root", None, "ScanNet-layout root (default: generate synthetic scans).")
 flags.DEFINE_string("json_out", "benchmarks/pipeline.json", "JSON results file.")

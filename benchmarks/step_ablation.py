@@ -28,9 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from earnet_jax import batch_norm, convolution, direct_conv, pooling, winograd
-from earnet_jax import materialize as materialize_lib
-from earnet_jax import model as model_lib
+from earnet_jax.cpu import barrier as materialize_lib
+from earnet_jax.cpu import batch_norm, convolution, direct_conv, pooling, winograd
+from earnet_jax.models import earnet as model_lib
 
 flags.DEFINE_enum("shape", "paper", ["paper", "synthetic", "tiny"], "Shape preset.")
 flags.DEFINE_enum("stage", "pretrain", ["pretrain", "e2e"], "Training stage.")

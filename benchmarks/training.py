@@ -104,7 +104,7 @@ def _flops(fn, *args):
 
     import jax
 
-    from earnet_jax import direct_conv, winograd
+    from earnet_jax.cpu import direct_conv, winograd
 
     jax.clear_caches()  # trace again, and leave no trace of the swap behind
     with (mock.patch.object(direct_conv, "supports", lambda *args: False),
@@ -130,7 +130,8 @@ def jax_worker(shape, stage, steps):
 
     import jax
 
-    from earnet_jax import averaging, training
+    from earnet_jax import training
+    from earnet_jax.averaging import dense as averaging
 
     config = common.training_config(shape)
     net, step_fn, state, batch, variables = common.train_step_setup(shape, stage)
@@ -188,8 +189,9 @@ def torch_worker(shape, stage, steps):
     import torch
     import torch.nn.functional as F
 
-    from earnet_jax import geometry, losses, torch_model
+    from earnet_jax import geometry, losses
     from earnet_jax.data import prepare
+    from earnet_jax.torch import modules as torch_model
 
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)

@@ -8,8 +8,6 @@ it trains the paper model on the built-in synthetic dataset:
 
 import ml_collections
 
-from earnet_jax import model
-
 
 def get_config():
     """Every key a training config may set, with its default.
@@ -26,10 +24,10 @@ def get_config():
     Data: one dataset by the flat keys (dataset, root, train_split, ...), or
     several by `train_sources` / `test_sources`, each a dict name ->
     dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
-    overlap_range, weight) (`earnet_jax.training.source_defaults()`); training draws
+    overlap_range, weight) (`earnet_jax.data.sources.source_defaults()`); training draws
     from the train sources in proportion to their weights, and every test source gets its own table.
 
-    evals: the options of evaluate.py's setups (`earnet_jax/evaluators.py`), set
+    evals: the options of evaluate.py's setups (`earnet_jax/evaluation/setups.py`), set
     with `--config.evals.<key>=...`.
     """
     stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
@@ -42,7 +40,28 @@ def get_config():
         # weighting: the averaging trained through (E2E_WEIGHTINGS): "confidence" is
         # EAR-Net, the others the paper's ablations (Tables 4, 5).
         e2e=dict(stage, weighting="confidence"),
-        model=model.default_model_config(),
+        # The paper model (`earnet_jax.models.earnet.default_model_config()` holds the same
+        # keys and values; tests/test_configs.py checks it). Keys: that function's comments.
+        model=dict(
+            encoder="resnet18",  # or "efficientnet_lite0"
+            frozen_blocks=0,  # encoder units on running BatchNorm statistics, no gradient
+            num_bins=360,
+            widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
+            pfa_width=512,
+            rotation_hidden=512,
+            confidence_hidden=(512, 256),
+            confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)
+            confidence_scale=1000.0,
+            circular_decoding=False,
+            num_iterations=3,  # CAO iterations T
+            weighting="confidence",  # CARA edge weights; e2e.weighting sets it for training
+            robust=ml_collections.FieldReference(None, field_type=str),
+            robust_alpha_deg=5.0,
+            dtype="float32",
+            layers="auto",  # "auto" | "flax" | "cpu" (earnet_jax.models.layers)
+            image_size=(256, 256),  # recorded from data.image_size
+            keep_aspect_ratio=False,  # recorded from data.keep_aspect_ratio
+        ),
         data=dict(
             dataset="synthetic",  # synthetic | scannet | 7scenes
             # Dataset root; for "synthetic" generated there when absent ("" ->

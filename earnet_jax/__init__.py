@@ -1,16 +1,16 @@
-"""earnet-jax: EAR-Net absolute rotation estimation in JAX/Flax."""
+"""earnet-jax: EAR-Net absolute rotation estimation in JAX/Flax.
+
+Importing the package (or any module of it) changes no environment variable and
+starts no compiler; the CPU host settings are the entry points' (`cpu.process`).
+
+Subpackages: `models` (EAR-Net, encoders, layer sets), `averaging` (dense and sparse
+CARA), `data` (readers, set sampling, sources, the Grain pipeline), `evaluation`
+(engine, setups, metrics, tables, figures, the classical baseline), `torch` (PyTorch
+model and conversion), `cpu` (XLA:CPU kernels and host settings). Top level: SO(3)
+`geometry`, `losses`, `training`, `inference`, `sharding`, checkpoints and run dirs.
+"""
 
 import importlib
-import os
-
-# XLA:CPU hands convolutions and matmuls to YNNPACK fusions by default. On the CPU
-# measured here XLA's own kernels are faster (benchmarks/training.py: paper-shape
-# pretraining step 8.1 -> 5.6 s; inference 1.4x), so importing earnet_jax turns the
-# fusions off unless XLA_FLAGS already sets them. XLA reads the flags when JAX creates
-# its CPU backend (at the first computation), so import earnet_jax before computing.
-_YNN_FUSIONS_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
-if _YNN_FUSIONS_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_YNN_FUSIONS_FLAG}=".strip()
 
 # Inference entry points, imported on first use so that `import earnet_jax`
 # stays cheap for the submodules (data pipeline, geometry) that do not need them.

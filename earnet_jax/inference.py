@@ -13,13 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from earnet_jax import model as model_lib
 from earnet_jax import run_dir
-from earnet_jax.averaging_options import CaraOptions
+from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.averaging.sparse import sparse_cara
 from earnet_jax.data.prepare import image_hw
-from earnet_jax.pairs import pairs_to_dense
-from earnet_jax.resize import resize_images
-from earnet_jax.sparse_averaging import sparse_cara
+from earnet_jax.data.resize import resize_images
+from earnet_jax.models import earnet as model_lib
+from earnet_jax.view_pairs import pairs_to_dense
 
 
 class Prediction(NamedTuple):
@@ -72,7 +72,7 @@ def _jitted_predict(model_config_json):
     """One jitted predictor per model config, so that loading again does not recompile
     (jit compiles once more for each new input shape)."""
     model_config = run_dir.model_config_from(json.loads(model_config_json))
-    net = model_lib.build_model(model_config)
+    net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
 
     @jax.jit
     def predict(variables, images_uint8):
@@ -124,7 +124,7 @@ def _jitted_scene_parts(model_config_json):
     """`(encode, decode)` of `predict_scene`, jitted once per model config (and then
     compiled once per batch shape)."""
     model_config = run_dir.model_config_from(json.loads(model_config_json))
-    net = model_lib.build_model(model_config)
+    net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
 
     @jax.jit
     def encode(variables, images_uint8):

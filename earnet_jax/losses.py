@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import optax
 
 from earnet_jax import geometry
-from earnet_jax.pairs import pair_indices
+from earnet_jax.view_pairs import pair_indices
 
 
 def relative_targets(rotations):

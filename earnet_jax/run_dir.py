@@ -26,8 +26,8 @@ from typing import NamedTuple
 import ml_collections
 
 from earnet_jax import checkpointing
-from earnet_jax import model as model_lib
 from earnet_jax.data.prepare import image_hw, size_tag
+from earnet_jax.models import earnet as model_lib
 
 # Stages whose exported model `locate_model` takes from a workdir, in order of preference.
 MODEL_STAGES = ("e2e", "pretrain")

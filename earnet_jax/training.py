@@ -22,7 +22,6 @@ import json
 import math
 import pathlib
 import signal
-import sys
 import time
 from functools import partial
 from typing import Any
@@ -32,14 +31,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.experimental import multihost_utils
 
-from earnet_jax import augment as augment_lib
-from earnet_jax import checkpointing, evaluation, frames, losses, run_dir, tables
-from earnet_jax import model as model_lib
+from earnet_jax import checkpointing, losses, run_dir
 from earnet_jax import sharding as sharding_lib
-from earnet_jax.averaging_options import CaraOptions
-from earnet_jax.data import make_sets, pipeline, prepare, synthetic
+from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.data import augment as augment_lib
+from earnet_jax.data import make_sets, prepare, sources
+from earnet_jax.evaluation import classical_frames as frames
+from earnet_jax.evaluation import engine as evaluation
+from earnet_jax.evaluation import tables
+from earnet_jax.models import earnet as model_lib
 
 PRETRAIN = "pretrain"
 E2E = "e2e"
@@ -52,11 +53,6 @@ E2E_WEIGHTINGS = {"confidence": ("confidence", None), "uniform": ("uniform", Non
                   "gm": ("uniform", "gm")}
 
 
-def source_defaults():
-    """Fields of one entry of `data.train_sources` / `data.test_sources` (overlap_range
-    None: `data.overlap_range`; weight: train sources only)."""
-    return dict(dataset="synthetic", root="", split="train", frame_range=None, frame_step=1,
-                sets_per_scan=100, overlap_range=None, weight=1.0)
 
 
 @flax.struct.dataclass
@@ -261,9 +257,7 @@ class Progress:
              f"{speed} ETA {eta}{extra}")
 
 
-def _log(message):
-    if jax.process_index() == 0:
-        print(message, file=sys.stderr, flush=True)
+_log = sources.log
 
 
 def _stage_log(stage, message):
@@ -321,85 +315,15 @@ def _abort_nonfinite(stage, step, count):
         f"Lower the learning rate, enable grad_clip_norm, or check the input data.")
 
 
-def data_sources(config, workdir, split):
-    """`[(name, source dict)]` of a split ("train" / "test"), roots resolved: the
-    `data.<split>_sources` entries, or the one dataset of the flat data keys."""
-    data = config.data
-    entries = data[f"{split}_sources"].to_dict()
-    if not entries:
-        entries = {data.dataset: dict(
-            dataset=data.dataset, root=data.root, split=data[f"{split}_split"],
-            frame_range=data[f"{split}_frame_range"], frame_step=data.frame_step,
-            sets_per_scan=data[f"{split}_sets_per_scan"])}
-    sources = []
-    for name, entry in entries.items():
-        unknown = set(entry) - set(source_defaults())
-        if unknown:
-            raise ValueError(f"data.{split}_sources.{name}: unknown keys {sorted(unknown)}; "
-                             f"valid: {sorted(source_defaults())}")
-        source = dict(source_defaults(), **entry)
-        if source["dataset"] == "synthetic" and not source["root"]:
-            source["root"] = str(run_dir.synthetic_data_dir(workdir))
-        if not source["root"]:
-            raise ValueError(f"data.{split}_sources.{name}: root is empty")
-        for key in ("frame_range", "overlap_range"):
-            if source[key] is not None:
-                source[key] = tuple(source[key])
-        source["overlap_range"] = source["overlap_range"] or tuple(data.overlap_range)
-        sources.append((name, source))
-    return sources
 
 
-def _prepared_index(config, workdir, split, name=None):
-    """Prepared index of source `name` of a split (default: its first source)."""
-    name = name or data_sources(config, workdir, split)[0][0]
-    return run_dir.prepared_index_file(workdir, split, name, config.data.image_size,
-                                       config.data.keep_aspect_ratio)
 
 
-def _render_synthetic(config, root):
-    syn = config.data.synthetic
-    _log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames into {root}")
-    start = time.perf_counter()
-    synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
-                               size=tuple(syn.render_size), seed=syn.seed)
-    _log(f"rendered in {time.perf_counter() - start:.0f} s")
 
 
-def prepare_data(config, workdir):
-    """Makes the prepared index of every train and test source (once; rebuilt when its
-    data config changes): renders synthetic data if a source asks for it and it is
-    absent, samples image sets (make_sets) and decodes them at training size (prepare)."""
-    data = config.data
-    if jax.process_index() == 0:
-        for split in ("train", "test"):
-            for name, source in data_sources(config, workdir, split):
-                root = pathlib.Path(source["root"])
-                if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
-                    _render_synthetic(config, root)
-                out = run_dir.index_dir(workdir, split, name)
-                shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
-                                               "index_seed")}
-                wanted = json.dumps(dict(source, **shared), sort_keys=True, default=list)
-                stamp = run_dir.data_stamp_file(workdir, split, name)
-                if _prepared_index(config, workdir, split, name).is_file() and \
-                        stamp.is_file() and stamp.read_text() == wanted:
-                    continue
-                start = time.perf_counter()
-                index = make_sets.build_index(
-                    source["dataset"], root, source["split"],
-                    run_dir.sets_file(workdir, split, name),
-                    sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
-                    overlap_range=source["overlap_range"],
-                    seed=data.index_seed + (split == "test"),
-                    frame_range=source["frame_range"], frame_step=source["frame_step"])
-                prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
-                stamp.write_text(wanted)
-                num_sets = len(make_sets.load_index(index)["scan"])
-                _log(f"{split} source '{name}' ({source['dataset']} {source['split']}): "
-                     f"{num_sets} sets of {data.set_size} images "
-                     f"({time.perf_counter() - start:.0f} s)")
-    multihost_utils.sync_global_devices("prepare_data")
+
+
+
 
 
 def stage_steps(config, workdir, stage):
@@ -408,32 +332,12 @@ def stage_steps(config, workdir, stage):
     if stage_config.num_epochs <= 0:
         return stage_config.num_steps
     num_sets = sum(
-        len(make_sets.load_index(_prepared_index(config, workdir, "train", name))["scan"])
-        for name, _ in data_sources(config, workdir, "train"))
+        len(make_sets.load_index(sources.prepared_index(config, workdir, "train", name))["scan"])
+        for name, _ in sources.data_sources(config, workdir, "train"))
     return math.ceil(stage_config.num_epochs * num_sets / stage_config.batch_size)
 
 
-def train_dataset(config, workdir, stage, batch_size):
-    """Endless shuffled training batches of this process (pairs for pretraining, whole sets
-    end to end), drawn from the train sources in proportion to their weights."""
-    sources = data_sources(config, workdir, "train")
-    return pipeline.make_dataset(
-        [_prepared_index(config, workdir, "train", name) for name, _ in sources],
-        weights=[float(source["weight"]) for _, source in sources],
-        image_size=config.data.image_size, keep_aspect_ratio=config.data.keep_aspect_ratio,
-        batch_size=batch_size, seed=config.seed + STAGES.index(stage), train=True,
-        images_per_example=2 if stage == PRETRAIN else None,
-        num_workers=config.data.num_workers, augment=config.data.augment,
-        **pipeline.read_ahead(config.data))
 
-
-def eval_dataset(config, workdir, batch_size, name=None):
-    """One pass over this process's share of a test source's sets (default: the first),
-    in index order."""
-    return pipeline.make_dataset(
-        _prepared_index(config, workdir, "test", name), image_size=config.data.image_size,
-        keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
-        seed=config.seed, train=False, **pipeline.read_ahead(config.data))
 
 
 def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn):
@@ -450,7 +354,9 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
     state = sharding_lib.replicate(
         init_state(jax.device_get(variables), tx, config.seed + STAGES.index(stage)), mesh)
     batch_size = sharding_lib.per_process_batch_size(stage_config.batch_size, mesh)
-    data_iter = iter(train_dataset(config, workdir, stage, batch_size))
+    data_iter = iter(sources.train_dataset(
+        config, workdir, batch_size, seed=config.seed + STAGES.index(stage),
+        images_per_example=2 if stage == PRETRAIN else None))
     manager = checkpointing.train_manager(ckpt_dir, config.checkpoint_every_steps)
     restored, start = checkpointing.restore_train_state(
         manager, checkpointing.abstract_like(state), data_iter, log=partial(_stage_log, stage))
@@ -514,7 +420,9 @@ def initial_variables(config, model, workdir):
     if config.init_from:
         return checkpointing.load_variables(config.init_from, variables)
     if config.init_encoder:
-        from earnet_jax import torch_model  # needs torch: only imported when asked for
+        from earnet_jax.torch import (
+            modules as torch_model,  # needs torch: only imported when asked for
+        )
 
         variables = torch_model.load_pretrained_encoder(
             config.init_encoder, variables, config.model.encoder)
@@ -552,7 +460,8 @@ def check_resumable(workdir, config):
         return
     old = _leaves(json.loads(path.read_text()).get("model", {}))
     new = _leaves(json.loads(config.model.to_json()))
-    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+    changed = sorted(k for k in old.keys() | new.keys()
+                     if old.get(k) != new.get(k) and k not in model_lib.RUNTIME_KEYS)
     if changed:
         details = "\n  ".join(f"model.{k}: {old.get(k, '(absent)')!r} -> "
                                f"{new.get(k, '(absent)')!r}" for k in changed)
@@ -591,8 +500,8 @@ def train_and_evaluate(config, workdir):
     mesh = sharding_lib.make_mesh()
     _log(f"devices: {jax.device_count()} ({jax.devices()[0].platform}), "
          f"processes: {jax.process_count()}")
-    prepare_data(config, workdir)
-    model = model_lib.build_model(config.model)
+    sources.prepare_data(config, workdir)
+    model = model_lib.build_model(config.model, mesh.devices.flat)
     eval_batch = sharding_lib.per_process_batch_size(config.eval_batch_size, mesh)
 
     predictor = evaluation.Predictor(model, mesh)  # compiled once, reused by every evaluation
@@ -603,7 +512,7 @@ def train_and_evaluate(config, workdir):
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
         accumulators, _ = evaluation.evaluate_sets(
-            predictor, variables, eval_dataset(config, workdir, eval_batch, source),
+            predictor, variables, sources.eval_dataset(config, workdir, eval_batch, source),
             {kind: methods[kind]}, batch_size=eval_batch, max_batches=max_batches)
         return accumulators[kind].summary()
 
@@ -631,7 +540,7 @@ def train_and_evaluate(config, workdir):
     if pretrained is None and config.init_from:
         pretrained = checkpointing.load_variables(config.init_from)
     test_tables = {}
-    for name, source in data_sources(config, workdir, "test"):
+    for name, source in sources.data_sources(config, workdir, "test"):
         rows = [("identity", run_eval("identity", None, name))]
         if pretrained is not None:
             rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained, name)))

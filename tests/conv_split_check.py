@@ -32,7 +32,7 @@ def _check(x_shape, kernel_shape, strides, padding, kernel_scale, grad_argnums):
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from earnet_jax import convolution
+    from earnet_jax.cpu import convolution
 
     strides, padding, grad_argnums = tuple(strides), tuple(map(tuple, padding)), tuple(grad_argnums)
     dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))

@@ -3,7 +3,7 @@
 import jax
 import numpy as np
 
-from earnet_jax import augment
+from earnet_jax.data import augment
 
 
 def _reference(image, brightness, contrast, saturation):

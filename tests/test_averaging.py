@@ -7,7 +7,10 @@ import pytest
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import averaging, geometry, pairs, sparse_averaging
+from earnet_jax import geometry
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging import sparse as sparse_averaging
 
 
 @pytest.fixture

@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import averaging, averaging_options, pairs, sparse_averaging
-from earnet_jax import model as model_lib
-from earnet_jax.averaging_options import CaraOptions
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging import options as averaging_options
+from earnet_jax.averaging import sparse as sparse_averaging
+from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.models import earnet as model_lib
 
 
 def test_bad_names_raise_listing_the_valid_ones():

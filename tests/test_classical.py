@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from earnet_jax import classical
+from earnet_jax.evaluation import classical
 
 
 def _angle_deg(a, b):

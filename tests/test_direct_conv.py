@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from earnet_jax import convolution, direct_conv
+from earnet_jax.cpu import convolution, direct_conv
 
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
@@ -108,7 +108,8 @@ def test_batch_stays_split_over_devices(built):
 
 _FALLBACK_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
-    from earnet_jax import convolution, direct_conv
+    from earnet_jax.cpu import convolution
+    from earnet_jax.cpu import direct_conv
     x = jnp.asarray(np.random.default_rng(0).normal(size=FALLBACK_SHAPE), jnp.float32)
     w = jnp.ones((7, 7, 3, 16), jnp.float32)
     dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))

@@ -19,7 +19,7 @@ import numpy as np
 from absl import flags
 
 from earnet_jax import checkpointing, training
-from earnet_jax.data import make_sets, pipeline
+from earnet_jax.data import make_sets, pipeline, sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny_test.py"
@@ -109,8 +109,8 @@ def shard_worker(root, workdir, out, *argv):
         training.sharding_lib.initialize_distributed(
             True, kwargs["coordinator_address"], int(kwargs["num_processes"]),
             int(kwargs["process_id"]))
-    training.prepare_data(config, workdir)
-    index = training._prepared_index(config, workdir, "train")
+    sources.prepare_data(config, workdir)
+    index = sources.prepared_index(config, workdir, "train")
     all_sets = make_sets.load_index(index)["rotations"].astype(np.float32)
     total, count = len(all_sets), jax.process_count()
     seen = {}

@@ -9,8 +9,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from earnet_jax import convert, efficientnet, run_dir, torch_model  # noqa: E402
-from earnet_jax import model as model_lib  # noqa: E402
+from earnet_jax import run_dir  # noqa: E402
+from earnet_jax.models import earnet as model_lib  # noqa: E402
+from earnet_jax.models import efficientnet  # noqa: E402
+from earnet_jax.torch import convert  # noqa: E402
+from earnet_jax.torch import modules as torch_model  # noqa: E402
 
 
 class TorchEfficientNetLite0(torch.nn.Module):

@@ -13,9 +13,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import evaluation, evaluators, geometry, pairs, run_dir, tables, training
-from earnet_jax import model as model_lib
+from earnet_jax import geometry, run_dir, training
+from earnet_jax import view_pairs as pairs
 from earnet_jax.data import synthetic
+from earnet_jax.evaluation import engine as evaluation
+from earnet_jax.evaluation import setups as evaluators
+from earnet_jax.evaluation import tables, trained
+from earnet_jax.models import earnet as model_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 IMAGE_SIZE = 32
@@ -51,13 +55,13 @@ def checkpoint(tmp_path_factory):
 @pytest.fixture(scope="module")
 def model(checkpoint):
     """The checkpoint's `TrainedModel`; evaluators share its cached predictor."""
-    return evaluators.load_checkpoint(checkpoint)
+    return trained.load_checkpoint(checkpoint)
 
 
 def _evaluator(model, setup, out=None, **evals):
     """The evaluator of `setup` on the checkpoint's config, `config.evals` overridden;
     writes into `out` (default: the checkpoint's eval folder)."""
-    config = evaluators.eval_config(model.run_config, model.run_config.evals)
+    config = trained.eval_config(model.run_config, model.run_config.evals)
     config.evals.update(dict(num_seeds=2, classical_max_sets=1, corruption_levels=(0, 2)),
                         **evals)
     return evaluators.make(setup, config, out or model.workdir / "eval", model.workdir)
@@ -301,7 +305,7 @@ def test_several_checkpoints_in_one_table(model, checkpoint, tmp_path):
     assert rows[evaluation.IDENTITY_NAME]["nt"] == 2  # evals.max_sets
     keys = ("mean", "median", "acc10", "ns", "nt")
     for path, name in ((checkpoint, "EAR-Net"), (gm_dir, "EAR-Net-gm")):
-        single = evaluators.load_checkpoint(path)
+        single = trained.load_checkpoint(path)
         assert single.name == name
         variants = ("EAR-Net", "EAR-Net-GM")
         result = _evaluator(model, "basic", tmp_path / name, variants=variants, max_sets=2,
@@ -312,7 +316,7 @@ def test_several_checkpoints_in_one_table(model, checkpoint, tmp_path):
             for key in keys:
                 assert rows["EAR-Net-gm"][key] == pytest.approx(
                     result["rows"]["EAR-Net-GM"][key], abs=1e-5)
-    renamed = evaluators.name_models([model, model])
+    renamed = trained.name_models([model, model])
     assert [m.name for m in renamed] == [f"EAR-Net ({checkpoint})"] * 2
     cmd = [*cmd[:6], "--setup", "corrupted"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)

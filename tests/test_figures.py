@@ -3,7 +3,8 @@
 import jax
 import numpy as np
 
-from earnet_jax import figures, geometry
+from earnet_jax import geometry
+from earnet_jax.evaluation import figures
 
 
 def _reference_bins(conf, err, num_bins):

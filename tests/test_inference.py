@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import earnet_jax
-from earnet_jax import averaging, run_dir
-from earnet_jax import model as model_lib
+from earnet_jax import run_dir
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.models import earnet as model_lib
 
 N, SIZE = 3, 32
 

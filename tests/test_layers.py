@@ -1,6 +1,6 @@
 """The model's CPU-speed layers against independent references: max pooling (NumPy loops,
 PyTorch), BatchNorm (flax.linen.BatchNorm, float64 NumPy), strided convolutions (lax's
-own gradients), materialize (identity)."""
+own gradients), the fusion barrier (identity, no collective)."""
 
 import flax.linen as nn
 import jax
@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from earnet_jax import batch_norm, convolution, pooling
-from earnet_jax.materialize import MIN_ELEMENTS, materialize
+from earnet_jax.cpu import batch_norm, convolution, pooling
+from earnet_jax.cpu.barrier import MIN_ELEMENTS, barrier
 
 WINDOW, STRIDES, PADDING = (3, 3), (2, 2), ((1, 1), (1, 1))
 
@@ -134,13 +134,20 @@ def test_batch_norm_train_matches_float64_closed_form():
 
 
 @pytest.mark.parametrize("shape", [(2, 3, 4, 5), (16, 64, 32, 32)])  # below / at MIN_ELEMENTS
-def test_materialize_is_the_identity_and_keeps_its_gradient(shape):
+def test_barrier_is_the_identity_and_keeps_its_gradient(shape):
     x = jnp.asarray(np.random.default_rng(4).normal(size=shape), jnp.float32)
-    out, vjp = jax.vjp(jax.jit(materialize), x)
+    token = jnp.ones(5)
+    out, vjp = jax.vjp(jax.jit(barrier), x, token)
     np.testing.assert_array_equal(out, x)
     np.testing.assert_array_equal(vjp(2 * x)[0], 2 * x)
-    first_nan = jax.jit(materialize)(x.at[0, 0, 0, 0].set(jnp.nan))
-    assert np.isnan(first_nan).sum() == (1 if x.size < MIN_ELEMENTS else x.size)
+    # A NaN in x, or in the token, changes no other value.
+    x_nan = x.at[0, 0, 0, 0].set(jnp.nan)
+    for args in ((x_nan, token), (x_nan, token.at[0].set(jnp.nan))):
+        out = np.asarray(jax.jit(barrier)(*args))
+        assert np.isnan(out).sum() == 1
+        np.testing.assert_array_equal(out.reshape(-1)[1:], np.asarray(x).reshape(-1)[1:])
+    hlo = jax.jit(barrier).lower(x, token).compile().as_text()
+    assert ("conditional" in hlo) == (x.size >= MIN_ELEMENTS)
 
 
 @pytest.mark.parametrize("shape, kernel, stride, pad", [

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import metrics
+from earnet_jax.evaluation import metrics
 
 
 def _reference_errors_deg(pred, gt):

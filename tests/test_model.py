@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from earnet_jax import efficientnet
-from earnet_jax import model as model_lib
-from earnet_jax.normalization import normalize_images
+from earnet_jax.models import earnet as model_lib
+from earnet_jax.models import efficientnet
+from earnet_jax.models.normalization import normalize_images
 
 N, SIZE = 3, 32
 

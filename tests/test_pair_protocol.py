@@ -13,8 +13,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import checkpointing, evaluation, evaluators, pair_protocol
-from earnet_jax import model as model_lib
+from earnet_jax import checkpointing
+from earnet_jax.evaluation import engine as evaluation
+from earnet_jax.evaluation import pair_protocol
+from earnet_jax.evaluation import pairs as pairs_setup
+from earnet_jax.models import earnet as model_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 FRAME_PAIRS = ((0, 15), (60, 80), (200, 220), (280, 300), (350, 375), (420, 440))
@@ -186,7 +189,7 @@ def test_pairs_setup_cli(pairs_case, checkpoint, tmp_path):
     assert "missing image" in skipped[nt + 3] and "non-finite" in skipped[nt + 4]
 
     rows, records = written["rows"], written["pairs"]
-    names = (evaluators.PAIR_MODEL_NAME, evaluators.PAIR_CLASSICAL_NAME, evaluation.IDENTITY_NAME)
+    names = (pairs_setup.PAIR_MODEL_NAME, pairs_setup.PAIR_CLASSICAL_NAME, evaluation.IDENTITY_NAME)
     assert list(rows) == list(names)
     assert all(rows[n]["nt"] == nt for n in names)
     errors = {n: np.array([np.inf if r["errors_deg"][n] is None else r["errors_deg"][n]
@@ -206,12 +209,12 @@ def test_pairs_setup_cli(pairs_case, checkpoint, tmp_path):
         for n in names:
             assert errors[n][len(FRAME_PAIRS) + k] == pytest.approx(errors[n][twin], abs=1e-3)
 
-    sift = rows[evaluators.PAIR_CLASSICAL_NAME]
+    sift = rows[pairs_setup.PAIR_CLASSICAL_NAME]
     assert sift["median"] < 3.0  # slow-motion frames: SIFT is accurate
     for n in names:
         for t in (5, 10, 20):
             assert rows[n][f"auc{t}"] == pytest.approx(_brute_force_auc(errors[n], t), abs=1e-6)
             assert rows[n][f"acc{t}"] == pytest.approx(np.mean(errors[n] < t))
-    model = rows[evaluators.PAIR_MODEL_NAME]
-    assert np.all(np.isfinite(errors[evaluators.PAIR_MODEL_NAME]))
+    model = rows[pairs_setup.PAIR_MODEL_NAME]
+    assert np.all(np.isfinite(errors[pairs_setup.PAIR_MODEL_NAME]))
     assert model["ns"] == nt and 0 <= model["mean"] <= 180 and model["time_s"] > 0

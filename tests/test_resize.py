@@ -4,8 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from earnet_jax import resize
-from earnet_jax.data import prepare
+from earnet_jax.data import prepare, resize
 
 
 @pytest.fixture(scope="module")

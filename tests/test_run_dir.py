@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from earnet_jax import checkpointing, run_dir, training
-from earnet_jax import model as model_lib
+from earnet_jax.models import earnet as model_lib
 
 N, SIZE = 3, 32
 

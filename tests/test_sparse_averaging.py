@@ -13,7 +13,10 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 import earnet_jax
-from earnet_jax import averaging, geometry, pairs, sparse_averaging
+from earnet_jax import geometry
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging import sparse as sparse_averaging
 
 
 @pytest.fixture
@@ -171,10 +174,11 @@ def _find_cycle(graph):
 
 
 def test_package_import_graph_has_no_cycle():
-    """`import earnet_jax.sparse_averaging` (or any module) imports nothing that imports it."""
+    """`import earnet_jax.averaging.sparse` (or any module) imports nothing that imports it."""
     assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     graph = _import_graph()
-    assert "earnet_jax.averaging" in graph["earnet_jax.sparse_averaging"]  # the parser sees
-    assert "earnet_jax.sparse_averaging" in graph["earnet_jax.classical"]  # function level
+    # The parser sees module-level and function-level imports.
+    assert "earnet_jax.averaging.dense" in graph["earnet_jax.averaging.sparse"]
+    assert "earnet_jax.averaging.sparse" in graph["earnet_jax.evaluation.classical"]
     cycle = _find_cycle(graph)
     assert cycle is None, " -> ".join(cycle)

@@ -13,8 +13,12 @@ from absl.testing import flagsaver
 
 torch = pytest.importorskip("torch")
 
-from earnet_jax import averaging, convert, run_dir, torch_model, winograd  # noqa: E402
-from earnet_jax import model as model_lib  # noqa: E402
+from earnet_jax import run_dir  # noqa: E402
+from earnet_jax.averaging import dense as averaging  # noqa: E402
+from earnet_jax.cpu import winograd  # noqa: E402
+from earnet_jax.models import earnet as model_lib  # noqa: E402
+from earnet_jax.torch import convert  # noqa: E402
+from earnet_jax.torch import modules as torch_model  # noqa: E402
 
 N, SIZE, WIDTHS = 3, 32, (8, 16, 32)
 
@@ -215,7 +219,7 @@ def test_convert_cli_writes_safetensors(converted, tmp_path):
     cfg, variables, module = converted
     run_dir.save_model(tmp_path / "model", variables, cfg)
     out = tmp_path / "earnet.safetensors"
-    subprocess.run([sys.executable, "-m", "earnet_jax.convert", "--checkpoint",
+    subprocess.run([sys.executable, "-m", "earnet_jax.torch.convert", "--checkpoint",
                     str(tmp_path / "model"), "--out", str(out)], check=True, capture_output=True)
     state = load_file(out)
     reference = module.state_dict()

@@ -24,9 +24,11 @@ import pytest
 from absl import flags
 from jax.sharding import Mesh
 
-from earnet_jax import averaging, checkpointing, evaluation, geometry, sharding, training
-from earnet_jax import model as model_lib
-from earnet_jax.data import pipeline
+from earnet_jax import checkpointing, geometry, sharding, training
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.data import pipeline, sources
+from earnet_jax.evaluation import engine as evaluation
+from earnet_jax.models import earnet as model_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny_test.py"
@@ -162,8 +164,8 @@ def test_resume_with_changed_model_config_names_the_keys(tmp_path, subprocess_en
 def overfit_check(root, workdir):
     """The tiny model, trained end to end on one batch of 4 sets, fits them to < 2 deg."""
     config = tiny_config(root)
-    training.prepare_data(config, workdir)
-    index = training._prepared_index(config, workdir, "train")
+    sources.prepare_data(config, workdir)
+    index = sources.prepared_index(config, workdir, "train")
     batch = next(iter(pipeline.make_dataset(index, image_size=config.data.image_size,
                                             batch_size=4, seed=0, train=False)))
     assert batch["images"].shape[:2] == (4, config.data.set_size)
@@ -227,7 +229,7 @@ def nonfinite_check(root, workdir):
                                      good["images"]).astype(np.float32))
     batches = grain.MapDataset.source(_ListSource([good, bad, good, bad, bad, good])).batch(
         1).to_iter_dataset()
-    training.train_dataset = lambda *args: batches
+    sources.train_dataset = lambda *args, **kwargs: batches
     writer = training.MetricWriter(workdir)
     with pytest.raises(FloatingPointError, match="non-finite for 2 consecutive steps"):
         training.train_stage(config, workdir, training.PRETRAIN, model, variables, mesh,

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from earnet_jax import convolution, winograd
+from earnet_jax.cpu import convolution, winograd
 
 _DIMS = ("NHWC", "HWIO", "NHWC")
 

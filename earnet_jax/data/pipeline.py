@@ -24,7 +24,7 @@ and repeats every index on its own, then interleaves them deterministically
 in proportion to the weights (`grain.MapDataset.mix`), so each dataset keeps
 its share whatever its size, and the position is still one integer.
 The host only gathers uint8 arrays and draws each set's colour-jitter factors;
-the training step applies them on device (`earnet_jax.augment`). Every random choice comes
+the training step applies them on device (`earnet_jax.data.augment`). Every random choice comes
 from Grain's per-element seeds derived from `seed`, so the stream is the same
 for any num_workers and resumes exactly.
 
@@ -39,7 +39,7 @@ import grain
 import jax
 import numpy as np
 
-from earnet_jax import augment as augment_lib
+from earnet_jax.data import augment as augment_lib
 from earnet_jax.data.make_sets import load_index
 from earnet_jax.data.prepare import image_hw, load_image
 

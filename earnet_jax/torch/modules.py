@@ -28,10 +28,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from earnet_jax import efficientnet
-from earnet_jax import model as model_lib
-from earnet_jax.normalization import NORMALIZATION
-from earnet_jax.variables import with_encoder
+from earnet_jax.models import earnet as model_lib
+from earnet_jax.models import efficientnet
+from earnet_jax.models.normalization import NORMALIZATION
+from earnet_jax.models.variables import with_encoder
 
 RESNET18_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"
 

@@ -28,8 +28,8 @@ import time
 import cv2
 import numpy as np
 
-from earnet_jax import pairs
-from earnet_jax.sparse_averaging import classical_robust_averaging_edges
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging.sparse import classical_robust_averaging_edges
 
 # Cheirality depth limit of recoverPose, in baselines (see `relative_rotation`).
 _DISTANCE_THRESH = 1e4

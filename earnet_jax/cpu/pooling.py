@@ -13,7 +13,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from earnet_jax.windows import scatter_taps, window_taps
+from earnet_jax.cpu.windows import scatter_taps, window_taps
 
 
 def _output_hw(shape, window, strides, padding):

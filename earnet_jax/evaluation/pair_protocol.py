@@ -34,8 +34,8 @@ import cv2
 import jax
 import numpy as np
 
-from earnet_jax import classical
 from earnet_jax.data import prepare
+from earnet_jax.evaluation import classical
 
 log = logging.getLogger(__name__)
 

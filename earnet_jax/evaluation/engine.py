@@ -44,9 +44,12 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh
 
-from earnet_jax import averaging, classical, geometry, metrics, pairs
+from earnet_jax import geometry
 from earnet_jax import sharding as sharding_lib
-from earnet_jax.averaging_options import CaraOptions
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.evaluation import classical, metrics
 
 # name -> CARA overrides of the model's own options, and "init" ("random" variants are
 # run with several seeds).

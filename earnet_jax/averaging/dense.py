@@ -26,8 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from earnet_jax import geometry, pairs
-from earnet_jax.averaging_options import finite_or_identity, resolve, robust_weights
+from earnet_jax import geometry
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging.options import finite_or_identity, resolve, robust_weights
 
 
 class AveragingResult(NamedTuple):

@@ -54,13 +54,13 @@ MIN_OUTPUT_SIZE = _TILE
 
 def supports(x_shape, kernel_shape, dtype, strides, padding):
     """Whether `conv3x3` should compute this NHWC x HWIO convolution with explicit
-    `padding` on this backend (else XLA's convolution)."""
+    `padding` (else XLA's convolution)."""
     if (len(x_shape) != 4 or tuple(kernel_shape[:2]) != (3, 3) or tuple(strides) != (1, 1)
             or jnp.dtype(dtype) != jnp.float32 or min(kernel_shape[2:]) < MIN_CHANNELS
             or any(p < 0 for pads in padding for p in pads)):
         return False
     out_hw = [x_shape[1 + d] + sum(padding[d]) - 2 for d in range(2)]
-    return min(out_hw) >= MIN_OUTPUT_SIZE and jax.default_backend() == "cpu"
+    return min(out_hw) >= MIN_OUTPUT_SIZE
 
 
 def _combine(matrix, parts):

@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from earnet_jax import batch_norm
-from earnet_jax.normalization import normalize_images
-from earnet_jax.variables import with_encoder
+from earnet_jax.models.layers import layer_set
+from earnet_jax.models.normalization import normalize_images
+from earnet_jax.models.variables import with_encoder
 
 # (kernel, stride, expansion, output channels) of the 16 MBConv blocks: EfficientNet-B0's
 # stages, one entry per block; the first block of a stage carries its stride.
@@ -65,25 +65,24 @@ def tf_same_padding(size, kernel, stride):
     return total // 2, total - total // 2
 
 
-def _conv(x, features, kernel, stride=1, *, dtype, name):
+def _conv(x, features, kernel, stride=1, *, layers, dtype, name):
     """Bias-free conv with explicit TF-SAME padding computed from `x`'s `[M, H, W, C]` shape."""
     padding = [tf_same_padding(n, kernel, stride) for n in x.shape[1:3]]
     return nn.Conv(features, (kernel, kernel), stride, padding=padding, use_bias=False,
-                   dtype=dtype, kernel_init=_conv_init, name=name)(x)
+                   dtype=dtype, kernel_init=_conv_init, name=name,
+                   conv_general_dilated=layer_set(layers).conv_general_dilated)(x)
 
 
 class DepthwiseConv(nn.Module):
-    """Bias-free depthwise k x k conv with TF-SAME padding, as a sum of k^2 shifted,
-    strided slices times per-channel weights.
+    """Bias-free depthwise k x k conv with TF-SAME padding, computed by the layer set's
+    `depthwise_conv` (a grouped convolution, or shifted slices on CPU).
 
-    Same parameter as `nn.Conv(C, (k, k), feature_group_count=C)` (kernel
-    `[k, k, 1, C]`), same numbers; XLA:CPU runs grouped convolutions as slow
-    generic loops (measured 3-6x slower forward, 4-10x backward at EAR-Net's
-    shapes), while the slices fuse into one elementwise loop.
+    Same parameter as `nn.Conv(C, (k, k), feature_group_count=C)` (kernel `[k, k, 1, C]`).
     """
 
     kernel_size: int
     strides: int = 1
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -93,20 +92,13 @@ class DepthwiseConv(nn.Module):
         kernel = self.param("kernel", _depthwise_init, (k, k, 1, x.shape[-1]), jnp.float32)
         kernel = kernel.astype(self.dtype)
         x = x.astype(self.dtype)
-        (top, bottom), (left, right) = (tf_same_padding(n, k, s) for n in x.shape[1:3])
-        padded = jnp.pad(x, ((0, 0), (top, bottom), (left, right), (0, 0)))
-        out_h, out_w = -(-x.shape[1] // s), -(-x.shape[2] // s)
-        y = 0
-        for dy in range(k):
-            for dx in range(k):
-                window = padded[:, dy:dy + (out_h - 1) * s + 1:s, dx:dx + (out_w - 1) * s + 1:s]
-                y = y + window * kernel[dy, dx, 0]
-        return y
+        padding = tuple(tf_same_padding(n, k, s) for n in x.shape[1:3])
+        return layer_set(self.layers).depthwise_conv(x, kernel, s, padding)
 
 
-def _batch_norm(x, train, dtype, name):
-    return batch_norm.BatchNorm(use_running_average=not train, momentum=_BN_MOMENTUM,
-                                epsilon=_BN_EPSILON, dtype=dtype, name=name)(x)
+def _batch_norm(x, train, layers, dtype, name):
+    return layer_set(layers).batch_norm(use_running_average=not train, momentum=_BN_MOMENTUM,
+                                        epsilon=_BN_EPSILON, dtype=dtype, name=name)(x)
 
 
 class MBConvBlock(nn.Module):
@@ -117,6 +109,7 @@ class MBConvBlock(nn.Module):
     strides: int
     expansion: int
     features: int
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -126,12 +119,14 @@ class MBConvBlock(nn.Module):
         width = c_in * self.expansion
         y = x
         if self.expansion != 1:
-            y = _conv(y, width, 1, dtype=self.dtype, name="expand_conv")
-            y = nn.relu6(_batch_norm(y, train, self.dtype, "bn0"))
-        y = DepthwiseConv(self.kernel, self.strides, self.dtype, name="depthwise_conv")(y)
-        y = nn.relu6(_batch_norm(y, train, self.dtype, "bn1"))
-        y = _conv(y, self.features, 1, dtype=self.dtype, name="project_conv")
-        y = _batch_norm(y, train, self.dtype, "bn2")
+            y = _conv(y, width, 1, layers=self.layers, dtype=self.dtype, name="expand_conv")
+            y = nn.relu6(_batch_norm(y, train, self.layers, self.dtype, "bn0"))
+        y = DepthwiseConv(self.kernel, self.strides, self.layers, self.dtype,
+                          name="depthwise_conv")(y)
+        y = nn.relu6(_batch_norm(y, train, self.layers, self.dtype, "bn1"))
+        y = _conv(y, self.features, 1, layers=self.layers, dtype=self.dtype,
+                  name="project_conv")
+        y = _batch_norm(y, train, self.layers, self.dtype, "bn2")
         if self.strides == 1 and c_in == self.features:
             y = y + x
         return y
@@ -151,6 +146,7 @@ class EfficientNetLite0(nn.Module):
     include_head: bool = False
     num_classes: int = 1000
     frozen_blocks: int = 0
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -168,18 +164,18 @@ class EfficientNetLite0(nn.Module):
                              f"(stem + {self.num_blocks} blocks), got {self.frozen_blocks}")
         x = normalize_images(images, "efficientnet_lite0").astype(self.dtype)
         frozen = self.frozen_blocks > 0
-        x = _conv(x, STEM_WIDTH, 3, 2, dtype=self.dtype, name="conv_stem")
-        x = nn.relu6(_batch_norm(x, train and not frozen, self.dtype, "bn0"))
+        x = _conv(x, STEM_WIDTH, 3, 2, layers=self.layers, dtype=self.dtype, name="conv_stem")
+        x = nn.relu6(_batch_norm(x, train and not frozen, self.layers, self.dtype, "bn0"))
         x = jax.lax.stop_gradient(x) if frozen else x
         for k, (kernel, stride, expansion, width) in enumerate(LITE0_BLOCKS[:self.num_blocks]):
             frozen = k + 1 < self.frozen_blocks
-            x = MBConvBlock(kernel, stride, expansion, width, self.dtype,
+            x = MBConvBlock(kernel, stride, expansion, width, self.layers, self.dtype,
                             name=f"blocks_{k}")(x, train and not frozen)
             x = jax.lax.stop_gradient(x) if frozen else x
         if not self.include_head:
             return x
-        x = _conv(x, HEAD_WIDTH, 1, dtype=self.dtype, name="conv_head")
-        x = nn.relu6(_batch_norm(x, train, self.dtype, "bn1"))
+        x = _conv(x, HEAD_WIDTH, 1, layers=self.layers, dtype=self.dtype, name="conv_head")
+        x = nn.relu6(_batch_norm(x, train, self.layers, self.dtype, "bn1"))
         x = jnp.mean(x, axis=(1, 2))
         x = nn.Dense(self.num_classes, dtype=self.dtype, kernel_init=_dense_init, name="fc")(x)
         return x.astype(jnp.float32)

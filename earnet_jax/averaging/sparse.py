@@ -26,8 +26,8 @@ import scipy.sparse.linalg
 from scipy.spatial.transform import Rotation
 
 from earnet_jax import geometry
-from earnet_jax.averaging import AveragingResult, chain_tree, edge_residuals
-from earnet_jax.averaging_options import (
+from earnet_jax.averaging.dense import AveragingResult, chain_tree, edge_residuals
+from earnet_jax.averaging.options import (
     check_robust,
     finite_or_identity,
     resolve,

@@ -22,8 +22,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from earnet_jax import direct_conv, winograd
-from earnet_jax.windows import scatter_taps, window_taps
+from earnet_jax.cpu import direct_conv, winograd
+from earnet_jax.cpu.windows import scatter_taps, window_taps
 
 # flax.linen.Conv's dimension numbers for NHWC inputs and HWIO kernels.
 _NHWC = jax.lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1),

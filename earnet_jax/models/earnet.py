@@ -28,11 +28,13 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from earnet_jax import averaging, batch_norm, convolution, efficientnet, geometry, pooling
-from earnet_jax.averaging_options import CaraOptions
-from earnet_jax.materialize import materialize
-from earnet_jax.normalization import normalize_images
-from earnet_jax.pairs import pair_indices
+from earnet_jax import geometry
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.models import efficientnet, layers
+from earnet_jax.models.layers import layer_set
+from earnet_jax.models.normalization import normalize_images
+from earnet_jax.view_pairs import pair_indices
 
 # PyTorch's BatchNorm momentum 0.1 (weight of the new batch) is Flax's 0.9.
 _BN_MOMENTUM = 0.9
@@ -46,6 +48,9 @@ _dense_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 ENCODERS = ("resnet18", "efficientnet_lite0")
 # Config keys that describe the model's input, not EARNet fields.
 INPUT_KEYS = ("image_size", "keep_aspect_ratio")
+# Config keys that change how the model runs, not its variables (a run may resume with
+# another value).
+RUNTIME_KEYS = ("layers",)
 
 
 def default_model_config():
@@ -76,6 +81,10 @@ def default_model_config():
             robust=ml_collections.FieldReference(None, field_type=str),
             robust_alpha_deg=5.0,
             dtype="float32",  # compute dtype; params stay float32
+            # Layer set (models.layers): "auto" (the CPU kernels when every device the
+            # model runs on is a CPU, else plain Flax), "flax" or "cpu". Not a model
+            # property: any set loads and runs any checkpoint.
+            layers="auto",
             # Input side (read by data / inference code, not EARNet fields): (H, W) the
             # model is trained at (the PFA's size: params fit one image size), and
             # whether images are resized keeping their aspect ratio.
@@ -103,8 +112,8 @@ class ModelOutput(NamedTuple):
     ok: jax.Array | None
 
 
-def _batch_norm(train, dtype, name):
-    return batch_norm.BatchNorm(
+def _batch_norm(layer_names, train, dtype, name):
+    return layer_set(layer_names).batch_norm(
         use_running_average=not train,
         momentum=_BN_MOMENTUM,
         epsilon=_BN_EPSILON,
@@ -118,23 +127,33 @@ class BasicBlock(nn.Module):
 
     features: int
     strides: int = 1
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train):
-        """`[M, h, w, C_in]` -> `[M, h / strides, w / strides, features]`."""
+        """`[M, h, w, C_in]` -> `[M, h / strides, w / strides, features]`.
+
+        In training the layer set's `barrier` keeps each block's two ReLU outputs
+        stored for the next convolutions' kernel gradients (identity in "flax")."""
+        ls = layer_set(self.layers)
         conv = partial(nn.Conv, use_bias=False, dtype=self.dtype, kernel_init=_conv_init,
-                       conv_general_dilated=convolution.conv_general_dilated)
+                       conv_general_dilated=ls.conv_general_dilated)
         pad1 = ((1, 1), (1, 1))  # symmetric, as torchvision (not XLA 'SAME')
         y = conv(self.features, (3, 3), strides=self.strides, padding=pad1, name="conv1")(x)
-        y = materialize(nn.relu(_batch_norm(train, self.dtype, "bn1")(y)))
+        bn1 = _batch_norm(self.layers, train, self.dtype, "bn1")
+        y = nn.relu(bn1(y))
+        if train:
+            y = ls.barrier(y, bn1.variables["params"]["scale"])
         y = conv(self.features, (3, 3), padding=pad1, name="conv2")(y)
-        y = _batch_norm(train, self.dtype, "bn2")(y)
+        bn2 = _batch_norm(self.layers, train, self.dtype, "bn2")
+        y = bn2(y)
         if self.strides != 1 or x.shape[-1] != self.features:
             x = conv(self.features, (1, 1), strides=self.strides, padding="VALID",
                      name="downsample_conv")(x)
-            x = _batch_norm(train, self.dtype, "downsample_bn")(x)
-        return materialize(nn.relu(x + y))
+            x = _batch_norm(self.layers, train, self.dtype, "downsample_bn")(x)
+        y = nn.relu(x + y)
+        return ls.barrier(y, bn2.variables["params"]["scale"]) if train else y
 
 
 class ResNetEncoder(nn.Module):
@@ -147,6 +166,7 @@ class ResNetEncoder(nn.Module):
 
     widths: Sequence[int] = (64, 128, 256)
     frozen_blocks: int = 0
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -159,17 +179,18 @@ class ResNetEncoder(nn.Module):
                              f"got {self.frozen_blocks}")
         x = normalize_images(images, "resnet18").astype(self.dtype)
         frozen = self.frozen_blocks > 0
+        ls = layer_set(self.layers)
         x = nn.Conv(self.widths[0], (7, 7), strides=2, padding=((3, 3), (3, 3)), use_bias=False,
                     dtype=self.dtype, kernel_init=_conv_init, name="conv1",
-                    conv_general_dilated=convolution.conv_general_dilated)(x)
-        x = nn.relu(_batch_norm(train and not frozen, self.dtype, "bn1")(x))
-        x = pooling.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))  # pads with -inf
+                    conv_general_dilated=ls.conv_general_dilated)(x)
+        x = nn.relu(_batch_norm(self.layers, train and not frozen, self.dtype, "bn1")(x))
+        x = ls.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))  # pads with -inf
         x = jax.lax.stop_gradient(x) if frozen else x
         unit = 1
         for layer, (width, stride) in enumerate(zip(self.widths, (1, 2, 2), strict=True), 1):
             for block in range(2):
                 frozen = unit < self.frozen_blocks
-                x = BasicBlock(width, stride if block == 0 else 1, self.dtype,
+                x = BasicBlock(width, stride if block == 0 else 1, self.layers, self.dtype,
                                name=f"layer{layer}_{block}")(x, train and not frozen)
                 x = jax.lax.stop_gradient(x) if frozen else x
                 unit += 1
@@ -201,6 +222,7 @@ class PairHead(nn.Module):
     confidence_init: str = "zero"
     confidence_scale: float = 1000.0
     circular_decoding: bool = False
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -208,7 +230,7 @@ class PairHead(nn.Module):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, num_bins]`,
         relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype))
-        x = BasicBlock(self.pfa_width, 1, self.dtype, name="pfa")(q, train)
+        x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
 
         dense = partial(nn.Dense, dtype=self.dtype, kernel_init=_dense_init)
@@ -256,14 +278,16 @@ class EARNet(nn.Module):
     weighting: str = "confidence"
     robust: str | None = None
     robust_alpha_deg: float = 5.0
+    layers: str = "flax"
     dtype: Any = jnp.float32
 
     def setup(self):
         if self.encoder_name == "resnet18":
-            self.encoder = ResNetEncoder(tuple(self.widths), self.frozen_blocks, self.dtype)
+            self.encoder = ResNetEncoder(tuple(self.widths), self.frozen_blocks, self.layers,
+                                         self.dtype)
         elif self.encoder_name == "efficientnet_lite0":
             self.encoder = efficientnet.EfficientNetLite0(frozen_blocks=self.frozen_blocks,
-                                                          dtype=self.dtype)
+                                                          layers=self.layers, dtype=self.dtype)
         else:
             raise ValueError(f"unknown encoder {self.encoder_name!r}; valid: {ENCODERS}")
         self.pair_head = PairHead(
@@ -274,6 +298,7 @@ class EARNet(nn.Module):
             confidence_init=self.confidence_init,
             confidence_scale=self.confidence_scale,
             circular_decoding=self.circular_decoding,
+            layers=self.layers,
             dtype=self.dtype,
         )
 
@@ -319,10 +344,19 @@ class EARNet(nn.Module):
         return ModelOutput(logits, rel, conf, result.rotations, result.ok)
 
 
-def build_model(model_config):
+def build_model(model_config, devices=None):
     """EARNet from a ConfigDict with the keys of `default_model_config()`: its fields, with
-    `encoder` as `encoder_name`; the input-side keys (`INPUT_KEYS`) are ignored."""
+    `encoder` as `encoder_name`; the input-side keys (`INPUT_KEYS`) are ignored.
+
+    `layers` ("auto", "flax", "cpu"; absent: "auto") is resolved for `devices`, the
+    devices the model will run on (default `jax.devices()`, where an unsharded `jit`
+    runs); the layer set is made here, before any tracing (the CPU set builds its
+    native library once).
+    """
     kwargs = {k: v for k, v in model_config.to_dict().items() if k not in INPUT_KEYS}
+    kwargs["layers"] = layers.resolve(kwargs.get("layers", "auto"),
+                                      jax.devices() if devices is None else list(devices))
+    layer_set(kwargs["layers"])
     kwargs.update(encoder_name=kwargs.pop("encoder"),
                   widths=tuple(kwargs["widths"]),
                   confidence_hidden=tuple(kwargs["confidence_hidden"]),

@@ -1,15 +1,15 @@
 """Checkpoint conversion between earnet-jax and PyTorch (needs the `torch` extra).
 
 Export a trained model as a `torch_model.TorchEARNet` state_dict:
-    python -m earnet_jax.convert --checkpoint DIR --out earnet.safetensors
-    python -m earnet_jax.convert --checkpoint DIR --out earnet.pth --format pth
+    python -m earnet_jax.torch.convert --checkpoint DIR --out earnet.safetensors
+    python -m earnet_jax.torch.convert --checkpoint DIR --out earnet.pth --format pth
 Export works for either encoder (model config key `encoder`). Import
 pretrained encoder weights into a checkpoint, writing a new checkpoint (same
 layout, same model config): a `.pth` state_dict (torchvision ResNet18 or
 EfficientNet-PyTorch Lite0 keys, matching the checkpoint's encoder) or
 "imagenet" (see `torch_model.load_pretrained_encoder`):
-    python -m earnet_jax.convert --encoder_weights imagenet --checkpoint DIR --out DIR2
-    python -m earnet_jax.convert --encoder_weights resnet18.pth --checkpoint DIR --out DIR2
+    python -m earnet_jax.torch.convert --encoder_weights imagenet --checkpoint DIR --out DIR2
+    python -m earnet_jax.torch.convert --encoder_weights resnet18.pth --checkpoint DIR --out DIR2
 (`--torchvision_resnet18 resnet18.pth` is the older spelling of the latter.)
 
 DIR is what `run_dir.load_model` reads: a training workdir (its models/e2e,
@@ -24,7 +24,8 @@ import sys
 import torch
 from absl import app, flags
 
-from earnet_jax import run_dir, torch_model
+from earnet_jax import run_dir
+from earnet_jax.torch import modules as torch_model
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("checkpoint", None,

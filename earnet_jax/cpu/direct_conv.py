@@ -10,13 +10,14 @@ vector registers instead (1.3 / 1.6 ms and 88 / 50 ms on the same 2-core Xeon;
 `python benchmarks/convolution.py` measures it); at 16 and 32 channels it runs the
 forward at twice XLA's speed.
 
-The library is compiled on first use with the machine's C++ compiler (`$CXX`, else
-`c++`) for this CPU (`-march=native`), into a cache folder keyed by the source,
-the compiler, jaxlib and the CPU (`$EARNET_JAX_CACHE_DIR`, else
-`~/.cache/earnet_jax`), and registered as XLA FFI targets. Where it cannot be
-built, or `EARNET_JAX_DIRECT_CONV=0`, or the default backend is not the CPU,
-`supports` is False and callers use XLA's convolution; a failed build is logged
-once with the compiler's message.
+The library is compiled by `library()`, which the CPU layer set calls when it is
+made (`models.layers`, before any tracing; `python -m earnet_jax.cpu.direct_conv`
+builds it explicitly), with the machine's C++ compiler (`$CXX`, else `c++`) for
+this CPU (`-march=native`), into a cache folder keyed by the source, the compiler,
+jaxlib and the CPU (`$EARNET_JAX_CACHE_DIR`, else `~/.cache/earnet_jax`), and
+registered as XLA FFI targets. Until it is loaded, where it cannot be built, or with
+`EARNET_JAX_DIRECT_CONV=0`, `supports` is False and callers use XLA's convolution; a
+failed build is logged once with the compiler's message.
 
 The batch may be split over devices (`custom_partitioning`): each device convolves
 its own images, and the kernel gradient is computed per image and summed by XLA.
@@ -128,9 +129,10 @@ def library():
 
 def supports(x_shape, kernel_shape, dtype, strides, padding):
     """Whether `forward` and `kernel_grad` compute this NHWC x HWIO convolution with
-    explicit `padding` (else use XLA's)."""
+    explicit `padding` (else use XLA's): False until `library()` has loaded the library,
+    so that tracing never starts the compiler."""
     if (len(x_shape) != 4 or len(kernel_shape) != 4 or jnp.dtype(dtype) != jnp.float32
-            or len(set(strides)) != 1 or jax.default_backend() != "cpu"):
+            or len(set(strides)) != 1):
         return False
     c_in, c_out = kernel_shape[2:]
     out_hw = [_output_size(x_shape[1 + d], kernel_shape[d], strides[0], padding[d])
@@ -138,7 +140,7 @@ def supports(x_shape, kernel_shape, dtype, strides, padding):
     if ((c_in > MAX_IMAGE_CHANNELS and max(c_in, c_out) > MAX_CHANNELS)
             or out_hw[0] * out_hw[1] < MIN_OUTPUT_PIXELS):
         return False
-    lib = library()
+    lib = _built.get("library")  # built by `library()` before tracing, never here
     if lib is None:
         return False
     lanes = lib.EarnetDirectConvLanes()
@@ -213,3 +215,7 @@ def kernel_grad(x, dy, kernel_hw, stride, padding):
     """The kernel gradient `[kh, kw, C, O]` of `forward` for x `[B, H, W, C]` and the
     output's gradient dy `[B, Ho, Wo, O]`."""
     return _kernel_grad(x, dy, tuple(kernel_hw), stride, padding).sum(0)
+
+
+if __name__ == "__main__":  # explicit build step: python -m earnet_jax.cpu.direct_conv
+    print(_build() if library() is not None else "direct convolution not built (see the log)")

@@ -1,0 +1,141 @@
+"""Training data: the train and test sources of a config, their prepared indices, and
+the Grain datasets training and its evaluations read.
+
+A source is one dataset split (`source_defaults()`): the entries of
+`config.data.train_sources` / `test_sources`, or the one dataset of the flat data
+keys. `prepare_data` samples each source's image sets (`make_sets`) and decodes them
+at training size (`prepare`) once per data config, under the run directory.
+"""
+
+import json
+import math
+import pathlib
+import sys
+import time
+
+import jax
+from jax.experimental import multihost_utils
+
+from earnet_jax import run_dir
+from earnet_jax.data import make_sets, pipeline, prepare, synthetic
+
+
+def log(message):
+    """Progress line on stderr, from process 0 only."""
+    if jax.process_index() == 0:
+        print(message, file=sys.stderr, flush=True)
+
+
+def source_defaults():
+    """Fields of one entry of `data.train_sources` / `data.test_sources` (overlap_range
+    None: `data.overlap_range`; weight: train sources only)."""
+    return dict(dataset="synthetic", root="", split="train", frame_range=None, frame_step=1,
+                sets_per_scan=100, overlap_range=None, weight=1.0)
+
+
+def data_sources(config, workdir, split):
+    """`[(name, source dict)]` of a split ("train" / "test"), roots resolved: the
+    `data.<split>_sources` entries, or the one dataset of the flat data keys."""
+    data = config.data
+    entries = data[f"{split}_sources"].to_dict()
+    if not entries:
+        entries = {data.dataset: dict(
+            dataset=data.dataset, root=data.root, split=data[f"{split}_split"],
+            frame_range=data[f"{split}_frame_range"], frame_step=data.frame_step,
+            sets_per_scan=data[f"{split}_sets_per_scan"])}
+    sources = []
+    for name, entry in entries.items():
+        unknown = set(entry) - set(source_defaults())
+        if unknown:
+            raise ValueError(f"data.{split}_sources.{name}: unknown keys {sorted(unknown)}; "
+                             f"valid: {sorted(source_defaults())}")
+        source = dict(source_defaults(), **entry)
+        weight = float(source["weight"])
+        if split == "train" and not (math.isfinite(weight) and weight > 0):
+            raise ValueError(f"data.train_sources.{name}: weight must be a positive number, "
+                             f"got {source['weight']!r} (remove the source to leave it out)")
+        if source["dataset"] == "synthetic" and not source["root"]:
+            source["root"] = str(run_dir.synthetic_data_dir(workdir))
+        if not source["root"]:
+            raise ValueError(f"data.{split}_sources.{name}: root is empty")
+        for key in ("frame_range", "overlap_range"):
+            if source[key] is not None:
+                source[key] = tuple(source[key])
+        source["overlap_range"] = source["overlap_range"] or tuple(data.overlap_range)
+        sources.append((name, source))
+    return sources
+
+
+def prepared_index(config, workdir, split, name=None):
+    """Prepared index of source `name` of a split (default: its first source)."""
+    name = name or data_sources(config, workdir, split)[0][0]
+    return run_dir.prepared_index_file(workdir, split, name, config.data.image_size,
+                                       config.data.keep_aspect_ratio)
+
+
+def _render_synthetic(config, root):
+    syn = config.data.synthetic
+    log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames into {root}")
+    start = time.perf_counter()
+    synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
+                               size=tuple(syn.render_size), seed=syn.seed)
+    log(f"rendered in {time.perf_counter() - start:.0f} s")
+
+
+def prepare_data(config, workdir):
+    """Makes the prepared index of every train and test source (once; rebuilt when its
+    data config changes): renders synthetic data if a source asks for it and it is
+    absent, samples image sets (make_sets) and decodes them at training size (prepare)."""
+    data = config.data
+    if jax.process_index() == 0:
+        for split in ("train", "test"):
+            for name, source in data_sources(config, workdir, split):
+                root = pathlib.Path(source["root"])
+                if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
+                    _render_synthetic(config, root)
+                out = run_dir.index_dir(workdir, split, name)
+                shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
+                                               "index_seed")}
+                wanted = json.dumps(dict(source, **shared), sort_keys=True, default=list)
+                stamp = run_dir.data_stamp_file(workdir, split, name)
+                if prepared_index(config, workdir, split, name).is_file() and \
+                        stamp.is_file() and stamp.read_text() == wanted:
+                    continue
+                start = time.perf_counter()
+                index = make_sets.build_index(
+                    source["dataset"], root, source["split"],
+                    run_dir.sets_file(workdir, split, name),
+                    sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
+                    overlap_range=source["overlap_range"],
+                    seed=data.index_seed + (split == "test"),
+                    frame_range=source["frame_range"], frame_step=source["frame_step"])
+                prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
+                stamp.write_text(wanted)
+                num_sets = len(make_sets.load_index(index)["scan"])
+                log(f"{split} source '{name}' ({source['dataset']} {source['split']}): "
+                     f"{num_sets} sets of {data.set_size} images "
+                     f"({time.perf_counter() - start:.0f} s)")
+    multihost_utils.sync_global_devices("prepare_data")
+
+
+def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None):
+    """Endless shuffled training batches of this process, drawn from the train sources in
+    proportion to their weights: image pairs with `images_per_example=2` (pretraining),
+    else whole sets."""
+    sources = data_sources(config, workdir, "train")
+    return pipeline.make_dataset(
+        [prepared_index(config, workdir, "train", name) for name, _ in sources],
+        weights=[float(source["weight"]) for _, source in sources],
+        image_size=config.data.image_size, keep_aspect_ratio=config.data.keep_aspect_ratio,
+        batch_size=batch_size, seed=seed, train=True, images_per_example=images_per_example,
+        num_workers=config.data.num_workers, augment=config.data.augment,
+        **pipeline.read_ahead(config.data))
+
+
+def eval_dataset(config, workdir, batch_size, name=None):
+    """One pass over this process's share of a test source's sets (default: the first),
+    in index order."""
+    return pipeline.make_dataset(
+        prepared_index(config, workdir, "test", name), image_size=config.data.image_size,
+        keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
+        seed=config.seed, train=False, **pipeline.read_ahead(config.data))
