@@ -55,9 +55,11 @@ def random_batch(config, stage):
     return dict(images=images, rotations=rotations)
 
 
-def train_step_setup(shape, stage):
+def train_step_setup(shape, stage, layers=None):
     """`training.make_train_step` for a shape preset and stage, not yet compiled, with its
-    inputs: `(net, step_fn, state, batch, variables)` on a mesh of all local devices."""
+    inputs: `(net, step_fn, state, batch, variables)` on a mesh of all local devices.
+    `layers` ("auto", "flax", "cpu"; None: the preset's) is `config.model.layers`, so that
+    benchmarks/training.py and step_ablation.py can time one step per layer set."""
     import jax
 
     from earnet_jax import sharding as sharding_lib
@@ -66,13 +68,15 @@ def train_step_setup(shape, stage):
     from earnet_jax.models import earnet as model_lib
 
     config = training_config(shape)
-    net = model_lib.build_model(config.model)
+    if layers is not None:
+        config.model.layers = layers
+    mesh = sharding_lib.make_mesh()
+    net = model_lib.build_model(config.model, mesh.devices.flat)  # as training.train
     host = random_batch(config, stage)
     # rbg key: threefry initialisers are slow to compile on CPU; weights do not matter.
     variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"),
                                          host["images"].shape[1],
                                          prepare.image_hw(config.data.image_size))
-    mesh = sharding_lib.make_mesh()
     batch = sharding_lib.global_batch(host, mesh)
     tx = training.make_optimizer(config[stage], config[stage].num_steps)
     # From host copies: the state is donated, `variables` stays usable by the caller.

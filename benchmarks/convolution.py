@@ -16,10 +16,14 @@ default of 42 pairs is 2 sets). The variants of one shape are timed in turn,
 --reps rounds, and each figure is a median, so load on a shared machine
 falls on all of them alike. XLA flags (for example
 `XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_convolution`) apply
-to the whole run: run the script once per setting to compare them.
+to the whole run: run the script once per setting to compare them; `common.run`
+sets the CPU host settings of train.py (`earnet_jax.cpu.process.tune_cpu_host`)
+first. "model f32" is the CPU layer set's convolution: the script loads
+`direct_conv.library()` before tracing, as `models.layers` does.
 """
 
 import os
+import sys
 import time
 
 import common
@@ -29,8 +33,7 @@ import numpy as np
 from absl import flags
 from jax import lax
 
-import earnet_jax  # noqa: F401  (its XLA:CPU flags, set before the first computation)
-from earnet_jax.cpu import convolution
+from earnet_jax.cpu import convolution, direct_conv
 
 flags.DEFINE_enum("shapes", "paper", ["paper", "synthetic"], "Model whose convolutions run.")
 flags.DEFINE_integer("pairs", None, "PFA batch, image pairs (default: paper 42, synthetic 168).")
@@ -122,6 +125,11 @@ def _matmul_gflops():
 
 def main(argv):
     del argv
+    # Builds (or finds in its cache) and registers the native library: until then
+    # `direct_conv.supports` is False and "model f32" would be XLA's convolution.
+    if direct_conv.library() is None:
+        print("direct convolution library unavailable: 'direct' shapes run XLA's",
+              file=sys.stderr, flush=True)
     rng = np.random.default_rng(0)
     variants = {"xla f32": (xla_conv, jnp.float32), "model f32": (model_conv, jnp.float32),
                 "im2col f32": (im2col_conv, jnp.float32),

@@ -18,7 +18,17 @@ measurement in its own subprocess so that its peak device memory is its own:
              end to end (CARA + alignment loss) on 8 sets of 7 (sets/s); float32,
              then bfloat16.
 
-Model: `model.default_model_config()`, the full-width ResNet18 paper model
+Layer sets: the timed rows build the model with `layers="auto"`
+(`models.layers`), resolved from the device, as train.py and the predictor do:
+"flax" (plain Flax / lax) on a GPU or TPU, "cpu" (the XLA:CPU kernels) on a CPU.
+First, a check runs the inference model (batch 1, float32, the same variables)
+with each layer set of --layers (default "auto" and "flax") and records what each
+resolved to, its time, and the largest difference of its outputs from the first
+set's: on a GPU both resolve to "flax", so it compares two builds of one set (the
+outputs should be identical) and shows that "auto" picks the plain Flax model
+there; on a CPU it compares the CPU kernels with plain Flax (equal to rounding).
+
+Model: `models.earnet.default_model_config()`, the full-width ResNet18 paper model
 (widths 64/128/256, PFA 512, 360 bins, T = 3); random weights (speed does not
 depend on them). bfloat16 is the model's own `dtype` option
 (`model_config.dtype = "bfloat16"`: convolutions, dense layers and BatchNorm
@@ -74,6 +84,8 @@ flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Inference compute dtypes."
 flags.DEFINE_list("train_dtypes", ["float32", "bfloat16"], "Training compute dtypes (all "
                   "float32 rows run before any bfloat16 one).")
 flags.DEFINE_list("stages", ["pretrain", "e2e"], "Training stages (empty: no training).")
+flags.DEFINE_list("layers", ["auto", "flax"], "Layer sets (config.model.layers) of the agreement "
+                  "check run first (empty: no check); the timed rows use 'auto'.")
 flags.DEFINE_integer("pretrain_pairs", 20, "Pretraining batch, in pairs (paper: 20).")
 flags.DEFINE_integer("e2e_sets", 8, "End-to-end batch, in sets of N (paper: 8).")
 flags.DEFINE_integer("warmup", 5, "Untimed calls after compiling.")
@@ -90,14 +102,19 @@ flags.DEFINE_string("matmul_precision", "", "jax_default_matmul_precision for th
                     "(e.g. 'highest' for true float32 on GPUs); empty: XLA's default.")
 flags.DEFINE_string("json_out", str(pathlib.Path(__file__).with_name("device_check.json")),
                     "Where the JSON results go (empty: not written).")
-flags.DEFINE_enum("worker", None, ["infer", "train"], "Internal: run one measurement.")
+flags.DEFINE_enum("worker", None, ["infer", "train", "layers"], "Internal: run one "
+                  "measurement.")
 flags.DEFINE_integer("batch", 1, "Internal: batch of an inference worker.")
 flags.DEFINE_string("dtype", "float32", "Internal: compute dtype of a worker.")
 flags.DEFINE_string("stage", "pretrain", "Internal: stage of a training worker.")
 
 # Flags every worker gets from the main process.
 _WORKER_FLAGS = ("image_size", "num_images", "width_scale", "pretrain_pairs", "e2e_sets",
-                 "warmup", "iters", "max_seconds", "quick", "matmul_precision")
+                 "warmup", "iters", "max_seconds", "quick", "matmul_precision", "layers")
+# Largest difference from the first layer set's outputs, relative to their largest value,
+# for the layer sets to agree (two different sets differ by float32 rounding, through the
+# whole network; two builds of one set should not differ at all).
+AGREE_RTOL = 1e-3
 
 PAPER_REFERENCE = dict(
     label="EAR-Net paper's own figures, quoted, NOT measured here",
@@ -139,10 +156,10 @@ def _setup_jax():
     return jax
 
 
-def _device_info(device):
+def _device_info(device, layers=None):
     import jax
 
-    return dict(platform=device.platform, device_kind=device.device_kind,
+    return dict(platform=device.platform, device_kind=device.device_kind, layers=layers,
                 device=str(device), num_devices=jax.device_count(), jax_version=jax.__version__,
                 jaxlib_version=_jaxlib_version(),
                 matmul_precision=str(jax.config.jax_default_matmul_precision))
@@ -211,8 +228,8 @@ def infer_worker(batch, dtype):
     device = jax.devices()[0]
     n, size = FLAGS.num_images, FLAGS.image_size
     cfg = model_lib.default_model_config()
-    cfg.update(image_size=(size, size), dtype=dtype, **_model_widths())
-    net = model_lib.build_model(cfg)
+    cfg.update(image_size=(size, size), dtype=dtype, layers="auto", **_model_widths())
+    net = model_lib.build_model(cfg, [device])
     # rbg key: threefry initialisers compile slowly; the weights do not matter for speed.
     variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"), n, (size, size))
     variables = jax.device_put(jax.device_get(variables), device)
@@ -225,7 +242,8 @@ def infer_worker(batch, dtype):
         return out.rotations, out.relative_rotations, out.confidences, out.ok
 
     compiled, compile_s = _compile(predict, variables, images)
-    result = dict(_compiled_info(compiled, compile_s), device_info=_device_info(device))
+    result = dict(_compiled_info(compiled, compile_s),
+                  device_info=_device_info(device, net.layers), layers=f"auto -> {net.layers}")
     last = [None]
 
     def call():
@@ -250,11 +268,11 @@ def train_worker(stage, dtype):
     device = jax.devices()[0]
     size = FLAGS.image_size
     config = common.load_config("default")
-    config.model.update(dtype=dtype, image_size=(size, size), **_model_widths())
+    config.model.update(dtype=dtype, image_size=(size, size), layers="auto", **_model_widths())
     config.data.update(image_size=(size, size), set_size=FLAGS.num_images)
     config.pretrain.batch_size = FLAGS.pretrain_pairs
     config.e2e.batch_size = FLAGS.e2e_sets
-    net = model_lib.build_model(config.model)
+    net = model_lib.build_model(config.model, [device])  # the device the mesh holds
     n = 2 if stage == training.PRETRAIN else FLAGS.num_images
     b = config[stage].batch_size
     rng = np.random.default_rng(0)
@@ -269,8 +287,8 @@ def train_worker(stage, dtype):
     tx = training.make_optimizer(config[stage], config[stage].num_steps)
     state = sharding_lib.replicate(training.init_state(jax.device_get(variables), tx, 0), mesh)
     step, compile_s = _compile(training.make_train_step(net, tx, stage, mesh), state, batch)
-    result = dict(_compiled_info(step, compile_s), device_info=_device_info(device),
-                  augment_in_step="jitter" in host)
+    result = dict(_compiled_info(step, compile_s), device_info=_device_info(device, net.layers),
+                  augment_in_step="jitter" in host, layers=f"auto -> {net.layers}")
     holder = [state, None]
 
     def call():  # the state is donated: always step from the latest one
@@ -284,10 +302,69 @@ def train_worker(stage, dtype):
     return result
 
 
+def layers_worker():
+    """The inference model (batch 1, float32, one set of variables) built with each layer
+    set of --layers: what each resolved to, its time, and its outputs' largest difference
+    from the first set's, relative to their largest value."""
+    jax = _setup_jax()
+
+    from earnet_jax.models import earnet as model_lib
+
+    device = jax.devices()[0]
+    n, size = FLAGS.num_images, FLAGS.image_size
+    images = np.random.default_rng(0).integers(0, 256, (1, n, size, size, 3), np.uint8)
+    images = jax.device_put(images, device)
+    warmup, iters = _counts()
+    sets, outputs, variables = [], [], None
+    for name in FLAGS.layers:
+        cfg = model_lib.default_model_config()
+        cfg.update(image_size=(size, size), dtype="float32", layers=name, **_model_widths())
+        net = model_lib.build_model(cfg, [device])
+        if variables is None:  # every set has the same variables under the same names
+            variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"), n,
+                                                 (size, size))
+            variables = jax.device_put(jax.device_get(variables), device)
+
+        @jax.jit
+        def predict(variables, images, net=net):
+            out = net.apply(variables, images, train=False, use_averaging=True)
+            return out.relative_rotations, out.confidences, out.rotations
+
+        compiled, compile_s = _compile(predict, variables, images)
+        last = [None]
+
+        def call(compiled=compiled, variables=variables, last=last):
+            last[0] = jax.block_until_ready(compiled(variables, images))
+
+        times = common.call_times(call, warmup, iters, FLAGS.max_seconds)
+        outputs.append([np.asarray(x, np.float32) for x in last[0]])
+        sets.append(dict(layers=name, resolved=net.layers, compile_s=compile_s,
+                         s_per_iter=statistics.median(times), timed_iters=len(times)))
+    names = ("relative_rotations", "confidences", "rotations")
+    for entry, out in zip(sets, outputs, strict=True):
+        entry["max_rel_difference"] = {
+            k: float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-30))
+            for k, a, b in zip(names, out, outputs[0], strict=True)}
+    resolved = sorted({entry["resolved"] for entry in sets})
+    worst = max(max(entry["max_rel_difference"].values()) for entry in sets)
+    if len(resolved) == 1:
+        note = (f"on {device.platform} every requested set resolves to {resolved[0]!r}: "
+                "two builds of one layer set, expected identical")
+    else:
+        note = (f"on {device.platform} the sets resolve to {resolved}: different kernels, "
+                "expected equal to float32 rounding")
+    return dict(sets=sets, resolved=resolved, note=note, max_rel_difference=worst,
+                agree=bool(worst <= AGREE_RTOL), rtol=AGREE_RTOL,
+                device_info=_device_info(device), memory=_memory(device))
+
+
 def _measurements():
-    """(kind, worker flags, row fields) in run order: inference, then training in float32,
-    then training in bfloat16."""
+    """(kind, worker flags, row fields) in run order: the layer-set check, inference, then
+    training in float32, then training in bfloat16."""
     out = []
+    if FLAGS.layers:
+        out.append(("layers", {}, dict(kind="layers check", dtype="float32", batch=1,
+                                       images_per_item=FLAGS.num_images, unit="sets/s")))
     for dtype in FLAGS.dtypes:
         for batch in (int(b) for b in FLAGS.batch_sizes):
             out.append(("infer", dict(batch=batch, dtype=dtype),
@@ -339,6 +416,8 @@ def _table(results):
             lines.append(f"{r['kind']:15} {r['dtype']:8} {r['batch']:>5} {r['status']}: "
                          f"{r.get('error', '')[-200:]}")
             continue
+        if r["kind"] == "layers check":
+            continue  # its own lines below
         peak = r["memory"]["peak_bytes_in_use"]
         xla = r.get("xla_memory") or {}
         xla_bytes = (None if "temp_size_in_bytes" not in xla else
@@ -352,6 +431,7 @@ def _table(results):
             f"{_fmt(None if xla_bytes is None else xla_bytes / 2**20, '.1f', 8)} "
             f"{_fmt(r.get('paper_2080ti_sets_per_s'), '.1f', 8)} "
             f"{_fmt(r.get('measured_over_paper_2080ti'), '.2f', 7)}")
+    lines += _layers_lines(results["rows"])
     ref = results["paper_reference"]
     lines.append(f"* {ref['label']}: {ref['device']}, inference N={ref['num_images']} at "
                  f"{ref['image_size']}x{ref['image_size']}: "
@@ -365,6 +445,23 @@ def _table(results):
     lines.append(f"bf16: {results['bf16']}")
     lines.append(f"Wall time {results['wall_s']:.0f} s (budget {results['budget_s']:.0f} s).")
     return "\n".join(lines)
+
+
+def _layers_lines(rows):
+    """The layer-set check's lines of the table."""
+    out = []
+    for r in rows:
+        if r["kind"] != "layers check" or r["status"] != "ok":
+            continue
+        first = r["sets"][0]["layers"]
+        out.append(f"Layer sets, inference batch 1 float32: {r['note']}; agree (max rel "
+                   f"difference from {first!r} <= {r['rtol']:g}): {r['agree']}")
+        for entry in r["sets"]:
+            diff = ", ".join(f"{k} {v:.1e}" for k, v in entry["max_rel_difference"].items())
+            out.append(f"  {entry['layers']:>5} -> {entry['resolved']:5} "
+                       f"{entry['s_per_iter']:>9.4f} s/iter ({entry['timed_iters']} iters), "
+                       f"compile {entry['compile_s']:.1f} s; rel difference: {diff}")
+    return out
 
 
 class _HardLimit(Exception):
@@ -381,6 +478,11 @@ def _summary(rows):
     out = dict(inference_sets_per_s={}, train_pretrain_pairs_per_s={}, train_e2e_sets_per_s={},
                peak_bytes_in_use={})
     for r in rows:
+        if r["kind"] == "layers check":
+            if r["status"] == "ok":
+                out["layers_agree"] = r["agree"]
+                out["layers_resolved"] = {e["layers"]: e["resolved"] for e in r["sets"]}
+            continue
         if r["status"] != "ok":
             continue
         name = ("inference_sets_per_s" if r["kind"] == "inference"
@@ -402,6 +504,8 @@ def main(argv):
     if FLAGS.worker:
         if FLAGS.worker == "infer":
             result = infer_worker(FLAGS.batch, FLAGS.dtype)
+        elif FLAGS.worker == "layers":
+            result = layers_worker()
         else:
             result = train_worker(FLAGS.stage, FLAGS.dtype)
         print(json.dumps(dict(result, peak_rss_mb=common.peak_rss_mb())))
@@ -452,8 +556,12 @@ def main(argv):
         try:
             worker = common.run_worker(__file__, kind, worker_argv + [
                 f"--{k}={v}" for k, v in worker_flags.items()])
-            results["device"] = results["device"] or worker.get("device_info")
-            row = _row(fields, worker, paper_shapes)
+            if kind == "layers":
+                worker.pop("device_info", None)
+                row = dict(fields, status="ok", **worker)
+            else:
+                results["device"] = results["device"] or worker.get("device_info")
+                row = _row(fields, worker, paper_shapes)
         except (RuntimeError, ValueError, KeyError) as e:  # failed worker or bad output
             row = dict(fields, status="failed", error=str(e)[-3000:])
         except _HardLimit:

@@ -1,36 +1,48 @@
-"""What each CPU-speed layer gives the whole JAX train step: the step compiled with the
-model as it is, and with each layer swapped back for the Flax / lax version it replaced
+"""What each layer of the CPU layer set gives the whole JAX train step: the step compiled
+with `layers="cpu"` as it is, and with each layer swapped back for the flax set's
 (and with all of them swapped back), in one process, the variants' steps interleaved.
 
     python benchmarks/step_ablation.py [--shape=paper --stage=pretrain --rounds=5 --json_out=F]
 
-Variants: "model" (as it is); "flax max_pool" (`nn.max_pool` for `pooling.max_pool`);
-"flax BatchNorm" (`nn.BatchNorm` for `batch_norm.BatchNorm`); "no materialize"
-(identity for `materialize`); "lax strided conv" (`lax.conv_general_dilated` for
-`convolution.conv_general_dilated`, the stem included); "XLA small convs" (XLA's
-convolutions for `direct_conv`'s); "XLA 3x3 convs" (XLA's convolutions for
-`winograd`'s); "all Flax / lax" (all six); "materialize all
-sizes" (`materialize` also below its `MIN_ELEMENTS`); "BatchNorm column sums" (the
-statistics as plain column sums of `[R, C]`, not `batch_norm._channel_sum`'s rows). Each is
-`training.make_train_step` of the shape preset (benchmarks/common.py), traced with
-the swap in place. Every round times one step of each variant, in a new random order;
-the table
-gives the median and the minimum over rounds, and each variant's first loss (equal
-to rounding: the swaps change no value).
+Why: `benchmarks/training.py --layers=cpu,flax` gives the whole difference between
+the two layer sets; this splits it by layer, to show which kernels of
+`earnet_jax.cpu` pay for themselves.
+
+Variants, each a `models.layers.LayerSet`: "model" (the CPU set,
+`layers._cpu_layer_set()`); "flax max_pool", "flax BatchNorm", "no barrier",
+"lax strided conv" (the stem included) and "flax depthwise" (the CPU set with that
+one field taken from `layers.FLAX`: `max_pool`, `batch_norm`, `barrier`,
+`conv_general_dilated`, `depthwise_conv`; only the EfficientNet-Lite0 encoder has
+depthwise convolutions, so with ResNet18 "flax depthwise" is the model); "all Flax /
+lax" (`layers.FLAX` itself). The CPU set's functions are captured when it is made,
+so these swap the set: `layers._cpu_layer_set`, which `layers.layer_set("cpu")`
+looks up when the model is traced, returns the variant while the step is built and
+compiled. Variants inside the CPU set's kernels patch the module globals those read
+at trace time: "XLA small convs" (`direct_conv.supports` -> False: XLA's
+convolutions for `direct_conv`'s), "XLA 3x3 convs" (`winograd.supports` -> False),
+"barrier all sizes" (`barrier.MIN_ELEMENTS` = 0: the barrier on small activations
+too) and "BatchNorm column sums" (the statistics as plain column sums of `[R, C]`,
+not `batch_norm._channel_sum`'s rows). Each is `training.make_train_step` of the
+shape preset (benchmarks/common.py) with `config.model.layers = "cpu"`. Every round
+times one step of each variant, in a new random order; the table gives the median
+and the minimum over rounds, each variant's first loss (equal to rounding: the swaps
+change no value), and whether its lowered step is the model's (a swap that changed
+nothing at these shapes, such as "flax depthwise" with ResNet18, or a barrier below
+`MIN_ELEMENTS` in the tiny preset).
 """
 
 import contextlib
+import dataclasses
+import hashlib
 
 import common
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from earnet_jax.cpu import barrier as materialize_lib
-from earnet_jax.cpu import batch_norm, convolution, direct_conv, pooling, winograd
-from earnet_jax.models import earnet as model_lib
+from earnet_jax.cpu import barrier, batch_norm, direct_conv, winograd
+from earnet_jax.models import layers
 
 flags.DEFINE_enum("shape", "paper", ["paper", "synthetic", "tiny"], "Shape preset.")
 flags.DEFINE_enum("stage", "pretrain", ["pretrain", "e2e"], "Training stage.")
@@ -39,33 +51,45 @@ flags.DEFINE_integer("rounds", 5, "Timed rounds (one step of each variant per ro
 flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
 FLAGS = flags.FLAGS
 
-
-def _flax_max_pool(x, window, strides, padding):
-    return nn.max_pool(x, window, strides=strides, padding=padding)
-
-
-# variant -> [(module, attribute, replacement)]
-_SWAPS = {
-    "flax max_pool": [(pooling, "max_pool", _flax_max_pool)],
-    "flax BatchNorm": [(batch_norm, "BatchNorm", nn.BatchNorm)],
-    "no materialize": [(model_lib, "materialize", lambda x: x)],
-    "lax strided conv": [(convolution, "conv_general_dilated", jax.lax.conv_general_dilated)],
+# variant -> the LayerSet field taken from layers.FLAX into the CPU set.
+_FLAX_FIELDS = {
+    "flax max_pool": "max_pool",
+    "flax BatchNorm": "batch_norm",
+    "no barrier": "barrier",
+    "lax strided conv": "conv_general_dilated",
+    "flax depthwise": "depthwise_conv",
+}
+# variant -> [(module, attribute, replacement)]: globals the CPU kernels read when traced.
+_PATCHES = {
     "XLA small convs": [(direct_conv, "supports", lambda *args: False)],
     "XLA 3x3 convs": [(winograd, "supports", lambda *args: False)],
+    # Not a Flax version: the barrier on every activation, small ones included.
+    "barrier all sizes": [(barrier, "MIN_ELEMENTS", 0)],
+    "BatchNorm column sums": [
+        (batch_norm, "_channel_sum", lambda x: jnp.sum(x.reshape(-1, x.shape[-1]), axis=0))],
 }
-_SWAPS["all Flax / lax"] = [swap for swaps in _SWAPS.values() for swap in swaps]
-# Not a Flax version: `materialize` on every activation, small ones included.
-_SWAPS["materialize all sizes"] = [(materialize_lib, "MIN_ELEMENTS", 0)]
-_SWAPS["BatchNorm column sums"] = [
-    (batch_norm, "_channel_sum", lambda x: jnp.sum(x.reshape(-1, x.shape[-1]), axis=0))]
-VARIANTS = ["model", *_SWAPS]
+VARIANTS = ["model", *_FLAX_FIELDS, "all Flax / lax", *_PATCHES]
+
+
+def _layer_set(variant):
+    """The LayerSet the model is traced with under `variant`."""
+    cpu = layers._cpu_layer_set()
+    if variant == "all Flax / lax":
+        return layers.FLAX
+    if variant in _FLAX_FIELDS:
+        field = _FLAX_FIELDS[variant]
+        return dataclasses.replace(cpu, **{field: getattr(layers.FLAX, field)})
+    return cpu
 
 
 @contextlib.contextmanager
 def _swapped(variant):
-    saved = [(module, name, getattr(module, name)) for module, name, _ in _SWAPS.get(variant, [])]
+    """`layers.layer_set("cpu")` gives `variant`'s set, and its patches are in place."""
+    variant_set = _layer_set(variant)  # made before the swap: the cached CPU set
+    patches = [(layers, "_cpu_layer_set", lambda: variant_set), *_PATCHES.get(variant, [])]
+    saved = [(module, name, getattr(module, name)) for module, name, _ in patches]
     try:
-        for module, name, replacement in _SWAPS.get(variant, []):
+        for module, name, replacement in patches:
             setattr(module, name, replacement)
         yield
     finally:
@@ -81,11 +105,16 @@ def main(argv):
     variants = ["model", *[v for v in VARIANTS[1:] if v in (FLAGS.variants or VARIANTS)]]
     steps = {}
     for variant in variants:
+        jax.clear_caches()  # no trace of another variant is reused
         with _swapped(variant):  # the swaps act while the step is traced
-            _, step_fn, state, batch, _ = common.train_step_setup(FLAGS.shape, FLAGS.stage)
-            step = step_fn.lower(state, batch).compile()
+            net, step_fn, state, batch, _ = common.train_step_setup(FLAGS.shape, FLAGS.stage,
+                                                                    layers="cpu")
+            assert net.layers == "cpu", net.layers
+            lowered = step_fn.lower(state, batch)
+            step = lowered.compile()
         state, metrics = step(state, batch)  # warm-up
         steps[variant] = dict(step=step, state=state, batch=batch, loss=float(metrics["loss"]),
+                              hlo=hashlib.sha256(lowered.as_text().encode()).hexdigest(),
                               times=[])
         print(f"compiled {variant}", flush=True)
     order = np.random.default_rng(0)
@@ -103,6 +132,7 @@ def main(argv):
                    rounds=FLAGS.rounds, rows=[
                        dict(variant=v, median_s=float(np.median(e["times"])),
                             min_s=float(np.min(e["times"])), first_loss=e["loss"],
+                            same_program_as_model=e["hlo"] == steps["model"]["hlo"],
                             times=e["times"]) for v, e in steps.items()])
     common.emit(_table(results), results, FLAGS.json_out)
 
@@ -111,10 +141,14 @@ def _table(results):
     base = results["rows"][0]["median_s"]
     lines = [f"CPU: {results['cpu']}; {results['stage']} step, {results['shape']} shapes, "
              f"{results['rounds']} interleaved rounds; {results['host_memory']}",
-             f"{'variant':22} {'median s':>9} {'min s':>7} {'vs model':>9} {'first loss':>11}"]
+             "same program: the variant's lowered step equals the model's (the swap changed "
+             "nothing at these shapes)",
+             f"{'variant':22} {'median s':>9} {'min s':>7} {'vs model':>9} {'first loss':>11} "
+             f"{'same program':>12}"]
     for r in results["rows"]:
         lines.append(f"{r['variant']:22} {r['median_s']:>9.3f} {r['min_s']:>7.3f} "
-                     f"{r['median_s'] / base:>8.2f}x {r['first_loss']:>11.5f}")
+                     f"{r['median_s'] / base:>8.2f}x {r['first_loss']:>11.5f} "
+                     f"{'-' if r['variant'] == 'model' else str(r['same_program_as_model']):>12}")
     return "\n".join(lines)
 
 

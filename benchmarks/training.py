@@ -1,6 +1,7 @@
 """Training throughput: the jitted JAX train steps vs the PyTorch module, both stages.
 
-    python benchmarks/training.py [--shapes=synthetic,paper --steps=8,2 --json_out=FILE]
+    python benchmarks/training.py [--shapes=synthetic,paper --steps=8,2 --layers=auto,flax
+                                   --json_out=FILE]
 
 Shapes: "synthetic" is configs/synthetic.py (its model, 80x80 images, its
 pretrain / e2e batches and optimisers); "paper" is configs/default.py
@@ -11,16 +12,20 @@ JAX steps are exactly `training.make_train_step(model, tx, stage, mesh)` with
 `tx = training.make_optimizer(config.<stage>, ...)` (Adam), on random
 uint8-valued float32 images and `geometry.random_rotations`, compiled once
 (`lower(state, batch).compile()`; compile time excluded from the step time and
-reported apart). PyTorch pretraining: `TorchEARNet` in train mode,
-`torch.optim.Adam` at the stage's peak learning rate, the same Euler-bin
-cross-entropy (integer bins from `geometry.matrix_to_euler` +
-`geometry.angle_to_bin` of the relative ground truth, computed once),
+reported apart), once per layer set of --layers (`config.model.layers`: "auto",
+resolved from the CPU devices to "cpu", the XLA:CPU kernels of `earnet_jax.cpu`;
+"flax", plain Flax / lax), so that one run shows what the CPU layer set buys
+beside the PyTorch baseline on the same machine and load. PyTorch pretraining:
+`TorchEARNet` in train mode, `torch.optim.Adam` at the stage's peak learning
+rate, the same Euler-bin cross-entropy (integer bins from
+`geometry.matrix_to_euler` + `geometry.angle_to_bin` of the relative ground
+truth, computed once),
 zero_grad / backward / step, `torch.set_num_threads(cores)`. There is no torch
 CARA: the PyTorch e2e step trains on a surrogate loss on the relative rotations
 and confidences, `mean(conf * ||R_ij - R_ij^gt||_F^2)`, so it does less work than
 the JAX e2e step (which runs CARA and the alignment loss, forward and backward).
 
-Each (framework, stage, shapes) measurement runs in its own subprocess; every
+Each (framework, layer set, stage, shapes) measurement runs in its own subprocess; every
 timed quantity is the median over --steps calls after warm-up (2 train steps,
 1 call of each split part). The matmul rate (a jitted 2048^3 float32 matmul,
 median of 10) is measured in its own subprocess before and after the others;
@@ -29,16 +34,19 @@ the larger of the two JAX rates is the reference.
 Main table columns:
   framework, stage, shapes   what ran; batch: pairs x 2 images (pretrain) or
                              sets x N images (e2e)
+  layers                     the JAX model's layer set, requested -> resolved
   throughput                 pairs/s (pretrain) or sets/s (e2e) = batch / s/step
   s/step                     median seconds of one full train step (update included)
   GFLOP/step                 XLA cost analysis ("flops") of the JAX step, traced
                              with XLA's convolutions for direct_conv's custom
                              calls (which it counts as 0); PyTorch pretrain
-                             rows reuse the JAX count (same network, loss and
-                             optimiser), PyTorch e2e rows show "-"
+                             rows reuse the JAX count of the first --layers set
+                             (same network, loss and optimiser), PyTorch e2e
+                             rows show "-"
   GFLOP/s, % mm              GFLOP/step / s/step, and its share of the measured
                              JAX matmul rate
-  JAX/PT                     on JAX rows: JAX throughput / PyTorch throughput
+  JAX/PT                     on JAX rows, per layer set: JAX throughput / PyTorch
+                             throughput
   compile s, RSS MB          JAX compile time of the step; peak resident memory of
                              the worker process (framework included)
 E2E split table (s/call): fwd = network forward in train mode without averaging
@@ -67,17 +75,21 @@ flags.DEFINE_list("shapes", ["synthetic", "paper"], "Shape presets: synthetic, p
 flags.DEFINE_list("steps", ["8", "2"], "Timed steps per shape preset (one value: all presets); "
                   "after 2 warm-up steps.")
 flags.DEFINE_list("stages", ["pretrain", "e2e"], "Training stages to time.")
+flags.DEFINE_list("layers", ["auto", "flax"], "Layer sets of the JAX steps (config.model.layers: "
+                  "auto, flax, cpu), each timed beside the PyTorch module.")
 flags.DEFINE_bool("torch", True, "Also time the PyTorch module.")
 flags.DEFINE_integer("matmul_n", 2048, "Size of the square float32 matmul giving the machine's "
                      "rate.")
 flags.DEFINE_string("json_out", None, "Also write the JSON results here.")
 flags.DEFINE_string("profile_dir", None, "Also record one JAX train step per (stage, shapes) "
-                    "with jax.profiler into DIR/<shapes>_<stage> (open with TensorBoard / "
+                    "with jax.profiler into DIR/<shapes>_<stage>_<layers> (open with "
+                    "TensorBoard / "
                     "XProf).")
 flags.DEFINE_enum("worker", None, ["jax", "torch", "matmul"], "Internal: run one measurement.")
 flags.DEFINE_string("shape", "synthetic", "Internal: shape preset of a worker.")
 flags.DEFINE_string("stage", "pretrain", "Internal: stage of a worker.")
 flags.DEFINE_integer("worker_steps", 2, "Internal: timed steps of a worker.")
+flags.DEFINE_string("layer_set", "auto", "Internal: layer set of a jax worker.")
 
 WARMUP_STEPS = 2
 MATMUL_REPEATS = 10
@@ -125,7 +137,7 @@ def _compile(fn, *args):
     return compiled, time.perf_counter() - start
 
 
-def jax_worker(shape, stage, steps):
+def jax_worker(shape, stage, steps, layers):
     from functools import partial
 
     import jax
@@ -134,9 +146,9 @@ def jax_worker(shape, stage, steps):
     from earnet_jax.averaging import dense as averaging
 
     config = common.training_config(shape)
-    net, step_fn, state, batch, variables = common.train_step_setup(shape, stage)
+    net, step_fn, state, batch, variables = common.train_step_setup(shape, stage, layers)
     step, compile_s = _compile(step_fn, state, batch)
-    result = dict(compile_s=compile_s)
+    result = dict(compile_s=compile_s, layers_resolved=net.layers)
     holder = [state, None]
 
     def train_step():
@@ -145,7 +157,7 @@ def jax_worker(shape, stage, steps):
 
     result["step_times"] = common.call_times(train_step, WARMUP_STEPS, steps)
     if FLAGS.profile_dir:  # after the timings, so that tracing does not slow them
-        trace_dir = os.path.join(FLAGS.profile_dir, f"{shape}_{stage}")
+        trace_dir = os.path.join(FLAGS.profile_dir, f"{shape}_{stage}_{layers}")
         with jax.profiler.trace(trace_dir):
             train_step()
         result["profile"] = trace_dir
@@ -272,6 +284,14 @@ def _fmt(value, spec, width):
     return f"{'-':>{width}}" if value is None else f"{value:>{width}{spec}}"
 
 
+def _layers_cell(row):
+    if row.get("layers") is None:
+        return "-"
+    if row["layers"] == row["layers_resolved"]:
+        return row["layers"]
+    return f"{row['layers']}->{row['layers_resolved']}"
+
+
 def _table(results):
     mm = results["matmul"]
     lines = [f"Training throughput on {results['cpu']} ({results['cores']} cores, torch "
@@ -283,13 +303,14 @@ def _table(results):
              f"{mm['jax_gflops_end']:.1f} GFLOP/s (before / after), reference "
              f"{mm['reference_gflops']:.1f}; PyTorch {mm['torch_gflops_start']:.1f} / "
              f"{mm['torch_gflops_end']:.1f}",
-             f"{'framework':9} {'stage':8} {'shapes':9} {'batch':>6} {'steps':>5} "
+             f"{'framework':9} {'layers':10} {'stage':8} {'shapes':9} {'batch':>6} {'steps':>5} "
              f"{'throughput':>15} {'s/step':>8} {'GFLOP/step':>10} {'GFLOP/s':>8} {'% mm':>6} "
              f"{'JAX/PT':>7} {'compile s':>9} {'RSS MB':>7}"]
     for r in results["rows"]:
         unit = "pairs/s" if r["stage"] == "pretrain" else "sets/s"
         lines.append(
-            f"{r['framework']:9} {r['stage']:8} {r['shapes']:9} {r['batch']:>6} "
+            f"{r['framework']:9} {_layers_cell(r):10} {r['stage']:8} {r['shapes']:9} "
+            f"{r['batch']:>6} "
             f"{r['steps']:>5} {r['throughput']:>7.2f} {unit:<7} {r['s_per_step']:>8.3f} "
             f"{_fmt(r['gflop_per_step'], '.1f', 10)} {_fmt(r['achieved_gflops'], '.1f', 8)} "
             f"{_fmt(r['percent_of_matmul'], '.1f', 6)} {_fmt(r.get('jax_over_torch'), '.2f', 7)} "
@@ -298,11 +319,11 @@ def _table(results):
     if split:
         lines.append("E2E split, s/call (bwd = fwd+bwd - fwd - CARA; PyTorch: surrogate loss, "
                      "no CARA)")
-        lines.append(f"{'framework':9} {'shapes':9} {'fwd':>8} {'bwd':>8} {'CARA':>8} "
-                     f"{'fwd+bwd':>8} {'step':>8} {'fwd GFLOP':>10} {'fwd JAX/PT':>10}")
+        lines.append(f"{'framework':9} {'layers':10} {'shapes':9} {'fwd':>8} {'bwd':>8} "
+                     f"{'CARA':>8} {'fwd+bwd':>8} {'step':>8} {'fwd GFLOP':>10} {'fwd JAX/PT':>10}")
         for r in split:
             lines.append(
-                f"{r['framework']:9} {r['shapes']:9} {r['forward_s']:>8.3f} "
+                f"{r['framework']:9} {_layers_cell(r):10} {r['shapes']:9} {r['forward_s']:>8.3f} "
                 f"{r['backward_s']:>8.3f} {_fmt(r.get('cara_s'), '.4f', 8)} "
                 f"{r['forward_backward_s']:>8.3f} {r['s_per_step']:>8.3f} "
                 f"{_fmt(r.get('forward_gflop'), '.1f', 10)} "
@@ -311,12 +332,13 @@ def _table(results):
     return "\n".join(lines)
 
 
-def _row(framework, stage, shape, info, steps, worker):
+def _row(framework, layers, stage, shape, info, steps, worker):
     median = statistics.median
     n = 2 if stage == "pretrain" else info["set_size"]
     b = info["pretrain_pairs"] if stage == "pretrain" else info["e2e_sets"]
     s_step = median(worker["step_times"])
-    row = dict(framework=framework, stage=stage, shapes=shape, batch=f"{b}x{n}", steps=steps,
+    row = dict(framework=framework, layers=layers, stage=stage, shapes=shape, batch=f"{b}x{n}",
+               steps=steps,
                s_per_step=s_step, throughput=b / s_step,
                throughput_unit="pairs/s" if stage == "pretrain" else "sets/s",
                gflop_per_step=worker["flops"] / 1e9 if "flops" in worker else None, **worker)
@@ -334,7 +356,7 @@ def main(argv):
     del argv
     if FLAGS.worker:
         if FLAGS.worker == "jax":
-            result = jax_worker(FLAGS.shape, FLAGS.stage, FLAGS.worker_steps)
+            result = jax_worker(FLAGS.shape, FLAGS.stage, FLAGS.worker_steps, FLAGS.layer_set)
         elif FLAGS.worker == "torch":
             result = torch_worker(FLAGS.shape, FLAGS.stage, FLAGS.worker_steps)
         else:
@@ -347,27 +369,37 @@ def main(argv):
         steps *= len(FLAGS.shapes)
     if len(steps) != len(FLAGS.shapes):
         raise app.UsageError("--steps needs one value, or one per --shapes entry")
-    frameworks = ["jax", "torch"] if FLAGS.torch else ["jax"]
+    from earnet_jax.models import layers as layers_lib  # no backend started here
+
+    unknown = set(FLAGS.layers) - set(layers_lib.LAYER_SETS)
+    if unknown or not FLAGS.layers:
+        raise app.UsageError(f"--layers: unknown {sorted(unknown)} or none; valid: "
+                             f"{layers_lib.LAYER_SETS}")
+    runs = [("jax", layers) for layers in FLAGS.layers] + ([("torch", None)] if FLAGS.torch
+                                                           else [])
     wall_start = time.perf_counter()
     results = dict(cpu=common.cpu_name(), cores=os.cpu_count(),
                    host_memory=common.host_memory_setting(),
                    load_average_start=os.getloadavg()[0], warmup_steps=WARMUP_STEPS,
+                   layers=list(FLAGS.layers),
                    shapes={shape: _shape_info(shape) for shape in FLAGS.shapes}, rows=[])
     mm_start = _run_worker("matmul", matmul_n=FLAGS.matmul_n)
     print("done matmul (before)", file=sys.stderr, flush=True)
     for shape, shape_steps in zip(FLAGS.shapes, steps, strict=True):
         info = results["shapes"][shape]
         for stage in FLAGS.stages:
-            for framework in frameworks:
+            for framework, layers in runs:
                 start = time.perf_counter()
-                extra = (dict(profile_dir=FLAGS.profile_dir)
-                         if FLAGS.profile_dir and framework == "jax" else {})
+                extra = {} if layers is None else dict(layer_set=layers)
+                if FLAGS.profile_dir and framework == "jax":
+                    extra["profile_dir"] = FLAGS.profile_dir
                 worker = _run_worker(framework, shape=shape, stage=stage,
                                      worker_steps=shape_steps, **extra)
                 worker["worker_wall_s"] = time.perf_counter() - start
-                results["rows"].append(_row(framework, stage, shape, info, shape_steps, worker))
-                print(f"done {framework} {stage} {shape} ({worker['worker_wall_s']:.0f} s)",
-                      file=sys.stderr, flush=True)
+                results["rows"].append(_row(framework, layers, stage, shape, info, shape_steps,
+                                            worker))
+                print(f"done {framework} {layers or ''} {stage} {shape} "
+                      f"({worker['worker_wall_s']:.0f} s)", file=sys.stderr, flush=True)
     mm_end = _run_worker("matmul", matmul_n=FLAGS.matmul_n)
     reference = max(mm_start["jax_gflops"], mm_end["jax_gflops"])
     results["matmul"] = dict(
@@ -376,10 +408,11 @@ def main(argv):
         torch_gflops_start=mm_start["torch_gflops"], torch_gflops_end=mm_end["torch_gflops"],
         reference_gflops=reference)
     rows = results["rows"]
-    jax_rows = {(r["stage"], r["shapes"]): r for r in rows if r["framework"] == "jax"}
+    jax_rows = [r for r in rows if r["framework"] == "jax"]
     for r in rows:
         if r["framework"] == "torch" and r["stage"] == "pretrain":
-            jax_row = jax_rows.get((r["stage"], r["shapes"]))
+            jax_row = next((j for j in jax_rows if (j["stage"], j["shapes"], j["layers"])
+                            == (r["stage"], r["shapes"], FLAGS.layers[0])), None)
             r["gflop_per_step"] = jax_row["gflop_per_step"] if jax_row else None
         gflop = r["gflop_per_step"]
         r["achieved_gflops"] = None if gflop is None else gflop / r["s_per_step"]
@@ -388,13 +421,17 @@ def main(argv):
     for r in rows:
         if r["framework"] != "torch":
             continue
-        jax_row = jax_rows.get((r["stage"], r["shapes"]))
-        if jax_row:
+        for jax_row in jax_rows:  # one ratio per layer set
+            if (jax_row["stage"], jax_row["shapes"]) != (r["stage"], r["shapes"]):
+                continue
             jax_row["jax_over_torch"] = jax_row["throughput"] / r["throughput"]
             if r["stage"] == "e2e":
                 jax_row["forward_jax_over_torch"] = r["forward_s"] / jax_row["forward_s"]
     results["notes"] = [
-        "PyTorch pretrain GFLOP = the JAX step's XLA count (same network, loss, Adam).",
+        "PyTorch pretrain GFLOP = the XLA count of the JAX step with layer set "
+        f"{FLAGS.layers[0]!r} (same network, loss, Adam).",
+        "layers: the JAX model's layer set (config.model.layers, requested -> resolved); "
+        "JAX/PT is per layer set.",
         "PyTorch e2e: no torch CARA; its step trains a surrogate loss "
         "mean(conf * ||R_ij - R_ij^gt||_F^2) on the relative rotations and confidences "
         "(less work than the JAX e2e step: no CARA forward/backward, no alignment loss), "
