@@ -59,3 +59,15 @@ def subprocess_env(tmp_path_factory):
                           + " --xla_backend_optimization_level=0").strip())
     env.pop("JAX_NUM_CPU_DEVICES", None)
     return env
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skips `cpu_only` tests (the CPU layer set's kernels) on GPU / TPU hosts."""
+    import jax
+
+    if jax.default_backend() == "cpu":
+        return
+    skip = pytest.mark.skip(reason=f"cpu_only: JAX's backend here is {jax.default_backend()}")
+    for item in items:
+        if "cpu_only" in item.keywords:
+            item.add_marker(skip)

@@ -15,6 +15,8 @@ import pytest
 
 from earnet_jax.cpu import convolution, direct_conv
 
+pytestmark = pytest.mark.cpu_only  # the CPU layer set's kernels
+
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
 

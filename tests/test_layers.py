@@ -11,6 +11,8 @@ import pytest
 from earnet_jax.cpu import batch_norm, convolution, pooling
 from earnet_jax.cpu.barrier import MIN_ELEMENTS, barrier
 
+pytestmark = pytest.mark.cpu_only  # the CPU layer set's kernels
+
 WINDOW, STRIDES, PADDING = (3, 3), (2, 2), ((1, 1), (1, 1))
 
 

@@ -10,6 +10,8 @@ import pytest
 
 from earnet_jax.cpu import convolution, winograd
 
+pytestmark = pytest.mark.cpu_only  # the CPU layer set's kernels
+
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
 
