@@ -185,13 +185,36 @@ def model_variables(state):
     return {k: state[k] for k in ("params", "batch_stats") if k in state}
 
 
+class LoadedModel(NamedTuple):
+    """A model and the config it was saved with (`load_model_and_config`).
+
+    location: where its files are (`locate_model`).
+    run_config: its config.json as stored (a run config, or `{"model": ...}`).
+    model_config: the model keys normalised by `model_config_from`.
+    variables: `{"params", "batch_stats"}` of its latest step.
+    """
+
+    location: ModelLocation
+    run_config: ml_collections.ConfigDict
+    model_config: ml_collections.ConfigDict
+    variables: dict
+
+
+def load_model_and_config(path):
+    """The `LoadedModel` at `path` (`locate_model`): located once and its config.json read
+    once, for callers that need the run config as well as the model."""
+    location = locate_model(path)
+    run_config = checkpointing.read_config(location.config_file.parent)
+    variables = checkpointing.load_variables(location.model_dir)
+    return LoadedModel(location, run_config, model_config_from(run_config),
+                       model_variables(variables))
+
+
 def load_model(path):
     """`(model_config, {"params", "batch_stats"})` of the model at `path` (`locate_model`):
     the latest step of its checkpoint dir, the config normalised by `model_config_from`."""
-    location = locate_model(path)
-    config = checkpointing.read_config(location.config_file.parent)
-    variables = checkpointing.load_variables(location.model_dir)
-    return model_config_from(config), model_variables(variables)
+    loaded = load_model_and_config(path)
+    return loaded.model_config, loaded.variables
 
 
 def save_model(directory, variables, model_config, step=0):

@@ -218,3 +218,28 @@ def test_pairs_setup_cli(pairs_case, checkpoint, tmp_path):
     model = rows[pairs_setup.PAIR_MODEL_NAME]
     assert np.all(np.isfinite(errors[pairs_setup.PAIR_MODEL_NAME]))
     assert model["ns"] == nt and 0 <= model["mean"] <= 180 and model["time_s"] > 0
+
+
+def test_method_failing_every_pair_is_dashed_not_nan():
+    """A method with no successful pair has no mean or median: the pairs table writes "-"
+    there (as the other tables do), never "nan", and results.json gets null."""
+    result = pair_protocol.PairResults(
+        errors={"EAR-Net": np.array([np.inf, np.inf]), "Identity": np.array([3.0, 12.0])},
+        seconds={"EAR-Net": np.array([0.5, 0.25]), "Identity": np.array([0.0, 0.0])},
+        records=[dict(line=1), dict(line=2)], skipped=[])
+    rows = result.summaries()
+    assert rows["EAR-Net"]["mean"] is None and rows["EAR-Net"]["median"] is None
+    md = pairs_setup.markdown("pairs.txt", result)
+    assert "nan" not in md.lower()
+    lines = md.splitlines()
+    # Columns: Mn, Med, Acc@5/10/20, AUC@5/10/20 (%), NS/NT, t (s); failures never count.
+    assert "| EAR-Net | - | - | 0.00 | 0.00 | 0.00 | 0.00 | 0.00 | 0.00 | 0/2 | 0.3750 |" in lines
+    # Identity: errors 3 and 12 deg; AUC@5 = area under (0,0)-(3,1/2)-(5,1/2), over 5.
+    auc5, auc10 = (0.75 + 1.0) / 5, (0.75 + 3.5) / 10
+    auc20 = (0.75 + 9 * 0.75 + 8 * 1.0) / 20  # up to (12, 1), then flat
+    assert (f"| Identity | 7.50 | 7.50 | 50.00 | 50.00 | 100.00 | {100 * auc5:.2f} | "
+            f"{100 * auc10:.2f} | {100 * auc20:.2f} | 2/2 | 0.0000 |") in lines
+    assert json.loads(json.dumps(rows))["EAR-Net"]["mean"] is None
+    # No pairs at all: every averaged value is "-".
+    empty = pair_protocol.summarize(np.array([]))
+    assert all(empty[k] is None for k in ("mean", "median", "acc10", "auc10"))

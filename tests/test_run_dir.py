@@ -130,3 +130,38 @@ def test_model_config_from_old_and_bare_configs():
     bare = run_dir.model_config_from(tiny_run_config().model)
     assert bare.to_dict() == run_dir.model_config_from(tiny_run_config()).to_dict()
     assert bare.to_dict() == run_dir.model_config_from(json.loads(bare.to_json())).to_dict()
+
+
+@pytest.mark.parametrize("which", ["workdir", "export", "checkpoint"])
+def test_load_checkpoint_reads_the_config_once(workdir, monkeypatch, which):
+    """evaluation.trained.load_checkpoint locates the model and reads its config.json once,
+    and keeps what it returned: the stored run config with normalised model keys."""
+    from earnet_jax.evaluation import trained
+
+    workdir, variables = workdir
+    path = {"workdir": workdir, "export": run_dir.model_dir(workdir, "e2e"),
+            "checkpoint": run_dir.checkpoint_dir(workdir, "e2e")}[which]
+    reads, locates = [], []
+    read_config, locate_model = checkpointing.read_config, run_dir.locate_model
+
+    def counted_read(directory):
+        reads.append(directory)
+        return read_config(directory)
+
+    def counted_locate(p):
+        locates.append(p)
+        return locate_model(p)
+
+    monkeypatch.setattr(checkpointing, "read_config", counted_read)
+    monkeypatch.setattr(run_dir, "locate_model", counted_locate)
+    model = trained.load_checkpoint(path)
+    assert len(reads) == 1 and len(locates) == 1, (reads, locates)
+    expected = run_dir.config_file(run_dir.model_dir(workdir, "e2e") if which != "checkpoint"
+                                   else workdir)
+    assert reads[0] == expected.parent
+    stored = json.loads(expected.read_text())
+    assert list(model.run_config.data.image_size) == stored["data"]["image_size"]
+    assert model.config.widths == tuple(stored["model"]["widths"]) == (8, 8, 16)
+    assert model.run_config.model == model.config
+    assert model.workdir == workdir and model.path == str(path)
+    jax.tree.map(np.testing.assert_array_equal, model.variables, variables)

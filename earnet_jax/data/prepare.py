@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from absl import app, flags
 
+from earnet_jax.data import resize
 from earnet_jax.data.make_sets import load_index
 
 
@@ -39,21 +40,15 @@ def size_tag(image_size, keep_aspect_ratio=False):
 
 
 def resize_image(rgb, image_size, keep_aspect_ratio=False):
-    """uint8 `[h, w, 3]` -> `[H, W, 3]` (INTER_AREA).
+    """uint8 `[h, w, 3]` -> `[H, W, 3]`: OpenCV's INTER_AREA by `data.resize.resize_uint8`,
+    the predictor's resize (`data.resize.resize_images`) to the bit.
 
     keep_aspect_ratio False: plain resize (the image is squashed to H x W).
     True: scaled by one factor until it covers H x W, then centre-cropped, so
     that pixels stay square; cropping moves the principal point but leaves
     every camera rotation unchanged.
     """
-    h, w = image_hw(image_size)
-    if keep_aspect_ratio:
-        scale = max(h / rgb.shape[0], w / rgb.shape[1])
-        sh, sw = max(h, round(rgb.shape[0] * scale)), max(w, round(rgb.shape[1] * scale))
-        rgb = cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA)
-        top, left = (sh - h) // 2, (sw - w) // 2
-        return np.ascontiguousarray(rgb[top:top + h, left:left + w])
-    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    return resize.resize_uint8(rgb, image_hw(image_size), keep_aspect_ratio)
 
 
 def load_image(path, image_size, keep_aspect_ratio=False):

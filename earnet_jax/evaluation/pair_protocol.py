@@ -230,15 +230,17 @@ def pose_auc(errors, thresholds=THRESHOLDS_DEG):
 
 def summarize(errors, thresholds=THRESHOLDS_DEG):
     """dict(mean, median (successful pairs), acc<t>, auc<t> (fractions over all pairs,
-    failures as infinite error), ns, nt) of errors `[n]` degrees, inf = failed."""
+    failures as infinite error), ns, nt) of errors `[n]` degrees, inf = failed.
+    A value with nothing to average over is None (mean and median when no pair
+    succeeded, the rest when there are no pairs): tables print it as "-"."""
     errors = np.asarray(errors, np.float64)
     ok = np.isfinite(errors)
     empty = not ok.any()
-    out = dict(mean=float("nan") if empty else float(errors[ok].mean()),
-               median=float("nan") if empty else float(np.median(errors[ok])))
+    out = dict(mean=None if empty else float(errors[ok].mean()),
+               median=None if empty else float(np.median(errors[ok])))
     for t, auc in zip(thresholds, pose_auc(errors, thresholds), strict=True):
-        out[f"acc{t}"] = float(np.mean(errors < t)) if len(errors) else float("nan")
-        out[f"auc{t}"] = auc
+        out[f"acc{t}"] = float(np.mean(errors < t)) if len(errors) else None
+        out[f"auc{t}"] = auc if len(errors) else None
     out.update(ns=int(ok.sum()), nt=len(errors))
     return out
 

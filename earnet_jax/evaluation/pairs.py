@@ -10,6 +10,8 @@ from earnet_jax.evaluation.evaluator import Evaluator
 
 PAIR_MODEL_NAME = "EAR-Net"
 PAIR_CLASSICAL_NAME = "SIFT+MNN+5-point"
+PAIR_COLUMNS = ("mean", "median", "acc5", "acc10", "acc20", "auc5", "auc10", "auc20", "nsnt",
+                "time_s")
 
 
 class PairsEvaluator(Evaluator):
@@ -38,13 +40,17 @@ class PairsEvaluator(Evaluator):
                        num_scored=len(records), num_skipped=len(result.skipped),
                        thresholds_deg=list(pair_protocol.THRESHOLDS_DEG), rows=rows,
                        skipped=result.skipped, pairs=records)
-        md = (f"## pairs: {ev.pairs_file}, {len(records)} pairs scored, "
-              f"{len(result.skipped)} skipped\n\n")
-        md += tables.markdown_table(list(rows.items()), ("mean", "median", "acc5", "acc10",
-                                                         "acc20", "auc5", "auc10", "auc20",
-                                                         "nsnt", "time_s"))
-        if result.skipped:
-            md += "\n\nSkipped:\n" + "\n".join(f"- line {s['line']}: {s['reason']}"
-                                                 for s in result.skipped)
-        tables.write_results(self.out_dir, results, md)
+        tables.write_results(self.out_dir, results, markdown(ev.pairs_file, result))
         return results
+
+
+def markdown(pairs_file, result):
+    """The pairs setup's results.md of `pair_protocol.PairResults` (a value with nothing
+    to average over, e.g. the mean of a method that failed on every pair, is "-")."""
+    md = (f"## pairs: {pairs_file}, {len(result.records)} pairs scored, "
+          f"{len(result.skipped)} skipped\n\n")
+    md += tables.markdown_table(list(result.summaries().items()), PAIR_COLUMNS)
+    if result.skipped:
+        md += "\n\nSkipped:\n" + "\n".join(f"- line {s['line']}: {s['reason']}"
+                                             for s in result.skipped)
+    return md

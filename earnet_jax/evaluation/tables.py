@@ -16,7 +16,8 @@ ACCURACY_COLUMNS = ("mean", "median", "acc10", "nsnt")
 
 def markdown_table(rows, columns=None):
     """Markdown table of `[(name, summary dict)]`. Columns: Mn, Med, Acc@10 (%), NS/NT, times
-    (a missing value is "-"); `acc<t>` / `auc<t>` columns are printed in percent."""
+    (a missing value, None or not finite, is "-"); `acc<t>` / `auc<t>` columns are
+    printed in percent."""
     columns = columns or ("mean", "median", "acc10", "nsnt", "model_s", "averaging_s", "total_s")
     titles = dict(mean="Mn (deg)", median="Med (deg)", nsnt="NS/NT",
                   model_s="Model (s)", averaging_s="Averaging (s)", total_s="Total (s)",
@@ -31,7 +32,7 @@ def markdown_table(rows, columns=None):
         if c == "nsnt":
             return f"{s['ns']}/{s['nt']}"
         v = s.get(c)
-        if v is None:
+        if v is None or (isinstance(v, (float, np.floating)) and not np.isfinite(v)):
             return "-"
         if c.startswith(("acc", "auc")):
             return f"{100 * v:.2f}"

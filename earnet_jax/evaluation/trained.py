@@ -9,7 +9,7 @@ import pathlib
 
 import ml_collections
 
-from earnet_jax import checkpointing, run_dir
+from earnet_jax import run_dir
 from earnet_jax.evaluation import engine as evaluation
 from earnet_jax.models import earnet as model_lib
 
@@ -37,12 +37,11 @@ class TrainedModel:
 def load_checkpoint(path):
     """The `TrainedModel` at `path`: a workdir, exported model dir or checkpoint dir
     (`run_dir.locate_model`)."""
-    location = run_dir.locate_model(path)
-    model_config, variables = run_dir.load_model(location.model_dir)
-    run_config = checkpointing.read_config(location.config_file.parent)
+    loaded = run_dir.load_model_and_config(path)  # config.json located and read once
+    run_config, model_config = loaded.run_config, loaded.model_config
     run_config.model = model_config
-    return TrainedModel(evaluation.model_row_name(model_config), model_config, variables,
-                        run_config, location.workdir, str(path))
+    return TrainedModel(evaluation.model_row_name(model_config), model_config,
+                        loaded.variables, run_config, loaded.location.workdir, str(path))
 
 
 def name_models(models):
