@@ -8,6 +8,7 @@ import pytest
 import earnet_jax
 from earnet_jax import run_dir
 from earnet_jax.averaging import dense as averaging
+from earnet_jax.data import prepare
 from earnet_jax.models import earnet as model_lib
 
 N, SIZE = 3, 32
@@ -57,7 +58,9 @@ def test_predict_shapes_and_dense_layout(tiny):
 
 @pytest.mark.parametrize("keep_aspect_ratio", [False, True])
 def test_predictor_resizes_camera_images(tiny, keep_aspect_ratio):
-    """480x640 camera images give what the network gives on OpenCV's INTER_AREA resize."""
+    """480x640 camera images give what the network gives on the pixels training data is
+    prepared with (`prepare.resize_image`), which are OpenCV's INTER_AREA resize to
+    within one grey level."""
     cfg, variables, _ = tiny
     cfg = cfg.copy_and_resolve_references()
     cfg.image_size, cfg.keep_aspect_ratio = (SIZE, 2 * SIZE), keep_aspect_ratio
@@ -67,10 +70,13 @@ def test_predictor_resizes_camera_images(tiny, keep_aspect_ratio):
     pred = earnet_jax.make_predict_fn(variables, cfg)(camera)
     # 480x640 -> 32x64: squashed directly, or scaled to 48x64 and centre-cropped.
     target = (64, 48) if keep_aspect_ratio else (64, 32)
-    small = np.stack([cv2.resize(im.astype(np.float32), target, interpolation=cv2.INTER_AREA)
-                      for im in camera[0]])
+    reference = np.stack([cv2.resize(im.astype(np.float32), target,
+                                     interpolation=cv2.INTER_AREA) for im in camera[0]])
     if keep_aspect_ratio:
-        small = small[:, 8:40]
+        reference = reference[:, 8:40]
+    small = np.stack([prepare.resize_image(im, (SIZE, 2 * SIZE), keep_aspect_ratio)
+                      for im in camera[0]]).astype(np.float32)
+    assert np.abs(small - reference).max() <= 1.0
     out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, small[None])
     np.testing.assert_allclose(pred.relative_rotations[0, 0, 1], out.relative_rotations[0, 0],
                                atol=1e-4)
