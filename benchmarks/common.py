@@ -165,3 +165,13 @@ def call_times(fn, warmup, calls, max_seconds=None):
                 and time.perf_counter() - start_all > max_seconds):
             break
     return times
+
+
+def layers_cell(row):
+    """A table cell naming a row's layer set: "flax", or "auto->cpu" where "auto" was
+    resolved; "-" for rows without one (PyTorch)."""
+    if row.get("layers") is None:
+        return "-"
+    if row["layers"] == row["layers_resolved"]:
+        return row["layers"]
+    return f"{row['layers']}->{row['layers_resolved']}"

@@ -215,14 +215,6 @@ def _run_worker(kind, **flag_values):
     return common.run_worker(__file__, kind, argv)
 
 
-def _layers_cell(row):
-    if row.get("layers") is None:
-        return "-"
-    if row["layers"] == row["layers_resolved"]:
-        return row["layers"]
-    return f"{row['layers']}->{row['layers_resolved']}"
-
-
 def _fmt(value, width):
     return f"{'-':>{width}}" if value is None else f"{value:>{width}.2f}"
 
@@ -239,7 +231,7 @@ def _table(results):
              f"{'avg s':>8} {'total s':>9} {'encoder s':>10} {'pairs s':>9} "
              f"{'peak RSS MB':>12} {'JAX/PT':>7} {'model JAX/PT':>12}"]
     for row in results["sets"]:
-        lines.append(f"{row['framework']:9} {_layers_cell(row):12} {row['batch']:>5} "
+        lines.append(f"{row['framework']:9} {common.layers_cell(row):12} {row['batch']:>5} "
                      f"{row['sets_per_s']:>8.2f} "
                      f"{row['model_s']:>9.3f} {row['averaging_s']:>8.4f} {row['total_s']:>9.3f} "
                      f"{row['encoder_s']:>10.3f} {row['pair_head_s']:>9.3f} "
@@ -251,7 +243,7 @@ def _table(results):
         lines.append(f"{'layers':12} {'images':>7} {'edges':>7} {'total s':>9} "
                      f"{'sparse CARA s':>14} {'peak RSS MB':>12} {'ok':>4}")
         for row in results["scene"]:
-            lines.append(f"{_layers_cell(row):12} {row['images']:>7} {row['edges']:>7} "
+            lines.append(f"{common.layers_cell(row):12} {row['images']:>7} {row['edges']:>7} "
                          f"{row['total_s']:>9.2f} "
                          f"{row['averaging_s']:>14.2f} {row['peak_rss_mb']:>12.0f} "
                          f"{str(row['ok']):>4}")

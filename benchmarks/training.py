@@ -284,14 +284,6 @@ def _fmt(value, spec, width):
     return f"{'-':>{width}}" if value is None else f"{value:>{width}{spec}}"
 
 
-def _layers_cell(row):
-    if row.get("layers") is None:
-        return "-"
-    if row["layers"] == row["layers_resolved"]:
-        return row["layers"]
-    return f"{row['layers']}->{row['layers_resolved']}"
-
-
 def _table(results):
     mm = results["matmul"]
     lines = [f"Training throughput on {results['cpu']} ({results['cores']} cores, torch "
@@ -309,7 +301,7 @@ def _table(results):
     for r in results["rows"]:
         unit = "pairs/s" if r["stage"] == "pretrain" else "sets/s"
         lines.append(
-            f"{r['framework']:9} {_layers_cell(r):10} {r['stage']:8} {r['shapes']:9} "
+            f"{r['framework']:9} {common.layers_cell(r):10} {r['stage']:8} {r['shapes']:9} "
             f"{r['batch']:>6} "
             f"{r['steps']:>5} {r['throughput']:>7.2f} {unit:<7} {r['s_per_step']:>8.3f} "
             f"{_fmt(r['gflop_per_step'], '.1f', 10)} {_fmt(r['achieved_gflops'], '.1f', 8)} "
@@ -323,7 +315,8 @@ def _table(results):
                      f"{'CARA':>8} {'fwd+bwd':>8} {'step':>8} {'fwd GFLOP':>10} {'fwd JAX/PT':>10}")
         for r in split:
             lines.append(
-                f"{r['framework']:9} {_layers_cell(r):10} {r['shapes']:9} {r['forward_s']:>8.3f} "
+                f"{r['framework']:9} {common.layers_cell(r):10} {r['shapes']:9} "
+                f"{r['forward_s']:>8.3f} "
                 f"{r['backward_s']:>8.3f} {_fmt(r.get('cara_s'), '.4f', 8)} "
                 f"{r['forward_backward_s']:>8.3f} {r['s_per_step']:>8.3f} "
                 f"{_fmt(r.get('forward_gflop'), '.1f', 10)} "

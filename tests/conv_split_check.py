@@ -32,7 +32,9 @@ def _check(x_shape, kernel_shape, strides, padding, kernel_scale, grad_argnums):
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from earnet_jax.cpu import convolution
+    from earnet_jax.cpu import convolution, direct_conv
+
+    direct_conv.library()  # the build step the CPU layer set runs before tracing
 
     strides, padding, grad_argnums = tuple(strides), tuple(map(tuple, padding)), tuple(grad_argnums)
     dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))

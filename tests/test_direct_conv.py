@@ -116,6 +116,7 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
     w = jnp.ones((7, 7, 3, 16), jnp.float32)
     dims = jax.lax.ConvDimensionNumbers((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2))
     args = ((2, 2), ((3, 3), (3, 3)))
+    direct_conv.library()  # the build step the CPU layer set runs before tracing
     y = convolution.conv_general_dilated(x, w, *args, dimension_numbers=dims)
     r = jax.lax.conv_general_dilated(x, w, *args, dimension_numbers=dims)
     print(direct_conv.supports(x.shape, w.shape, x.dtype, *args), float(np.abs(y - r).max()))
