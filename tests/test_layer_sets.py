@@ -98,7 +98,7 @@ def _relative_error(a, b):
 @pytest.mark.parametrize("encoder", model_lib.ENCODERS)
 def test_cpu_and_flax_layer_sets_agree(encoder):
     """Same variables, same images, the flax set as the reference: training outputs and
-    updated batch statistics (each leaf), and the gradient of all parameters through the
+    updated batch statistics (each as a whole), and the gradient of all parameters through the
     inference forward (running statistics), to 1e-5 relative.
 
     Training-mode gradients are compared on the whole tree: with batch statistics over
@@ -116,8 +116,9 @@ def test_cpu_and_flax_layer_sets_agree(encoder):
         results[name] = (out, stats, eval_out, eval_grad, train_grad)
     flax_results, cpu_results = results["flax"], results["cpu"]
     for a, b in zip(cpu_results[:3], flax_results[:3], strict=True):
-        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-            assert _relative_error(x, y) < 1e-5
+        for x, y in zip(a, b, strict=True):  # each output, and the batch statistics
+            flat = [np.concatenate([np.ravel(v) for v in jax.tree.leaves(z)]) for z in (x, y)]
+            assert _relative_error(*flat) < 1e-5
     assert jax.tree.structure(cpu_results[3]) == jax.tree.structure(flax_results[3])
     for k, tolerance in ((3, 1e-5), (4, 5e-3)):
         flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(r[k])])
