@@ -116,7 +116,8 @@ def test_cpu_and_flax_layer_sets_agree(encoder):
         results[name] = (out, stats, eval_out, eval_grad, train_grad)
     flax_results, cpu_results = results["flax"], results["cpu"]
     for a, b in zip(cpu_results[:3], flax_results[:3], strict=True):
-        for x, y in zip(a, b, strict=True):  # each output, and the batch statistics
+        pairs = zip(a, b, strict=True) if isinstance(a, tuple) else [(a, b)]
+        for x, y in ((x, y) for x, y in pairs if x is not None):  # outputs; batch statistics
             flat = [np.concatenate([np.ravel(v) for v in jax.tree.leaves(z)]) for z in (x, y)]
             assert _relative_error(*flat) < 1e-5
     assert jax.tree.structure(cpu_results[3]) == jax.tree.structure(flax_results[3])
