@@ -1,7 +1,7 @@
 """Shared pytest setup.
 
 Grain workers read absl flags, so flags are parsed before any test runs. The tests run
-with the XLA flag that train.py sets on CPU hosts (`cpu.process.xla_flags_env`), set
+with the XLA flag that train.py sets on CPU hosts (`cpu.process.apply_xla_flags`), set
 here before JAX computes anything; test subprocesses inherit it.
 """
 
@@ -16,8 +16,7 @@ from absl import flags
 from earnet_jax.cpu import process
 
 flags.FLAGS(sys.argv[:1], known_only=True)
-if process.is_cpu_host() and (env := process.xla_flags_env(os.environ)) is not None:
-    os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+process.apply_xla_flags()
 
 SHARED_DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 SEVEN_SCENES = SHARED_DATA / "7scenes-sample"

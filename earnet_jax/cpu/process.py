@@ -100,6 +100,15 @@ def xla_flags_env(environ):
     return {**environ, "XLA_FLAGS": f"{flags} {YNN_FLAG}=".strip()}
 
 
+def apply_xla_flags():
+    """On a CPU host, puts `xla_flags_env`'s XLA_FLAGS into `os.environ` (for a process
+    that has not started JAX's CPU backend yet). Returns whether it changed them."""
+    env = xla_flags_env(os.environ) if is_cpu_host() else None
+    if env is not None:
+        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+    return env is not None
+
+
 def tune_cpu_host():
     """On a CPU host: sets the XLA flag above in `os.environ`, then replaces this process
     with the same command line (`sys.orig_argv`) under `huge_pages_env` where huge pages
@@ -108,9 +117,7 @@ def tune_cpu_host():
     work done before a re-execution is done twice."""
     if not is_cpu_host():
         return
-    env = xla_flags_env(os.environ)
-    if env is not None:
-        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+    apply_xla_flags()
     env = huge_pages_env(os.environ)
     if env is None:
         return

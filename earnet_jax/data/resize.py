@@ -32,6 +32,8 @@ holds it to 0.05, and the uint8 result to 0.55 of OpenCV's float result and
 1 of its uint8 result (OpenCV's own uint8 path rounds with 11-bit weights).
 """
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -112,10 +114,20 @@ def resize_weights(in_hw, out_hw, keep_aspect_ratio=False):
 
 def resize_matrices(in_hw, out_hw, keep_aspect_ratio=False):
     """`(A_h [H, h], A_w [W, w])` float32 with integer entries: `resize_weights` rounded,
-    rows summing to 2**H_BITS and 2**W_BITS (see the module for the arithmetic)."""
+    rows summing to 2**H_BITS and 2**W_BITS (see the module for the arithmetic).
+    Computed once per size pair (read-only arrays): a dataset's images share a few."""
+    return _cached_matrices(tuple(map(int, in_hw)), tuple(map(int, out_hw)),
+                            bool(keep_aspect_ratio))[0]
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_matrices(in_hw, out_hw, keep_aspect_ratio):
     a_h, a_w = resize_weights(in_hw, out_hw, keep_aspect_ratio)
-    return (_to_integers(a_h, H_BITS).astype(np.float32),
-            _to_integers(a_w, W_BITS).astype(np.float32))
+    matrices = (_to_integers(a_h, H_BITS).astype(np.float32),
+                _to_integers(a_w, W_BITS).astype(np.float32))
+    for m in matrices:
+        m.flags.writeable = False
+    return matrices, tuple(_banded(m) for m in matrices)
 
 
 def _round_shift(x, xp, bits):
@@ -148,9 +160,10 @@ def _banded(matrix):
     return index, np.where(inside, np.take_along_axis(matrix, index, 1), 0).astype(np.float32)
 
 
-def _apply_banded(x, matrix, axis):
-    """`matrix` applied along `axis` of float32 x by its band (exact integer sums)."""
-    index, weight = _banded(matrix)
+def _apply_banded(x, band, axis):
+    """A matrix given by its band (`_banded`) applied along `axis` of float32 x (exact
+    integer sums)."""
+    index, weight = band
     shape = [1] * x.ndim
     shape[axis] = len(index)
     out = np.zeros(x.shape[:axis] + (len(index),) + x.shape[axis + 1:], np.float32)
@@ -165,7 +178,9 @@ def resize_uint8(image, out_hw, keep_aspect_ratio=False):
     out_hw = tuple(int(v) for v in out_hw)
     if tuple(image.shape[:2]) == out_hw:
         return np.array(image, np.uint8)
-    a_h, a_w = resize_matrices(image.shape[:2], out_hw, keep_aspect_ratio)
-    x = _round_shift(_apply_banded(image.astype(np.float32), a_w, 1), np, W_BITS - MID_BITS)
-    x = _round_shift(_apply_banded(x, a_h, 0), np, H_BITS + MID_BITS)
+    _, (band_h, band_w) = _cached_matrices(tuple(image.shape[:2]), out_hw,
+                                           bool(keep_aspect_ratio))
+    x = _round_shift(_apply_banded(image.astype(np.float32), band_w, 1), np,
+                     W_BITS - MID_BITS)
+    x = _round_shift(_apply_banded(x, band_h, 0), np, H_BITS + MID_BITS)
     return x.astype(np.uint8)

@@ -55,8 +55,10 @@ def name_models(models):
 
 @functools.cache
 def _predictor(model_json):
-    return evaluation.Predictor(model_lib.build_model(
-        ml_collections.ConfigDict(json.loads(model_json))))
+    mesh = evaluation.single_device_mesh()
+    model = model_lib.build_model(ml_collections.ConfigDict(json.loads(model_json)),
+                                  mesh.devices.flat)
+    return evaluation.Predictor(model, mesh)
 
 
 def predictor_for(model_config):

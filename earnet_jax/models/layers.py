@@ -22,7 +22,6 @@ the default backend at trace time.
 
 import dataclasses
 import functools
-import logging
 from collections.abc import Callable
 
 import flax.linen as nn
@@ -77,8 +76,7 @@ def _cpu_layer_set():
 
     # The native library is built (or found in its cache) now, before any tracing;
     # a failed build is logged once and its convolutions fall back to XLA's.
-    if direct_conv.library() is None:
-        logging.info("cpu layer set without the direct convolution")
+    direct_conv.library()
     return LayerSet(name="cpu", conv_general_dilated=convolution.conv_general_dilated,
                     batch_norm=batch_norm.BatchNorm, max_pool=pooling.max_pool,
                     depthwise_conv=depthwise.depthwise_conv, barrier=barrier.barrier)
