@@ -53,8 +53,6 @@ E2E_WEIGHTINGS = {"confidence": ("confidence", None), "uniform": ("uniform", Non
                   "gm": ("uniform", "gm")}
 
 
-
-
 @flax.struct.dataclass
 class TrainState:
     """Everything a stage needs to resume: saved whole in each checkpoint."""
@@ -315,17 +313,6 @@ def _abort_nonfinite(stage, step, count):
         f"Lower the learning rate, enable grad_clip_norm, or check the input data.")
 
 
-
-
-
-
-
-
-
-
-
-
-
 def stage_steps(config, workdir, stage):
     """Number of updates of a stage: `num_steps`, or `num_epochs` passes over the train sets."""
     stage_config = config[stage]
@@ -335,9 +322,6 @@ def stage_steps(config, workdir, stage):
         len(make_sets.load_index(sources.prepared_index(config, workdir, "train", name))["scan"])
         for name, _ in sources.data_sources(config, workdir, "train"))
     return math.ceil(stage_config.num_epochs * num_sets / stage_config.batch_size)
-
-
-
 
 
 def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn):

@@ -2,7 +2,6 @@
 sets at the data config's or `evals.lowoverlap_range`'s pairwise overlap."""
 
 
-
 from earnet_jax.data import make_sets
 from earnet_jax.evaluation import tables
 from earnet_jax.evaluation.evaluator import Evaluator

@@ -2,7 +2,6 @@
 appended; one index with the largest k, whose first set_size + k images give level k."""
 
 
-
 from earnet_jax.evaluation import engine as evaluation
 from earnet_jax.evaluation import figures, tables
 from earnet_jax.evaluation.evaluator import Evaluator

@@ -1,7 +1,6 @@
 """The cross-dataset setup (paper Table 4): 7-Scenes and DTU sets."""
 
 
-
 from earnet_jax.evaluation import classical_frames as frames
 from earnet_jax.evaluation import tables
 from earnet_jax.evaluation.evaluator import Evaluator
