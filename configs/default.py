@@ -19,20 +19,22 @@ def get_config():
     ("constant" as in the paper, or "cosine" with warmup_steps and
     final_lr_fraction), grad_clip_norm (0 = off), encoder_lr_scale (the
     encoder's learning rate relative to the rest: below 1 keeps pretrained
-    features close to where they started).
+    features close to where they started), eval_every_steps (0: the
+    config's).
 
     Data: one dataset by the flat keys (dataset, root, train_split, ...), or
     several by `train_sources` / `test_sources`, each a dict name ->
     dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
     overlap_range, weight) (`earnet_jax.data.sources.source_defaults()`); training draws
     from the train sources in proportion to their weights, and every test source gets its own table.
+    `val_sources` (same fields) select each stage's exported model (`eval_every_steps`).
 
     evals: the options of evaluate.py's setups (`earnet_jax/evaluation/setups.py`), set
     with `--config.evals.<key>=...`.
     """
     stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
                  schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0,
-                 encoder_lr_scale=1.0)
+                 encoder_lr_scale=1.0, eval_every_steps=0)
     return ml_collections.ConfigDict(dict(
         seed=0,
         stages="pretrain,e2e",  # comma-separated, run in order
@@ -91,13 +93,16 @@ def get_config():
             synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),
             train_sources={},  # name -> source_defaults() fields; {} = the flat keys above
             test_sources={},
+            # Validation: each stage exports its best model on these (earnet_jax.model_selection);
+            # their frames must lie outside every train and test source (sources.check_disjoint).
+            val_sources={},
         ),
         init_from="",  # exported model dir (workdir/models/<stage>) to start from
         # Encoder weights (needs torch): a .pth state_dict of the encoder's
         # PyTorch layout, or "imagenet" (Lite0: the weights package's file).
         init_encoder="",
         eval_batch_size=8,  # sets, global
-        eval_every_steps=0,  # 0 = only after training
+        eval_every_steps=0,  # 0 = only after training (validation: first and last step)
         eval_num_batches=4,  # test batches per periodic evaluation
         final_eval=True,  # test-set summary table after training
         final_eval_classical_sets=0,  # SIFT baseline row on this many test sets (-1 all)

@@ -130,10 +130,12 @@ def abstract_like(tree):
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
 
 
-def export_variables(directory, variables, config, step):
-    """Writes model `variables` ({"params", "batch_stats"}) and config.json to `directory`."""
+def export_variables(directory, variables, config, step, max_to_keep=None):
+    """Writes model `variables` ({"params", "batch_stats"}) and config.json to `directory`
+    (keeping the newest `max_to_keep` steps there; None: all)."""
     directory = pathlib.Path(directory).absolute()
-    with ocp.CheckpointManager(directory) as manager:
+    with ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep)) as manager:
         manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(variables)),
                      force=True)
         manager.wait_until_finished()

@@ -4,9 +4,13 @@ Layout of a training workdir (the paths are the functions below):
     config.json                   the run config, written when training starts
     checkpoints/<stage>/<step>/   resumable training state: items "state" (TrainState)
                                   and "data" (Grain iterator position)
-    models/<stage>/<step>/state   the exported model {"params", "batch_stats"}, with
+    models/<stage>/<step>/state   the exported model {"params", "batch_stats"} (the best
+                                  on validation when the config has validation sources,
+                                  else the last step's), with
     models/<stage>/config.json    the run config (written last: its presence marks a
                                   finished export, `checkpointing.is_exported`)
+    selection/<stage>/            validation history (history.json) and the best model so
+                                  far (best/), when the config has validation sources
     data/synthetic/               rendered synthetic scans (sources with an empty root)
     data/<split>/<source>/        sets.npz, prepared_<size tag>.npz (+ images_<tag>.npy),
                                   data_config.json (what they were built from)
@@ -46,6 +50,16 @@ def checkpoint_dir(workdir, stage):
 def model_dir(workdir, stage):
     """Exported model of a stage (what the next stage and `load_model` read)."""
     return pathlib.Path(workdir) / "models" / stage
+
+
+def selection_file(workdir, stage):
+    """A stage's validation history (`model_selection.Selection`)."""
+    return pathlib.Path(workdir) / "selection" / stage / "history.json"
+
+
+def best_model_dir(workdir, stage):
+    """A stage's best model on validation so far (exported like `model_dir`)."""
+    return pathlib.Path(workdir) / "selection" / stage / "best"
 
 
 def synthetic_data_dir(workdir):

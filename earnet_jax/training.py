@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from earnet_jax import checkpointing, losses, run_dir
+from earnet_jax import checkpointing, losses, model_selection, run_dir
 from earnet_jax import sharding as sharding_lib
 from earnet_jax.averaging.options import CaraOptions
 from earnet_jax.data import augment as augment_lib
@@ -324,13 +324,30 @@ def stage_steps(config, workdir, stage):
     return math.ceil(stage_config.num_epochs * num_sets / stage_config.batch_size)
 
 
-def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn):
+def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn, validate=None):
     """Trains one stage from `variables` (or resumes it) and exports the result.
 
-    eval_fn: `(variables) -> summary dict`, run every `config.eval_every_steps`.
-    Returns the final `{"params", "batch_stats"}`.
+    Evaluations run every `eval_every_steps` (the stage's, else the config's).
+    eval_fn: `(variables) -> summary dict` on test data, for progress only; used
+        when there is no `validate`.
+    validate: `(variables) -> {source: summary}` on the validation sources, run
+        at the first and last steps too; the stage then exports its best
+        evaluated model (`model_selection`), not its last.
+    Returns the exported `{"params", "batch_stats"}`.
     """
     stage_config = config[stage]
+    every = stage_config.eval_every_steps or config.eval_every_steps
+    selection = model_selection.Selection(workdir, stage) if validate is not None else None
+
+    def run_validation(step, state):
+        host = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+        summaries = validate(host)
+        value = selection.record(step, summaries, host, config)
+        medians = ", ".join(f"{k} {s['median']:.2f}" for k, s in summaries.items())
+        _log(f"[{stage}] step {step} validation median: {medians} (criterion {value:.3f}, "
+             f"best so far step {selection.best[0]})")
+        writer.write(stage, step, dict(val=summaries, val_criterion=value))
+
     ckpt_dir, model_dir = run_dir.checkpoint_dir(workdir, stage), run_dir.model_dir(workdir, stage)
     num_steps = stage_steps(config, workdir, stage)
     tx = make_optimizer(stage_config, num_steps)
@@ -348,6 +365,8 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
         state = restored
         _log(f"[{stage}] resumed from {ckpt_dir} at step {start}")
     start = start or 0
+    if selection is not None and start == 0 and not selection.evaluated(0):
+        run_validation(0, state)  # the starting model is a candidate
     step_fn = make_train_step(model, tx, stage, mesh)
     progress = Progress(stage, start, num_steps)
     # Step metrics stay on device until the next log line: fetching them every step would
@@ -373,11 +392,14 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
                     checkpointing.save_train_state(manager, step, state, data_iter, force=True)
                     manager.wait_until_finished()
                     _abort_nonfinite(stage, run_over[0][0], int(run_over[0][1]["nonfinite_run"]))
-            eval_due = config.eval_every_steps and step % config.eval_every_steps == 0
-            if eval_due and step < num_steps:  # the final model is evaluated after training
-                summary = eval_fn({"params": state.params, "batch_stats": state.batch_stats})
-                _log(f"[{stage}] step {step} eval: {tables.format_summary(summary)}")
-                writer.write(stage, step, dict(eval=summary))
+            if every and step % every == 0 and step < num_steps:  # the last: after the loop
+                if selection is not None:
+                    if not selection.evaluated(step):
+                        run_validation(step, state)
+                else:
+                    summary = eval_fn({"params": state.params, "batch_stats": state.batch_stats})
+                    _log(f"[{stage}] step {step} eval: {tables.format_summary(summary)}")
+                    writer.write(stage, step, dict(eval=summary))
                 progress.rate(step)  # evaluation time is not training speed
             if stop.signum is not None:
                 manager.wait_until_finished()  # a save in flight when the signal came
@@ -390,8 +412,17 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn)
     manager.wait_until_finished()
     manager.close()
     final = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
-    checkpointing.export_variables(model_dir, final, config, step)
-    _log(f"[{stage}] done: {step} steps, model exported to {model_dir}")
+    chosen = step
+    if selection is not None:
+        if not selection.evaluated(step):
+            run_validation(step, state)
+        chosen, value = selection.best
+        _log(f"[{stage}] selected step {chosen} on validation (criterion {value:.3f}; last "
+             f"step {step}: {selection.history[-1][1]:.3f})")
+        if chosen != step:
+            final = selection.best_variables()
+    checkpointing.export_variables(model_dir, final, config, chosen)
+    _log(f"[{stage}] done: {step} steps, model of step {chosen} exported to {model_dir}")
     return final
 
 
@@ -491,14 +522,21 @@ def train_and_evaluate(config, workdir):
     predictor = evaluation.Predictor(model, mesh)  # compiled once, reused by every evaluation
     methods = eval_methods(config.model)
 
-    def run_eval(kind, variables, source=None, max_batches=None):
-        """Summary of row kind `kind` (`eval_methods`) on a test source (default: the first)."""
+    def run_eval(kind, variables, source=None, max_batches=None, split="test"):
+        """Summary of row kind `kind` (`eval_methods`) on a source of `split` (default: its
+        first)."""
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
         accumulators, _ = evaluation.evaluate_sets(
-            predictor, variables, sources.eval_dataset(config, workdir, eval_batch, source),
+            predictor, variables,
+            sources.eval_dataset(config, workdir, eval_batch, source, split),
             {kind: methods[kind]}, batch_size=eval_batch, max_batches=max_batches)
         return accumulators[kind].summary()
+
+    val_names = [name for name, _ in sources.data_sources(config, workdir, "val")]
+
+    def validate(kind, variables):
+        return {name: run_eval(kind, variables, name, split="val") for name in val_names}
 
     writer = MetricWriter(workdir)
     variables = None  # made only when needed: initialising traces the whole model
@@ -514,7 +552,8 @@ def train_and_evaluate(config, workdir):
             eval_kind = "uniform" if stage == PRETRAIN else "model"
             variables = train_stage(
                 config, workdir, stage, model, variables, mesh, writer,
-                partial(run_eval, eval_kind, max_batches=config.eval_num_batches))
+                partial(run_eval, eval_kind, max_batches=config.eval_num_batches),
+                partial(validate, eval_kind) if val_names else None)
         trained[stage] = variables
 
     if not config.final_eval:
@@ -541,6 +580,12 @@ def train_and_evaluate(config, workdir):
         _log(f"\ntest source '{name}' ({source['dataset']} {source['split']}{frame_text}):\n"
              + tables.markdown_table(rows, tables.ACCURACY_COLUMNS))
         writer.write("test", 0, {f"{name}/{row}": s for row, s in rows})
+    if val_names:
+        reports = [(stage, model_selection.Selection(workdir, stage).report())
+                   for stage in stages if model_selection.Selection(workdir, stage).history]
+        _log(f"\nmodel selection on validation ({', '.join(val_names)}; criterion: mean of "
+             f"the sources' median errors):\n" + tables.markdown_table(
+                 reports, ("selected_step", "selected_value", "last_step", "last_value")))
     writer.close()
     if jax.process_index() == 0:
         run_dir.summary_file(workdir).write_text(json.dumps(

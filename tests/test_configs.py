@@ -48,10 +48,10 @@ def test_config_has_the_default_keys_and_imports_only_its_base(path):
     default = runpy.run_path(str(CONFIGS / "default.py"))["get_config"]()
     config = runpy.run_path(str(path))["get_config"]()
     # Dataset sources are free-form dicts under their names, checked field by field.
-    free_form = ("data.train_sources.", "data.test_sources.")
+    free_form = ("data.train_sources.", "data.test_sources.", "data.val_sources.")
     assert ({k for k in _leaf_keys(config) if not k.startswith(free_form)}
             == {k for k in _leaf_keys(default) if not k.startswith(free_form)})
-    for split in ("train", "test"):
+    for split in sources.SPLITS:
         for name, entry in config.data[f"{split}_sources"].items():
             assert set(entry) <= set(sources.source_defaults()), (split, name)
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import geometry, run_dir, training
+from earnet_jax import checkpointing, geometry, run_dir, training
 from earnet_jax import view_pairs as pairs
-from earnet_jax.data import synthetic
+from earnet_jax.data import pipeline, sources, synthetic
 from earnet_jax.evaluation import engine as evaluation
 from earnet_jax.evaluation import setups as evaluators
 from earnet_jax.evaluation import tables, trained
@@ -34,7 +34,12 @@ def _tiny_config(data_root):
     config = module.get_config()
     config.stages = "e2e"
     config.e2e.num_steps = 2
-    config.data.update(root=str(data_root), train_sets_per_scan=1, test_sets_per_scan=2)
+    # Validation on the last 10 frames of the train scans, which training does not see.
+    config.data.update(root=str(data_root), train_sets_per_scan=1, test_sets_per_scan=2,
+                       train_frame_range=(0, 20))
+    config.data.val_sources = dict(val=dict(dataset="synthetic", root=str(data_root),
+                                            split="train", frame_range=(20, 30),
+                                            sets_per_scan=1))
     return config
 
 
@@ -84,6 +89,23 @@ def test_locate_model(checkpoint):
     assert run_dir.locate_model(checkpoint / "models" / "e2e").workdir == checkpoint
     with pytest.raises(FileNotFoundError):
         run_dir.locate_model(checkpoint / "data")
+
+
+def test_training_exports_the_validation_selected_model(checkpoint, model):
+    history = json.loads(run_dir.selection_file(checkpoint, "e2e").read_text())["history"]
+    assert [h[0] for h in history] == [0, 2]  # the start and the last step
+    selected = min(history, key=lambda h: h[1])
+    with checkpointing.ocp.CheckpointManager(run_dir.model_dir(checkpoint, "e2e")) as m:
+        assert m.latest_step() == selected[0]
+    # The exported model, evaluated afresh on the validation sets, scores what was recorded.
+    config = model.run_config
+    index = sources.prepared_index(config, checkpoint, "val", "val")
+    batches = pipeline.make_dataset(index, image_size=config.data.image_size, batch_size=4,
+                                    seed=0, train=False)
+    accumulators, _ = evaluation.evaluate_sets(
+        trained.predictor_for(model.config), model.variables, batches,
+        {"m": training.eval_methods(config.model)["model"]}, batch_size=4)
+    assert accumulators["m"].summary()["median"] == pytest.approx(selected[2]["val"], rel=1e-5)
 
 
 def test_basic_setup(model):

@@ -42,3 +42,34 @@ def test_valid_mixture_passes(tmp_path):
     config.data.test_sources = ml_collections.ConfigDict(dict(t=dict(dataset="synthetic",
                                                                      weight=0.0)))
     assert [name for name, _ in sources.data_sources(config, tmp_path, "test")] == ["t"]
+
+
+def _split_config(tmp_path, train=("all", (0, 340)), val=("all", (340, 400)),
+                  test=("all", (400, 500))):
+    """tiny_test with one 7-Scenes source per split, each given as (split, frame_range)."""
+    config = _config(t=dict(dataset="7scenes", root=str(tmp_path), split=train[0],
+                            frame_range=train[1]))
+    for key, name, (split, frames) in (("val", "v", val), ("test", "x", test)):
+        # The same folder spelt another way is the same data.
+        config.data[f"{key}_sources"] = ml_collections.ConfigDict({name: dict(
+            dataset="7scenes", root=f"{tmp_path}/.", split=split, frame_range=frames)})
+    return config
+
+
+@pytest.mark.parametrize("splits", [
+    dict(train=("all", (0, 350))),  # frames 340-349 in train and validation
+    dict(train=("all", None)),  # no range: every frame
+    dict(val=("all", (380, 450))),  # validation reaches into the test frames
+    dict(train=("train", None), val=("test", (0, 100)), test=("all", None)),  # "all" holds both
+])
+def test_frames_shared_between_splits_are_rejected(tmp_path, splits):
+    with pytest.raises(ValueError, match=r"source '[tvx]' and .* source '[vx]' share frames"):
+        sources.check_disjoint(_split_config(tmp_path, **splits), tmp_path)
+
+
+def test_disjoint_splits_pass(tmp_path):
+    sources.check_disjoint(_split_config(tmp_path), tmp_path)
+    # Another split of the same dataset holds other sequences.
+    sources.check_disjoint(_split_config(tmp_path, train=("train", None), val=("test", (0, 100)),
+                                         test=("test", (100, 200))), tmp_path)
+    assert sources.data_sources(_config(), tmp_path, "val") == []  # no flat validation keys

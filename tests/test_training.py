@@ -8,6 +8,7 @@ persistent compilation cache and cheap XLA flags without touching the rest
 of the test session.
 """
 
+import inspect
 import os
 import pathlib
 import runpy
@@ -50,8 +51,9 @@ def run_python(args, env, check=True):
 
 
 def run_here(function, *args, env):
-    """Runs `function(*args)` of this file in a fresh Python process (see `__main__`)."""
-    return run_python([__file__, function.__name__, *args], env)
+    """Runs `function(*args)` in a fresh Python process: its file run as a script, whose
+    `__main__` block calls the function it names (as this file's does)."""
+    return run_python([inspect.getfile(function), function.__name__, *args], env)
 
 
 def test_unknown_config_key_is_rejected_with_valid_keys(tmp_path, subprocess_env):

@@ -2,9 +2,11 @@
 the Grain datasets training and its evaluations read.
 
 A source is one dataset split (`source_defaults()`): the entries of
-`config.data.train_sources` / `test_sources`, or the one dataset of the flat data
-keys. `prepare_data` samples each source's image sets (`make_sets`) and decodes them
-at training size (`prepare`) once per data config, under the run directory.
+`config.data.train_sources` / `val_sources` / `test_sources`, or (train and test) the
+one dataset of the flat data keys. Validation sources select each stage's exported
+model; no frame may belong to sources of two splits (`check_disjoint`).
+`prepare_data` samples each source's image sets (`make_sets`) and decodes them at
+training size (`prepare`) once per data config, under the run directory.
 """
 
 import json
@@ -19,6 +21,9 @@ from jax.experimental import multihost_utils
 from earnet_jax import run_dir
 from earnet_jax.data import make_sets, pipeline, prepare, synthetic
 
+# Splits a config may give sources for; the index seed of split k is data.index_seed + k.
+SPLITS = ("train", "test", "val")
+
 
 def log(message):
     """Progress line on stderr, from process 0 only."""
@@ -27,18 +32,21 @@ def log(message):
 
 
 def source_defaults():
-    """Fields of one entry of `data.train_sources` / `data.test_sources` (overlap_range
-    None: `data.overlap_range`; weight: train sources only)."""
+    """Fields of one entry of `data.<split>_sources` (overlap_range None:
+    `data.overlap_range`; weight: train sources only)."""
     return dict(dataset="synthetic", root="", split="train", frame_range=None, frame_step=1,
                 sets_per_scan=100, overlap_range=None, weight=1.0)
 
 
 def data_sources(config, workdir, split):
-    """`[(name, source dict)]` of a split ("train" / "test"), roots resolved: the
-    `data.<split>_sources` entries, or the one dataset of the flat data keys."""
+    """`[(name, source dict)]` of a split (`SPLITS`), roots resolved: the
+    `data.<split>_sources` entries, or for train and test the one dataset of the flat data
+    keys (validation has no flat keys: no entries, no validation)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     data = config.data
     entries = data[f"{split}_sources"].to_dict()
-    if not entries:
+    if not entries and split != "val":
         entries = {data.dataset: dict(
             dataset=data.dataset, root=data.root, split=data[f"{split}_split"],
             frame_range=data[f"{split}_frame_range"], frame_step=data.frame_step,
@@ -66,6 +74,37 @@ def data_sources(config, workdir, split):
     return sources
 
 
+def _frames_meet(a, b):
+    """Whether frame ranges `a`, `b` (`(first, end)` or None = every frame) share a frame."""
+    if a is None or b is None:
+        return True
+    return max(a[0], b[0]) < min(a[1], b[1])
+
+
+def check_disjoint(config, workdir):
+    """Raises ValueError naming both sources when a frame could lie in sources of two
+    splits: the same dataset and root, the same dataset split (or one of them "all"), and
+    frame ranges that meet (None meets all).
+
+    Validation frames must not be trained on, and test frames must be in neither.
+    """
+    by_split = {split: data_sources(config, workdir, split) for split in SPLITS}
+    for k, first in enumerate(SPLITS):
+        for second in SPLITS[k + 1:]:
+            for name_a, a in by_split[first]:
+                for name_b, b in by_split[second]:
+                    same = (a["dataset"] == b["dataset"]
+                            and (a["split"] == b["split"] or "all" in (a["split"], b["split"]))
+                            and pathlib.Path(a["root"]).resolve()
+                            == pathlib.Path(b["root"]).resolve())
+                    if same and _frames_meet(a["frame_range"], b["frame_range"]):
+                        raise ValueError(
+                            f"{first} source '{name_a}' and {second} source '{name_b}' share "
+                            f"frames of {a['dataset']} {a['root']} ({a['split']}): frame "
+                            f"ranges {a['frame_range']} and {b['frame_range']}; give them "
+                            f"disjoint frame_range values")
+
+
 def prepared_index(config, workdir, split, name=None):
     """Prepared index of source `name` of a split (default: its first source)."""
     name = name or data_sources(config, workdir, split)[0][0]
@@ -87,8 +126,9 @@ def prepare_data(config, workdir):
     data config changes): renders synthetic data if a source asks for it and it is
     absent, samples image sets (make_sets) and decodes them at training size (prepare)."""
     data = config.data
+    check_disjoint(config, workdir)
     if jax.process_index() == 0:
-        for split in ("train", "test"):
+        for split in SPLITS:
             for name, source in data_sources(config, workdir, split):
                 root = pathlib.Path(source["root"])
                 if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
@@ -107,7 +147,7 @@ def prepare_data(config, workdir):
                     run_dir.sets_file(workdir, split, name),
                     sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
                     overlap_range=source["overlap_range"],
-                    seed=data.index_seed + (split == "test"),
+                    seed=data.index_seed + SPLITS.index(split),
                     frame_range=source["frame_range"], frame_step=source["frame_step"])
                 prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
                 stamp.write_text(wanted)
@@ -132,10 +172,10 @@ def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None)
         **pipeline.read_ahead(config.data))
 
 
-def eval_dataset(config, workdir, batch_size, name=None):
-    """One pass over this process's share of a test source's sets (default: the first),
-    in index order."""
+def eval_dataset(config, workdir, batch_size, name=None, split="test"):
+    """One pass over this process's share of the sets of a source of `split` (default: its
+    first source), in index order."""
     return pipeline.make_dataset(
-        prepared_index(config, workdir, "test", name), image_size=config.data.image_size,
+        prepared_index(config, workdir, split, name), image_size=config.data.image_size,
         keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
         seed=config.seed, train=False, **pipeline.read_ahead(config.data))

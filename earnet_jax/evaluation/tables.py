@@ -22,7 +22,9 @@ def markdown_table(rows, columns=None):
     titles = dict(mean="Mn (deg)", median="Med (deg)", nsnt="NS/NT",
                   model_s="Model (s)", averaging_s="Averaging (s)", total_s="Total (s)",
                   num_cameras="#Cam.", time_s="t (s)", peak_rss_mb="peak RSS (MB)",
-                  device_peak_mb="device peak (MB)", num_edges="#Edges", k="k")
+                  device_peak_mb="device peak (MB)", num_edges="#Edges", k="k",
+                  selected_step="selected step", selected_value="val. criterion (deg)",
+                  last_step="last step", last_value="val. at last (deg)")
     for t in (5, 10, 20):
         titles.update({f"acc{t}": f"Acc@{t} (%)", f"auc{t}": f"AUC@{t} (%)"})
     lines = ["| Method | " + " | ".join(titles[c] for c in columns) + " |",
