@@ -4,13 +4,15 @@ scenes and synthetic rooms, tested on held-out frames of both real scenes.
     pip install -e '.[weights]'
     python train.py --config configs/real_cpu.py --workdir runs/real
 
-Train: 7-Scenes sample frames 0-399, the first 80 % of the HoloLens sample
-(frames 3-302 of 373 numbered 3-378) and 60 synthetic rooms, mixed by
-weight (every frame a candidate: frame_step 1). Test: 7-Scenes frames
-400-499 and HoloLens frames 303-378, one table each, with identity,
-pretrained + uniform averaging, end-to-end and SIFT rows. No test frame is
-used for training, sampling or tuning. Sized for <= 60 minutes on a 2-core
-CPU, data preparation included.
+Train: 7-Scenes sample frames 0-339, HoloLens frames 3-254 (of 373 numbered
+3-378) and 60 synthetic rooms, mixed by weight (every frame a candidate:
+frame_step 1). Validation: 7-Scenes frames 340-399 and HoloLens 255-302 (the
+ends of the former training ranges), which select each stage's exported model
+(`earnet_jax.model_selection`). Test: 7-Scenes frames 400-499 and HoloLens
+frames 303-378, one table each, with identity, pretrained + uniform averaging,
+end-to-end and SIFT rows. No test frame is used for training, sampling, model
+selection or tuning. Sized for <= 60 minutes on a 2-core CPU, data
+preparation included.
 
 Images keep their aspect ratio (scaled and centre-cropped to 120x160, so the
 PFA correlates 8x10 feature maps); the ImageNet features of the stem and
@@ -38,10 +40,15 @@ def get_config():
     config.data.synthetic.update(num_scans=60, num_frames=50, render_size=(160, 120))
     config.data.train_sources = dict(
         sevenscenes=dict(dataset="7scenes", root=SEVEN_SCENES, split="all",
-                         frame_range=(0, 400), sets_per_scan=400, weight=0.35),
-        hololens=dict(dataset="7scenes", root=HOLOLENS, split="all", frame_range=(0, 303),
+                         frame_range=(0, 340), sets_per_scan=400, weight=0.35),
+        hololens=dict(dataset="7scenes", root=HOLOLENS, split="all", frame_range=(0, 255),
                       sets_per_scan=400, overlap_range=HOLOLENS_OVERLAP, weight=0.35),
         synthetic=dict(dataset="synthetic", split="train", sets_per_scan=40, weight=0.3))
+    config.data.val_sources = dict(
+        sevenscenes=dict(dataset="7scenes", root=SEVEN_SCENES, split="all",
+                         frame_range=(340, 400), sets_per_scan=30),
+        hololens=dict(dataset="7scenes", root=HOLOLENS, split="all", frame_range=(255, 303),
+                      sets_per_scan=30, overlap_range=HOLOLENS_OVERLAP))
     config.data.test_sources = dict(
         sevenscenes=dict(dataset="7scenes", root=SEVEN_SCENES, split="all",
                          frame_range=(400, 500), sets_per_scan=30),
@@ -54,7 +61,8 @@ def get_config():
                       warmup_steps=20, final_lr_fraction=0.05, encoder_lr_scale=0.1)
     config.final_eval_classical_sets = 30
     config.eval_batch_size = 8
-    config.eval_every_steps = 0
+    config.pretrain.eval_every_steps = 250  # on the validation sources
+    config.e2e.eval_every_steps = 50
     config.log_every_steps = 50
     config.checkpoint_every_steps = 200
     return config
