@@ -24,7 +24,8 @@ def get_config():
     Data: one dataset by the flat keys (dataset, root, train_split, ...), or
     several by `train_sources` / `test_sources`, each a dict name ->
     dict(dataset, root, split, frame_range, frame_step, sets_per_scan,
-    overlap_range, weight) (`earnet_jax.data.sources.source_defaults()`); training draws
+    overlap_range, sampling, angle_range, weight)
+    (`earnet_jax.data.sources.source_defaults()`); training draws
     from the train sources in proportion to their weights, and every test source gets its own table.
 
     evals: the options of evaluate.py's setups (`earnet_jax/evaluation/setups.py`), set
@@ -124,7 +125,8 @@ def get_config():
             outlier_root="",
             outlier_split="test",
             sevenscenes_root="",  # cross-dataset roots ("" = skip that dataset)
-            dtu_root="",  # MVSNet layout
+            dtu_root="",  # MVSNet (Cameras/, Rectified/) or IDR / NeuS (scan*/cameras*.npz)
+            cross_angle_range=(5.0, 30.0),  # DTU sets: pairwise viewing angle, degrees
             cross_sets_per_scan=20,  # sets sampled per cross-dataset scan (paper: 20 / 100)
             cross_frame_step=1,  # keep every s-th frame of a cross-dataset scan
             lowoverlap_range=(0.1, 0.2),  # pairwise overlap of the low-overlap sets

@@ -2,7 +2,15 @@
 
     python -m earnet_jax.data.make_sets --dataset scannet --root DIR --split train \
         --out sets.npz [--frame_range 0:500] [--frame_step 10] [--sets_per_scan 150] \
-        [--overlap_min 0.4 --overlap_max 0.8] [--num_outliers 0] [--seed 0]
+        [--overlap_min 0.4 --overlap_max 0.8] [--sampling auto|overlap|angle] \
+        [--angle_min 5 --angle_max 30] [--num_outliers 0] [--seed 0]
+
+Sampling (`build_index`): "overlap" keeps sets whose pairwise overlaps lie in
+overlap_range; "angle" sets whose pairwise relative rotation angles lie in
+angle_range (degrees, `sampling.relative_angles`) and, where the frames have
+depth, whose overlaps lie in overlap_range as well (so that wide pairs still
+share content; `overlap_range=(0, 1)` drops that). Without a choice, datasets
+without depth (DTU) are sampled by angle, the others by overlap.
 
 Index file (npz, no pickles; `load_index` reads it), with S sets of N images
 (N = set_size + num_outliers):
@@ -12,6 +20,9 @@ Index file (npz, no pickles; `load_index` reads it), with S sets of N images
     rotations   `[S, N, 3, 3]` float64 absolute rotations, world-to-camera
     outlier     `[S, N]` bool  True for the appended other-scan images
     overlaps    `[S, set_size, set_size]` float32 symmetric overlap of the inliers
+                (without depth: against a plane at the frame's nominal depth)
+    angles      `[S, set_size, set_size]` float32 relative rotation angles of the
+                inliers, degrees
     meta        JSON string: arguments, per-scan set counts, skipped frames, missing scans
 """
 
@@ -25,7 +36,7 @@ import numpy as np
 from absl import app, flags
 
 from earnet_jax.data import overlap as overlap_lib
-from earnet_jax.data import sampling
+from earnet_jax.data import sampling as sampling_lib
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +54,20 @@ def read_split(dataset, root, split, frame_range=None):
     return reader.read_split(root, split, frame_range)
 
 
+SAMPLINGS = ("overlap", "angle")
+DEFAULT_ANGLE_RANGE = (5.0, 30.0)  # degrees, of the "angle" sampling
+
+
+def resolve_sampling(sampling, scans):
+    """`sampling` checked, or (None / "auto") "angle" when no frame has depth, else "overlap"."""
+    if sampling in (None, "auto"):
+        has_depth = any(f.depth_path is not None for s in scans for f in s.frames)
+        return "overlap" if has_depth else "angle"
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"unknown sampling {sampling!r} (auto, {', '.join(SAMPLINGS)})")
+    return sampling
+
+
 def _scan_seed(seed, scan_id):
     # Stable per-scan stream: adding or removing scans leaves the others' sets unchanged.
     return np.random.default_rng([seed, zlib.crc32(scan_id.encode())])
@@ -50,8 +75,11 @@ def _scan_seed(seed, scan_id):
 
 def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap_range=(0.4, 0.8),
                 seed=0, frame_range=None, frame_step=1, num_outliers=0, outlier_source=None,
-                grid_width=40, rel_tol=0.1):
+                grid_width=40, rel_tol=0.1, sampling=None, angle_range=DEFAULT_ANGLE_RANGE):
     """Samples `sets_per_scan` sets per scan and writes the index. Returns `out`.
+
+    sampling: "overlap", "angle" or None (by depth; module docstring);
+    angle_range: `(lo, hi)` degrees of the "angle" sampling.
 
     frame_range: `(a, b)`, frame numbers a <= k < b; frame_step: keep every
     k-th readable frame (ScanNet at 30 fps is very redundant: 10 is typical).
@@ -66,6 +94,7 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
     scans, missing = read_split(dataset, root, split, frame_range)
     for s in scans:
         s.frames = s.frames[::frame_step]
+    sampling = resolve_sampling(sampling, scans)
     per_scan, sets = {}, []
     for scan_idx, scan in enumerate(scans):
         if len(scan.frames) < set_size:
@@ -74,13 +103,21 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
             continue
         clouds = overlap_lib.frame_clouds(scan, grid_width)
         matrix = overlap_lib.overlap_matrix(clouds, rel_tol)
-        chosen = sampling.sample_sets(matrix, sets_per_scan, set_size, overlap_range,
-                                      _scan_seed(seed, scan.scan_id))
+        rotations = np.stack([f.rotation for f in scan.frames])
+        angles = sampling_lib.relative_angles(rotations)
+        rng = _scan_seed(seed, scan.scan_id)
+        if sampling == "overlap":
+            chosen = sampling_lib.sample_sets(matrix, sets_per_scan, set_size, overlap_range, rng)
+        else:
+            allowed = (sampling_lib.pairs_in_range(matrix, overlap_range)
+                       if clouds.has_depth.all() else None)
+            chosen = sampling_lib.sample_sets_by_angle(rotations, sets_per_scan, set_size,
+                                                       angle_range, rng, allowed=allowed)
         per_scan[scan.scan_id] = len(chosen)
         if len(chosen) < sets_per_scan:
             log.warning("%s: only %d of %d sets found", scan.scan_id, len(chosen), sets_per_scan)
         for row in chosen:
-            sets.append((scan_idx, row, matrix[np.ix_(row, row)]))
+            sets.append((scan_idx, row, matrix[np.ix_(row, row)], angles[np.ix_(row, row)]))
     pool = list(scans)
     if outlier_source is not None:
         own = {scan.scan_id for scan in scans}
@@ -88,16 +125,17 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
     sizes = [len(s.frames) for s in pool]
     n = set_size + num_outliers
     num = len(sets)
-    scan_col = np.array([scans[s].scan_id for s, _, _ in sets], dtype=str)
+    scan_col = np.array([scans[s[0]].scan_id for s in sets], dtype=str)
     frame_ids = np.zeros((num, n), np.int64)
     paths = np.empty((num, n), dtype=object)
     rotations = np.zeros((num, n, 3, 3))
     outlier = np.zeros((num, n), bool)
     overlaps = np.zeros((num, set_size, set_size), np.float32)
-    for k, (scan_idx, row, ov) in enumerate(sets):
+    angle_col = np.zeros((num, set_size, set_size), np.float32)
+    for k, (scan_idx, row, ov, ang) in enumerate(sets):
         members = [(scan_idx, r) for r in row]
         if num_outliers:
-            picks = sampling.outlier_frames(np.random.default_rng([seed, 1, k]), sizes,
+            picks = sampling_lib.outlier_frames(np.random.default_rng([seed, 1, k]), sizes,
                                             scan_idx, num_outliers)
             members += [tuple(p) for p in picks]
             outlier[k, set_size:] = True
@@ -107,11 +145,13 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
             paths[k, m] = str(pathlib.Path(fr.image_path).resolve())
             rotations[k, m] = fr.rotation
         overlaps[k] = ov
+        angle_col[k] = ang
     meta = {
         "dataset": dataset, "root": str(root), "split": split, "set_size": set_size,
         "num_outliers": num_outliers,
         "outlier_source": list(map(str, outlier_source)) if outlier_source else None,
-        "overlap_range": list(overlap_range), "seed": seed,
+        "overlap_range": list(overlap_range), "sampling": sampling,
+        "angle_range": list(angle_range), "seed": seed,
         "frame_range": list(frame_range) if frame_range else None, "frame_step": frame_step,
         "rel_tol": rel_tol, "grid_width": grid_width, "sets_per_scan": per_scan,
         "skipped_frames": {s.scan_id: s.skip_counts() for s in scans if s.skipped},
@@ -122,7 +162,8 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
     with open(out, "wb") as f:
         np.savez(f, scan=scan_col, frame_ids=frame_ids,
                  image_paths=paths.astype(str).reshape(num, n), rotations=rotations,
-                 outlier=outlier, overlaps=overlaps, meta=np.array(json.dumps(meta)))
+                 outlier=outlier, overlaps=overlaps, angles=angle_col,
+                 meta=np.array(json.dumps(meta)))
     log.info("%s: %d sets from %d scans in %.1f s", out, num, len(scans),
              time.perf_counter() - start)
     return out
@@ -151,7 +192,8 @@ def main(argv):
                       sets_per_scan=cfg.sets_per_scan, set_size=cfg.set_size,
                       overlap_range=(cfg.overlap_min, cfg.overlap_max), seed=cfg.seed,
                       frame_range=_parse_range(cfg.frame_range), frame_step=cfg.frame_step,
-                      num_outliers=cfg.num_outliers)
+                      num_outliers=cfg.num_outliers, sampling=cfg.sampling,
+                      angle_range=(cfg.angle_min, cfg.angle_max))
     index = load_index(out)
     print(f"wrote {len(index['scan'])} sets to {out}; per scan: {index['meta']['sets_per_scan']}")
 
@@ -168,6 +210,10 @@ def _define_flags():
     flags.DEFINE_integer("set_size", 7, "Images per set.")
     flags.DEFINE_float("overlap_min", 0.4, "Lowest pairwise overlap (low-overlap setup: 0.1).")
     flags.DEFINE_float("overlap_max", 0.8, "Highest pairwise overlap (low-overlap setup: 0.2).")
+    flags.DEFINE_enum("sampling", "auto", ["auto", *SAMPLINGS],
+                      "Set rule (auto: angle without depth, else overlap).")
+    flags.DEFINE_float("angle_min", DEFAULT_ANGLE_RANGE[0], "Lowest pairwise angle, degrees.")
+    flags.DEFINE_float("angle_max", DEFAULT_ANGLE_RANGE[1], "Highest pairwise angle, degrees.")
     flags.DEFINE_integer("num_outliers", 0, "Images appended from other scans (0..10).")
     flags.DEFINE_integer("seed", 0, "Random seed.")
 

@@ -1,9 +1,14 @@
-"""Image-set sampling from an overlap matrix, view graphs, corrupted sets.
+"""Image-set sampling by overlap or by viewing angle, view graphs, corrupted sets.
 
 The paper's appendix on sampling is not part of our copy of the paper; the
 rule used here is the one of DESIGN.md: every pair of a set has overlap in
-`[lo, hi]`. Sets are grown greedily at random (a random start frame, then a
-random frame compatible with all chosen ones) and duplicates are rejected.
+`[lo, hi]`. Datasets without depth (DTU) are sampled by viewing angle
+instead: every pair's relative rotation angle in `[lo, hi]` degrees. The
+angle of pair (i, j) is the geodesic angle of `R_ij = R_j R_i^T` (the
+rotation the network predicts; roll counts, unlike the angle between
+optical axes). Both rules only decide which pairs are compatible; one greedy
+grower (`grow_sets`) draws the sets: a random start frame, then a random
+frame compatible with all chosen ones; duplicates are rejected.
 """
 
 import numpy as np
@@ -11,17 +16,36 @@ import numpy as np
 from earnet_jax.data import overlap as overlap_lib
 
 
-def sample_sets(overlap, num_sets, set_size=7, overlap_range=(0.4, 0.8), rng=None,
-                max_attempts=None):
-    """Draws up to `num_sets` distinct sets whose pairwise overlaps are in range.
+def pairs_in_range(values, value_range):
+    """`[F, F]` bool: pairs whose value lies in the closed `value_range`, diagonal False."""
+    lo, hi = value_range
+    ok = (values >= lo) & (values <= hi)
+    np.fill_diagonal(ok, False)
+    return ok
 
-    overlap: `[F, F]` symmetric. Returns int `[S, set_size]` frame indices
-    (each row sorted), S <= num_sets when the scan has too few valid sets.
-    max_attempts: greedy tries (default 50 per requested set).
+
+def relative_angles(rotations):
+    """Geodesic angle of `R_ij = R_j R_i^T` between all pairs, degrees.
+
+    rotations: `[F, 3, 3]` world-to-camera. Returns `[F, F]` float64 in
+    [0, 180]. `tr(R_j R_i^T)` is the dot product of the flattened matrices, so
+    memory is O(F^2), not O(9 F^2).
+    """
+    flat = np.asarray(rotations, np.float64).reshape(-1, 9)
+    cos = (flat @ flat.T - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def grow_sets(compatible, num_sets, set_size, rng=None, max_attempts=None):
+    """Draws up to `num_sets` distinct sets in which every pair is compatible.
+
+    compatible: `[F, F]` symmetric bool (diagonal ignored). Returns int
+    `[S, set_size]` frame indices (each row sorted), S <= num_sets when too
+    few sets exist or were found. max_attempts: greedy tries (default 50 per
+    requested set).
     """
     rng = np.random.default_rng(rng)
-    lo, hi = overlap_range
-    ok = (overlap >= lo) & (overlap <= hi)
+    ok = np.array(compatible, bool)
     np.fill_diagonal(ok, False)
     starts = np.flatnonzero(ok.sum(1) >= set_size - 1)
     found, seen = [], set()
@@ -44,6 +68,28 @@ def sample_sets(overlap, num_sets, set_size=7, overlap_range=(0.4, 0.8), rng=Non
             if len(found) == num_sets:
                 break
     return np.array(found, np.int64).reshape(-1, set_size)
+
+
+def sample_sets(overlap, num_sets, set_size=7, overlap_range=(0.4, 0.8), rng=None,
+                max_attempts=None):
+    """Sets whose pairwise overlaps are in range. overlap: `[F, F]` symmetric.
+    Returns int `[S, set_size]` (`grow_sets`)."""
+    return grow_sets(pairs_in_range(overlap, overlap_range), num_sets, set_size, rng,
+                     max_attempts)
+
+
+def sample_sets_by_angle(rotations, num_sets, set_size, angle_range_deg, rng=None,
+                         max_attempts=None, allowed=None):
+    """Sets whose pairwise relative rotation angles (`relative_angles`) are in range.
+
+    rotations: `[F, 3, 3]` world-to-camera. allowed: optional `[F, F]` bool that
+    a pair must satisfy as well (e.g. a lower overlap bound where there is
+    depth). Returns int `[S, set_size]` (`grow_sets`).
+    """
+    ok = pairs_in_range(relative_angles(rotations), angle_range_deg)
+    if allowed is not None:
+        ok &= allowed
+    return grow_sets(ok, num_sets, set_size, rng, max_attempts)
 
 
 def view_graph(clouds, *, temporal_window=3, neighbours=10, candidates=40, min_overlap=0.1,

@@ -28,9 +28,13 @@ def log(message):
 
 def source_defaults():
     """Fields of one entry of `data.train_sources` / `data.test_sources` (overlap_range
-    None: `data.overlap_range`; weight: train sources only)."""
+    None: `data.overlap_range`; weight: train sources only). sampling: "overlap",
+    "angle" (pairwise rotation angle in angle_range degrees, and overlap in
+    overlap_range where there is depth: wider baselines) or None (angle without
+    depth, else overlap; `make_sets`); angle_range None: `make_sets.DEFAULT_ANGLE_RANGE`."""
     return dict(dataset="synthetic", root="", split="train", frame_range=None, frame_step=1,
-                sets_per_scan=100, overlap_range=None, weight=1.0)
+                sets_per_scan=100, overlap_range=None, sampling=None, angle_range=None,
+                weight=1.0)
 
 
 def data_sources(config, workdir, split):
@@ -58,10 +62,14 @@ def data_sources(config, workdir, split):
             source["root"] = str(run_dir.synthetic_data_dir(workdir))
         if not source["root"]:
             raise ValueError(f"data.{split}_sources.{name}: root is empty")
-        for key in ("frame_range", "overlap_range"):
+        for key in ("frame_range", "overlap_range", "angle_range"):
             if source[key] is not None:
                 source[key] = tuple(source[key])
         source["overlap_range"] = source["overlap_range"] or tuple(data.overlap_range)
+        source["angle_range"] = source["angle_range"] or make_sets.DEFAULT_ANGLE_RANGE
+        if source["sampling"] not in (None, *make_sets.SAMPLINGS):
+            raise ValueError(f"data.{split}_sources.{name}: sampling must be None or one of "
+                             f"{make_sets.SAMPLINGS}, got {source['sampling']!r}")
         sources.append((name, source))
     return sources
 
@@ -106,8 +114,8 @@ def prepare_data(config, workdir):
                     source["dataset"], root, source["split"],
                     run_dir.sets_file(workdir, split, name),
                     sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
-                    overlap_range=source["overlap_range"],
-                    seed=data.index_seed + (split == "test"),
+                    overlap_range=source["overlap_range"], sampling=source["sampling"],
+                    angle_range=source["angle_range"], seed=data.index_seed + (split == "test"),
                     frame_range=source["frame_range"], frame_step=source["frame_step"])
                 prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
                 stamp.write_text(wanted)

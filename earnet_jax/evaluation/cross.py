@@ -1,4 +1,9 @@
-"""The cross-dataset setup (paper Table 4): 7-Scenes and DTU sets."""
+"""The cross-dataset setup (paper Table 4): 7-Scenes and DTU sets.
+
+7-Scenes sets are sampled by depth overlap (`config.data.overlap_range`), DTU
+sets (no depth; either layout of `data/dtu.py`) by pairwise viewing angle in
+`evals.cross_angle_range` degrees.
+"""
 
 
 from earnet_jax.evaluation import classical_frames as frames
@@ -23,6 +28,7 @@ class CrossEvaluator(Evaluator):
             index = self.index(f"cross_{dataset}", dataset, root, "test",
                                sets_per_scan=ev.cross_sets_per_scan,
                                overlap_range=tuple(cfg.overlap_range),
+                               angle_range=tuple(ev.cross_angle_range),
                                frame_step=ev.cross_frame_step)
             lookup = (frames.FrameLookup.from_split(dataset, root, "test")
                       if ev.classical_max_sets else None)

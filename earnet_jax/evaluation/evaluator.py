@@ -29,8 +29,10 @@ class Evaluator:
         self.workdir = workdir
 
     def index(self, name, dataset, root, split, *, sets_per_scan, overlap_range,
-              frame_range=None, num_outliers=0, frame_step=1, outlier_source=None):
-        """Builds (once; reused when present) an index file under `out_dir/indices`."""
+              frame_range=None, num_outliers=0, frame_step=1, outlier_source=None,
+              angle_range=make_sets.DEFAULT_ANGLE_RANGE):
+        """Builds (once; reused when present) an index file under `out_dir/indices`
+        (sampled by overlap, or by angle in angle_range for datasets without depth)."""
         path = self.root_dir / "indices" / f"{name}.npz"
         if not path.is_file():
             make_sets.build_index(dataset, root, split, path, sets_per_scan=sets_per_scan,
@@ -38,7 +40,7 @@ class Evaluator:
                                   overlap_range=overlap_range,
                                   seed=self.config.data.index_seed, frame_range=frame_range,
                                   num_outliers=num_outliers, frame_step=frame_step,
-                                  outlier_source=outlier_source)
+                                  outlier_source=outlier_source, angle_range=angle_range)
         return path
 
     def test_frame_range(self):
