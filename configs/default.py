@@ -87,8 +87,12 @@ def get_config():
             read_threads=2,  # threads per process reading batches (0 = in the consumer)
             prefetch_batches=4,  # batches read ahead per process (0 = none)
             # Rendered when dataset == "synthetic" and root holds no dataset; the
-            # last num_scans // 5 scans are the test split.
-            synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0),
+            # last num_scans // 5 scans are the test split. textures: "procedural" or
+            # "photos" (crops of scikit-image's bundled photos, plus the colour frames of
+            # texture_frames: ((root, (first, last)), ...) 7-Scenes-layout frame ids
+            # first <= k < last, each inside a train source's frame_range and no held-out one).
+            synthetic=dict(num_scans=20, num_frames=100, render_size=(160, 120), seed=0,
+                           textures="procedural", texture_frames=()),
             train_sources={},  # name -> source_defaults() fields; {} = the flat keys above
             test_sources={},
         ),

@@ -1,8 +1,10 @@
 """Synthetic scenes: exact depth, determinism, sets in range, CLIs."""
 
+import json
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 
@@ -82,3 +84,19 @@ def test_clis(tmp_path):
                    check=True)
     index = make_sets.load_index(out)
     assert index["meta"]["split"] == "test" and index["meta"]["overlap_range"] == [0.3, 0.8]
+
+
+def test_cli_photo_textures(tmp_path):
+    real = tmp_path / "real" / "seq-01"
+    real.mkdir(parents=True)
+    for k in range(3):
+        cv2.imwrite(str(real / f"frame-{k:06d}.color.png"), np.full((24, 32, 3), 40 * k, np.uint8))
+    cli = [sys.executable, "-m", "earnet_jax.data.synthetic", "--out", str(tmp_path / "out"),
+           "--scans", "1", "--frames", "2", "--size", "32x24", "--workers", "1",
+           "--textures", "photos"]
+    subprocess.run(cli + ["--texture_frames", f"{tmp_path / 'real'}:0:2"], check=True)
+    scene = json.loads((tmp_path / "out/scans/scene0000_00/scene.json").read_text())
+    assert scene["textures"] == "photos"
+    bad = subprocess.run(cli + ["--texture_frames", f"{tmp_path / 'real'}:0"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "ROOT:FIRST:LAST" in bad.stderr

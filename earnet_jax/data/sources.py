@@ -17,7 +17,7 @@ import jax
 from jax.experimental import multihost_utils
 
 from earnet_jax import run_dir
-from earnet_jax.data import make_sets, pipeline, prepare, synthetic
+from earnet_jax.data import make_sets, pipeline, prepare, synthetic, textures
 
 
 def log(message):
@@ -75,10 +75,19 @@ def prepared_index(config, workdir, split, name=None):
 
 def _render_synthetic(config, root):
     syn = config.data.synthetic
-    log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames into {root}")
+    texture_frames = textures.parse_frame_ranges(syn.texture_frames)
+    if texture_frames:
+        # No test frame may reach training as a texture. (The workdir argument only
+        # resolves synthetic roots, which the check ignores.)
+        textures.check_training_frames(
+            texture_frames, [s for _, s in data_sources(config, root, "train")],
+            [s for _, s in data_sources(config, root, "test")])
+    log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames "
+        f"({syn.textures} textures) into {root}")
     start = time.perf_counter()
     synthetic.generate_dataset(root, num_scans=syn.num_scans, num_frames=syn.num_frames,
-                               size=tuple(syn.render_size), seed=syn.seed)
+                               size=tuple(syn.render_size), seed=syn.seed,
+                               textures=syn.textures, texture_frames=texture_frames)
     log(f"rendered in {time.perf_counter() - start:.0f} s")
 
 

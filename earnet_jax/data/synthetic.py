@@ -9,6 +9,12 @@ the free centre of the room while the view sweeps yaw and pitch at different
 frequencies (a Lissajous pattern), so that 7-image sets with pairwise
 overlap in [0.4, 0.8] exist.
 
+Textures are procedural (default) or, with `textures="photos"`, crops of real
+photographs (`textures.py`: scikit-image's bundled photos and optionally
+frames of real training ranges). Photo textures come from their own random
+stream, so a seed renders the same geometry, poses, depth and sensor noise in
+both modes; only the colours differ.
+
 Output is the ScanNet SensReader layout (see `scannet.py`), so the same
 reader, sampler and pipeline run on it:
 
@@ -16,7 +22,8 @@ reader, sampler and pipeline run on it:
                             intrinsic/intrinsic_{color,depth}.txt, scene.json}
     OUT/scannetv2_train.txt, OUT/scannetv2_test.txt  (last ~20% of scans: test)
 
-    python -m earnet_jax.data.synthetic --out DIR --scans 20 --frames 100 --size 160x120
+    python -m earnet_jax.data.synthetic --out DIR --scans 20 --frames 100 --size 160x120 \
+        [--textures photos [--texture_frames ROOT:FIRST:LAST ...]]
 """
 
 import dataclasses
@@ -30,6 +37,9 @@ import cv2
 import numpy as np
 from absl import app, flags
 
+from earnet_jax.data import textures as photo_textures
+
+TEXTURE_MODES = ("procedural", "photos")
 TEXTURE_SIZE = 256
 TEXEL_METRES = 0.01  # one texel per centimetre: a texture repeats every 2.56 m
 # Furniture stands in a band of this width along the walls; the camera stays
@@ -291,15 +301,33 @@ def _write_matrix(path, m):
     np.savetxt(path, m, fmt="%.9f")
 
 
-def generate_scan(scan_dir, *, num_frames, size, seed):
+def with_photo_textures(room, bank, seed):
+    """`room` with its textures replaced by photo crops from `bank` (a
+    `textures.PhotoBank`), drawn from the stream spawned off `seed`. Returns the
+    room and each texture's provenance (`textures.photo_texture`)."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+    drawn = [photo_textures.photo_texture(rng, bank, TEXTURE_SIZE)
+             for _ in range(len(room.textures))]
+    return (dataclasses.replace(room, textures=np.stack([t for t, _ in drawn])),
+            [source for _, source in drawn])
+
+
+def generate_scan(scan_dir, *, num_frames, size, seed, bank=None):
     """Renders one scan into `scan_dir` (ScanNet layout). Returns the `Room`.
 
     seed: int or list of ints (a `np.random.default_rng` seed, kept in scene.json).
+    bank: a `textures.PhotoBank` for photo textures, None for procedural ones.
     """
     rng = np.random.default_rng(seed)
     width, height = size
+    # Procedural textures are drawn (inside make_room) in photo mode too: the
+    # trajectory and the sensor noise come after them from the same stream.
     room = make_room(rng)
     poses = make_trajectory(rng, room, num_frames)
+    scene = {"size": room.size.tolist(), "boxes": room.boxes.tolist(), "seed": seed,
+             "textures": "procedural" if bank is None else "photos"}
+    if bank is not None:
+        room, scene["texture_sources"] = with_photo_textures(room, bank, seed)
     k = default_intrinsics(width, height)
     scan_dir = pathlib.Path(scan_dir)
     for sub in ("color", "depth", "pose", "intrinsic"):
@@ -315,14 +343,13 @@ def generate_scan(scan_dir, *, num_frames, size, seed):
         depth_mm = np.clip(np.rint(depth * 1000), 0, 65535).astype(np.uint16)
         cv2.imwrite(str(scan_dir / "depth" / f"{n}.png"), depth_mm)
         _write_matrix(scan_dir / "pose" / f"{n}.txt", pose)
-    (scan_dir / "scene.json").write_text(json.dumps(
-        {"size": room.size.tolist(), "boxes": room.boxes.tolist(), "seed": seed}))
+    (scan_dir / "scene.json").write_text(json.dumps(scene))
     return room
 
 
 def _generate_one(args):
-    scan_dir, num_frames, size, seed = args
-    generate_scan(scan_dir, num_frames=num_frames, size=size, seed=seed)
+    scan_dir, num_frames, size, seed, bank = args
+    generate_scan(scan_dir, num_frames=num_frames, size=size, seed=seed, bank=bank)
     return scan_dir
 
 
@@ -331,19 +358,30 @@ def scan_name(k):
 
 
 def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), seed=0,
-                     num_workers=None):
+                     num_workers=None, textures="procedural", texture_frames=()):
     """Writes `num_scans` synthetic scans plus split files. Returns `out_dir`.
 
     Deterministic from `seed` (scan k uses seed sequence `[seed, k]`).
     The last `max(1, num_scans // 5)` scans form the test split (all scans
     are train when num_scans == 1). num_workers: processes (default: CPUs).
+    textures: one of TEXTURE_MODES. texture_frames: `((root, (first, last)),
+    ...)` 7-Scenes-layout frame ranges whose colour images join the bundled
+    photos in "photos" mode. They are used as given: the caller passes training
+    frames only (`sources._render_synthetic` checks a config's ranges).
     """
+    if textures not in TEXTURE_MODES:
+        raise ValueError(f"textures must be one of {TEXTURE_MODES}, got {textures!r}")
+    texture_frames = photo_textures.parse_frame_ranges(texture_frames)
+    if texture_frames and textures != "photos":
+        raise ValueError(f"texture_frames are photo textures: set textures='photos' "
+                         f"(got {textures!r})")
+    bank = photo_textures.photo_bank(texture_frames) if textures == "photos" else None
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = [scan_name(k) for k in range(num_scans)]
     num_test = max(1, num_scans // 5) if num_scans > 1 else 0
     jobs = [(str(out_dir / "scans" / n), num_frames, tuple(size),
-             [seed, k]) for k, n in enumerate(names)]
+             [seed, k], bank) for k, n in enumerate(names)]
     workers = min(num_workers or os.cpu_count() or 1, num_scans)
     if workers > 1:
         # spawn: the parent may have imported (multithreaded) JAX.
@@ -364,8 +402,16 @@ def main(argv):
     cfg = flags.FLAGS
     width, height = (int(v) for v in cfg.size.lower().split("x"))
     start = time.perf_counter()
+    texture_frames = []
+    for entry in cfg.texture_frames:
+        try:
+            root, first, last = entry.rsplit(":", 2)
+            texture_frames.append((root, (int(first), int(last))))
+        except ValueError:
+            raise app.UsageError(f"--texture_frames: ROOT:FIRST:LAST, got {entry!r}") from None
     out = generate_dataset(cfg.out, num_scans=cfg.scans, num_frames=cfg.frames,
-                           size=(width, height), seed=cfg.seed, num_workers=cfg.workers or None)
+                           size=(width, height), seed=cfg.seed, num_workers=cfg.workers or None,
+                           textures=cfg.textures, texture_frames=texture_frames)
     print(f"wrote {cfg.scans} scans x {cfg.frames} frames ({width}x{height}) to {out} "
           f"in {time.perf_counter() - start:.1f} s")
 
@@ -378,6 +424,9 @@ def _define_flags():
     flags.DEFINE_string("size", "160x120", "Image size WxH.")
     flags.DEFINE_integer("seed", 0, "Random seed.")
     flags.DEFINE_integer("workers", 0, "Processes (0 = number of CPUs).")
+    flags.DEFINE_enum("textures", "procedural", TEXTURE_MODES, "Texture source.")
+    flags.DEFINE_multi_string("texture_frames", [], "ROOT:FIRST:LAST: 7-Scenes-layout "
+                              "training frames (ids FIRST <= k < LAST) as photo textures.")
 
 
 if __name__ == "__main__":
