@@ -146,21 +146,27 @@ def test_config_texture_frames_must_be_training_frames(tmp_path):
     root = _write_frames(tmp_path / "real", range(10))
     # A train range (root spelled differently) renders.
     out = tmp_path / "ok"
-    sources._render_synthetic(_config(root, ((f"{root}/../real", (1, 6)),)), out)
+    sources._render_synthetic(_config(root, ((f"{root}/../real", (1, 6)),)), tmp_path, out)
     assert (out / "scannetv2_test.txt").is_file()
     bad = {((str(root), (4, 8)),): "is not inside",  # runs into the test range
            ((str(root), (0, 12)),): "is not inside"}
     for frames, message in bad.items():
         with pytest.raises(ValueError, match=message):
-            sources._render_synthetic(_config(root, frames), tmp_path / "bad")
+            sources._render_synthetic(_config(root, frames), tmp_path, tmp_path / "bad")
     # A train range that meets a held-out source's.
     with pytest.raises(ValueError, match=r"shares frames with the held-out source range \(6, 10\)"):
         sources._render_synthetic(_config(root, ((str(root), (5, 8)),), train_range=(0, 10)),
-                                  tmp_path / "bad")
+                                  tmp_path, tmp_path / "bad")
+    # Validation frames are held out too.
+    config = _config(root, ((str(root), (1, 6)),))
+    config.data.val_sources = ml_collections.ConfigDict(dict(
+        real=dict(dataset="7scenes", root=str(root), split="all", frame_range=(4, 6))))
+    with pytest.raises(ValueError, match=r"held-out source range \(4, 6\)"):
+        sources._render_synthetic(config, tmp_path, tmp_path / "bad")
     # A "train" split picks sequences a frame range does not see.
     with pytest.raises(ValueError, match="split 'all'"):
         sources._render_synthetic(_config(root, ((str(root), (0, 6)),), split="train"),
-                                  tmp_path / "bad")
+                                  tmp_path, tmp_path / "bad")
     assert not (tmp_path / "bad").exists()
 
 

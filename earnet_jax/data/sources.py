@@ -120,15 +120,14 @@ def prepared_index(config, workdir, split, name=None):
                                        config.data.keep_aspect_ratio)
 
 
-def _render_synthetic(config, root):
+def _render_synthetic(config, workdir, root):
     syn = config.data.synthetic
     texture_frames = textures.parse_frame_ranges(syn.texture_frames)
     if texture_frames:
-        # No test frame may reach training as a texture. (The workdir argument only
-        # resolves synthetic roots, which the check ignores.)
+        # No validation or test frame may reach training as a texture.
         textures.check_training_frames(
-            texture_frames, [s for _, s in data_sources(config, root, "train")],
-            [s for _, s in data_sources(config, root, "test")])
+            texture_frames, [s for _, s in data_sources(config, workdir, "train")],
+            [s for split in ("val", "test") for _, s in data_sources(config, workdir, split)])
     log(f"rendering {syn.num_scans} synthetic scans x {syn.num_frames} frames "
         f"({syn.textures} textures) into {root}")
     start = time.perf_counter()
@@ -149,7 +148,7 @@ def prepare_data(config, workdir):
             for name, source in data_sources(config, workdir, split):
                 root = pathlib.Path(source["root"])
                 if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
-                    _render_synthetic(config, root)
+                    _render_synthetic(config, workdir, root)
                 out = run_dir.index_dir(workdir, split, name)
                 shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
                                                "index_seed")}
