@@ -82,7 +82,12 @@ def get_config():
             test_frame_range=ml_collections.FieldReference(None, field_type=tuple),
             frame_step=1,  # keep every k-th frame (ScanNet at 30 fps: 10)
             index_seed=0,
-            augment=True,
+            augment=True,  # colour jitter (earnet_jax.data.augment)
+            # Training images warped by their own random camera rotation, labels turned
+            # with them (earnet_jax.data.rotation_augment): angles uniform in +-deg, a
+            # `probability` share of the sets; zoomed in just enough that no border shows
+            # at the largest angles. 0 deg = off (then indexes without intrinsics work).
+            rotation_augment=dict(yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, probability=1.0),
             num_workers=0,  # Grain worker processes (0 = in the main process)
             read_threads=2,  # threads per process reading batches (0 = in the consumer)
             prefetch_batches=4,  # batches read ahead per process (0 = none)

@@ -10,6 +10,7 @@ Index file (npz, no pickles; `load_index` reads it), with S sets of N images
     frame_ids   `[S, N]` int   frame numbers
     image_paths `[S, N]` str   absolute image paths
     rotations   `[S, N, 3, 3]` float64 absolute rotations, world-to-camera
+    intrinsics  `[S, N, 3, 3]` float64 K on the image files' pixel grid (`data.intrinsics`)
     outlier     `[S, N]` bool  True for the appended other-scan images
     overlaps    `[S, set_size, set_size]` float32 symmetric overlap of the inliers
     meta        JSON string: arguments, per-scan set counts, skipped frames, missing scans
@@ -24,6 +25,7 @@ import zlib
 import numpy as np
 from absl import app, flags
 
+from earnet_jax.data import intrinsics as intrinsics_lib
 from earnet_jax.data import overlap as overlap_lib
 from earnet_jax.data import sampling
 
@@ -92,6 +94,7 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
     frame_ids = np.zeros((num, n), np.int64)
     paths = np.empty((num, n), dtype=object)
     rotations = np.zeros((num, n, 3, 3))
+    intrinsics, image_k = np.zeros((num, n, 3, 3)), {}  # image_k: pool scan -> its frames' K
     outlier = np.zeros((num, n), bool)
     overlaps = np.zeros((num, set_size, set_size), np.float32)
     for k, (scan_idx, row, ov) in enumerate(sets):
@@ -106,6 +109,9 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
             frame_ids[k, m] = fr.frame_id
             paths[k, m] = str(pathlib.Path(fr.image_path).resolve())
             rotations[k, m] = fr.rotation
+            if s not in image_k:
+                image_k[s] = intrinsics_lib.image_intrinsics(pool[s])
+            intrinsics[k, m] = image_k[s][r]
         overlaps[k] = ov
     meta = {
         "dataset": dataset, "root": str(root), "split": split, "set_size": set_size,
@@ -122,6 +128,7 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
     with open(out, "wb") as f:
         np.savez(f, scan=scan_col, frame_ids=frame_ids,
                  image_paths=paths.astype(str).reshape(num, n), rotations=rotations,
+                 intrinsics=intrinsics,
                  outlier=outlier, overlaps=overlaps, meta=np.array(json.dumps(meta)))
     log.info("%s: %d sets from %d scans in %.1f s", out, num, len(scans),
              time.perf_counter() - start)

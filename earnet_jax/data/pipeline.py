@@ -7,12 +7,14 @@
                        # rotations [B, N, 3, 3] float32 world-to-camera ground truth,
                        # outlier [B, N] bool (only for corrupted-set indices),
                        # jitter [B, 3] float32 colour-jitter factors (train, augment)
+                       # (train with rotation_augment: images warped, rotations dR R)
     state = it.get_state()   # JSON-able; it.set_state(state) resumes exactly
 
 Order of operations: source -> (train: global shuffle + repeat) -> (several
-indexes: weighted mixture) -> per-example random map (pair choice, decode, jitter factors)
--> shard `[process_index::process_count]` -> batch -> read-ahead threads ->
-optional worker processes. (The map is lazy: a process decodes only its own shard.)
+indexes: weighted mixture) -> per-example random map (pair choice, decode, jitter
+factors, rotation warp) -> shard `[process_index::process_count]` -> batch ->
+read-ahead threads -> optional worker processes. (The map is lazy: a process decodes
+only its own shard.)
 
 Each process reads `read_threads` batches at a time and at most `prefetch_batches`
 ahead of its consumer (`grain.ReadOptions`). Grain's defaults (16 threads, 500
@@ -24,9 +26,12 @@ and repeats every index on its own, then interleaves them deterministically
 in proportion to the weights (`grain.MapDataset.mix`), so each dataset keeps
 its share whatever its size, and the position is still one integer.
 The host only gathers uint8 arrays and draws each set's colour-jitter factors;
-the training step applies them on device (`earnet_jax.data.augment`). Every random choice comes
-from Grain's per-element seeds derived from `seed`, so the stream is the same
-for any num_workers and resumes exactly.
+the training step applies them on device (`earnet_jax.data.augment`). Rotation
+augmentation (`earnet_jax.data.rotation_augment`) warps the chosen images on the host
+and turns their labels; it needs the index's `intrinsics` (indexes prepared before
+they existed are refused with it on, and read as before with it off). Every random
+choice comes from Grain's per-element seeds derived from `seed`, so the stream is the
+same for any num_workers and resumes exactly.
 
 train=False: no shuffle, one pass in index order, and the last
 batch is kept even when smaller than batch_size (drop_remainder=False): eval
@@ -40,8 +45,10 @@ import jax
 import numpy as np
 
 from earnet_jax.data import augment as augment_lib
+from earnet_jax.data import intrinsics as intrinsics_lib
+from earnet_jax.data import rotation_augment as rotation_lib
 from earnet_jax.data.make_sets import load_index
-from earnet_jax.data.prepare import image_hw, load_image
+from earnet_jax.data.prepare import decode_image, image_hw, resize_image
 
 # make_dataset's read-ahead when the caller names none (configs/default.py sets the same).
 READ_AHEAD = dict(read_threads=2, prefetch_batches=4)
@@ -57,12 +64,18 @@ class SetSource(grain.sources.RandomAccessDataSource):
     """Random access to the image sets of an index file.
 
     Element: dict(images uint8 `[N, H, W, 3]`, rotations float32 `[N, 3, 3]`,
-    outlier bool `[N]`). A prepared index reads its memory-mapped array
+    outlier bool `[N]`, and with `rotation_ranges` intrinsics float64 `[N, 3, 3]`, K
+    of these images). A prepared index reads its memory-mapped array
     (opened lazily, so the source pickles cheaply into worker processes); a
     raw index decodes and resizes with OpenCV on access.
+
+    rotation_ranges: the rotation augmentation the elements are for (None: off). The
+    index must hold intrinsics then; a prepared index's cameras are checked against
+    the ranges here (`rotation_augment.border_safe_zoom`), so that a field of view too
+    narrow for them fails before training starts.
     """
 
-    def __init__(self, index_file, image_size, keep_aspect_ratio=False):
+    def __init__(self, index_file, image_size, keep_aspect_ratio=False, rotation_ranges=None):
         index = load_index(index_file)
         self._image_size = image_hw(image_size)
         self._keep_aspect_ratio = keep_aspect_ratio
@@ -70,6 +83,14 @@ class SetSource(grain.sources.RandomAccessDataSource):
         self._outlier = index["outlier"]
         self._paths = index["image_paths"]
         self._image_idx = index.get("image_idx")
+        self._intrinsics = index.get("intrinsics") if rotation_ranges is not None else None
+        if rotation_ranges is not None and self._intrinsics is None:
+            stamp = pathlib.Path(index_file).parent / "data_config.json"
+            raise ValueError(
+                f"{index_file} holds no intrinsics (made before rotation augmentation "
+                f"existed): make and prepare it again (make_sets, prepare; in a train.py "
+                f"workdir, delete {stamp} and train.py does), or set the angles of "
+                f"data.rotation_augment to 0")
         self._images_file = None
         self._images = None
         if self._image_idx is not None:
@@ -79,19 +100,31 @@ class SetSource(grain.sources.RandomAccessDataSource):
                 raise ValueError(f"{index_file} was prepared at (H, W), keep_aspect_ratio = "
                                  f"{prepared}, not {(self._image_size, keep_aspect_ratio)}")
             self._images_file = str(pathlib.Path(index_file).parent / meta["images_file"])
+            if self._intrinsics is not None:
+                for k in np.unique(self._intrinsics.reshape(-1, 3, 3), axis=0):
+                    rotation_lib.border_safe_zoom(k, self._image_size, rotation_ranges)
 
     def __len__(self):
         return len(self._rotations)
 
     def __getitem__(self, i):
+        element = {"rotations": self._rotations[i], "outlier": self._outlier[i]}
         if self._image_idx is not None:
             if self._images is None:
                 self._images = np.load(self._images_file, mmap_mode="r")
-            images = np.asarray(self._images[self._image_idx[i]])
-        else:
-            images = np.stack([load_image(p, self._image_size, self._keep_aspect_ratio)
-                               for p in self._paths[i]])
-        return {"images": images, "rotations": self._rotations[i], "outlier": self._outlier[i]}
+            element["images"] = np.asarray(self._images[self._image_idx[i]])
+            if self._intrinsics is not None:
+                element["intrinsics"] = self._intrinsics[i]
+            return element
+        decoded = [decode_image(p) for p in self._paths[i]]
+        element["images"] = np.stack([resize_image(rgb, self._image_size, self._keep_aspect_ratio)
+                                      for rgb in decoded])
+        if self._intrinsics is not None:
+            element["intrinsics"] = np.stack([
+                intrinsics_lib.resized_intrinsics(k, rgb.shape[:2], self._image_size,
+                                                  self._keep_aspect_ratio)
+                for k, rgb in zip(self._intrinsics[i], decoded, strict=True)])
+        return element
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -100,10 +133,11 @@ class SetSource(grain.sources.RandomAccessDataSource):
 
 
 class _MakeExample(grain.transforms.RandomMap):
-    def __init__(self, images_per_example, keep_outlier, augment):
+    def __init__(self, images_per_example, keep_outlier, augment, rotation_ranges=None):
         self._k = images_per_example
         self._keep_outlier = keep_outlier
         self._augment = augment
+        self._rotation_ranges = rotation_ranges
 
     def random_map(self, element, rng):
         if self._k is not None:  # whole sets pass through uncopied
@@ -113,6 +147,13 @@ class _MakeExample(grain.transforms.RandomMap):
             element = {k: v for k, v in element.items() if k != "outlier"}
         if self._augment:
             element = dict(element, jitter=augment_lib.draw_factors(rng))
+        if self._rotation_ranges is not None:
+            # Drawn after the jitter factors, so those stay what they were without it.
+            element = dict(element)
+            k = element.pop("intrinsics")
+            if rng.random() < self._rotation_ranges.probability:
+                element["images"], element["rotations"] = rotation_lib.augment_images(
+                    element["images"], element["rotations"], k, self._rotation_ranges, rng)
         return element
 
 
@@ -120,7 +161,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                  weights=None, images_per_example: int | None = None, num_workers: int = 0,
                  read_threads: int = READ_AHEAD["read_threads"],
                  prefetch_batches: int = READ_AHEAD["prefetch_batches"], augment: bool = True,
-                 keep_aspect_ratio: bool = False):
+                 keep_aspect_ratio: bool = False, rotation_augment=None):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
     index_files: one index path, or several for a training mixture.
@@ -135,6 +176,9 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     prefetch_batches: batches each process reads ahead of its consumer (0 = none).
     augment: draw colour-jitter factors per set (train only; the step applies them).
     keep_aspect_ratio: how raw indexes resize (prepared ones are checked).
+    rotation_augment: `rotation_augment.RotationRanges`, a mapping of its fields (a
+        config's `data.rotation_augment`) or None; train only, off at 0 degrees.
+        Every index must hold intrinsics then.
     """
     if isinstance(index_files, str | pathlib.Path):
         index_files = [index_files]
@@ -147,7 +191,9 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                          f"{read_threads} and {prefetch_batches}")
     if len(index_files) > 1 and not train:
         raise ValueError("a mixture of indexes is for training; evaluate each index on its own")
-    sources = [SetSource(f, image_size, keep_aspect_ratio) for f in index_files]
+    rotation_ranges = rotation_lib.RotationRanges.from_config(rotation_augment)
+    rotation_ranges = rotation_ranges if train and rotation_ranges.active else None
+    sources = [SetSource(f, image_size, keep_aspect_ratio, rotation_ranges) for f in index_files]
     keep_outlier = any(bool(s._outlier.any()) for s in sources)
     parts = [grain.MapDataset.source(s).seed(seed + k) for k, s in enumerate(sources)]
     if train:
@@ -155,7 +201,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
     # Random map before sharding: each example's randomness follows its global position,
     # so the global batches are the same sets for any number of processes.
-    ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train))
+    ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train,
+                                    rotation_ranges))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,

@@ -6,7 +6,9 @@ index once, resizes it to `image_size` (an int S for S x S, or `(H, W)`; see
 all of them in one uint8 `.npy` array `[U, H, W, 3]` that the pipeline reads
 memory-mapped, so workers share the page cache instead of decoding JPEGs.
 The prepared index is the original index plus `image_idx [S, N]` (row of each
-image in the array); `make_dataset` accepts either kind of index.
+image in the array), its `intrinsics` (where the index has them) moved to the
+prepared images' grid (`data.intrinsics.resized_intrinsics`); `make_dataset`
+accepts either kind of index.
 
     python -m earnet_jax.data.prepare --index sets.npz --out DIR --image_size 120x160 \
         --keep_aspect_ratio
@@ -21,7 +23,7 @@ import cv2
 import numpy as np
 from absl import app, flags
 
-from earnet_jax.data import resize
+from earnet_jax.data import intrinsics, resize
 from earnet_jax.data.make_sets import load_index
 
 
@@ -51,12 +53,17 @@ def resize_image(rgb, image_size, keep_aspect_ratio=False):
     return resize.resize_uint8(rgb, image_hw(image_size), keep_aspect_ratio)
 
 
-def load_image(path, image_size, keep_aspect_ratio=False):
-    """Decodes an image file to RGB uint8 `[H, W, 3]` (see `resize_image`)."""
+def decode_image(path):
+    """Decodes an image file to RGB uint8 `[h, w, 3]` at its own size."""
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot decode image {path}")
-    return resize_image(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), image_size, keep_aspect_ratio)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def load_image(path, image_size, keep_aspect_ratio=False):
+    """Decodes an image file to RGB uint8 `[H, W, 3]` (see `resize_image`)."""
+    return resize_image(decode_image(path), image_size, keep_aspect_ratio)
 
 
 def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_threads=None):
@@ -71,8 +78,12 @@ def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_thread
     images = np.lib.format.open_memmap(images_file, mode="w+", dtype=np.uint8,
                                        shape=(len(unique), *image_hw(image_size), 3))
 
+    source_hw = np.zeros((len(unique), 2), np.int64)
+
     def work(n):
-        images[n] = load_image(unique[n], image_size, keep_aspect_ratio)
+        rgb = decode_image(unique[n])
+        source_hw[n] = rgb.shape[:2]
+        images[n] = resize_image(rgb, image_size, keep_aspect_ratio)
 
     with concurrent.futures.ThreadPoolExecutor(num_threads or os.cpu_count()) as pool:
         list(pool.map(work, range(len(unique))))
@@ -80,6 +91,13 @@ def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_thread
     meta = dict(index["meta"], image_size=list(image_hw(image_size)),
                 keep_aspect_ratio=bool(keep_aspect_ratio), images_file=images_file.name)
     arrays = {k: v for k, v in index.items() if k != "meta"}
+    if "intrinsics" in index:  # indexes made before intrinsics existed have none
+        hw = source_hw[inverse].reshape(*index["image_paths"].shape, 2)
+        k = arrays["intrinsics"] = index["intrinsics"].copy()
+        for size in np.unique(hw.reshape(-1, 2), axis=0):
+            at = np.all(hw == size, -1)
+            k[at] = intrinsics.resized_intrinsics(k[at], size, image_hw(image_size),
+                                                  keep_aspect_ratio)
     prepared = out_dir / f"prepared_{tag}.npz"
     with open(prepared, "wb") as f:
         np.savez(f, **arrays, image_idx=inverse.reshape(index["image_paths"].shape),

@@ -129,6 +129,7 @@ def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None)
         image_size=config.data.image_size, keep_aspect_ratio=config.data.keep_aspect_ratio,
         batch_size=batch_size, seed=seed, train=True, images_per_example=images_per_example,
         num_workers=config.data.num_workers, augment=config.data.augment,
+        rotation_augment=config.data.get("rotation_augment"),
         **pipeline.read_ahead(config.data))
 
 
