@@ -157,17 +157,23 @@ def test_border_safe_zoom_is_the_least_safe_zoom(ranges):
     assert warped.min() < 255
 
 
-def test_zero_ranges_zoom_nothing_and_bad_ranges_are_rejected():
+def test_zero_ranges_zoom_nothing_and_bad_ranges_are_rejected(one_set):
     k = synthetic.default_intrinsics(64, 48)
     assert ra.border_safe_zoom(k, (48, 64), ra.RotationRanges()) == 1.0
     assert not ra.RotationRanges().active and not ra.RotationRanges(5, probability=0).active
     assert ra.RotationRanges.from_config(None) == ra.RotationRanges()
     with pytest.raises(ValueError, match="unknown keys"):
         ra.RotationRanges.from_config(dict(yaw=5))
-    for bad in (dict(yaw_deg=-1), dict(roll_deg=float("nan")), dict(pitch_deg=60),
+    for bad in (dict(yaw_deg=-1), dict(roll_deg=float("nan")), dict(pitch_deg=90),
                 dict(probability=1.5)):
         with pytest.raises(ValueError, match="rotation_augment"):
             ra.RotationRanges.from_config(bad)
+    with pytest.raises(ValueError, match=r"need a zoom of 2.32 > 2.0"):
+        ra.border_safe_zoom(k, (48, 64), ra.RotationRanges(10, 8, 10))
+    # The pipeline checks an index's cameras when it is made, before the first batch.
+    with pytest.raises(ValueError, match=r"need a zoom of .* > 2.0"):
+        pipeline.make_dataset(one_set[2], image_size=SIZE, keep_aspect_ratio=True, batch_size=1,
+                              seed=0, train=True, rotation_augment=dict(yaw_deg=10, roll_deg=10))
 
 
 def test_resized_intrinsics_closed_form_and_render():

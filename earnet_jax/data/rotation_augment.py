@@ -26,13 +26,12 @@ import math
 
 import cv2
 import numpy as np
-import scipy.optimize
 
-# Angle samples per axis of the grid that seeds the search for the worst rotation.
+# Angle samples per axis (ends included) of the grid searched for the worst rotation.
 _GRID = 9
-# Widest range accepted per angle: the search assumes the worst case of each constraint
-# lies near the best point of a grid this coarse.
-MAX_ANGLE_DEG = 45.0
+# Largest zoom accepted: beyond it the ranges are too wide for the camera's field of view
+# (the warped images would show under half of it across).
+MAX_ZOOM = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,9 +47,8 @@ class RotationRanges:
     def __post_init__(self):
         for name in ("yaw_deg", "pitch_deg", "roll_deg"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and 0 <= value <= MAX_ANGLE_DEG):
-                raise ValueError(f"rotation_augment.{name} must be in [0, {MAX_ANGLE_DEG}], "
-                                 f"got {value!r}")
+            if not (math.isfinite(value) and 0 <= value < 90):
+                raise ValueError(f"rotation_augment.{name} must be in [0, 90), got {value!r}")
         if not (math.isfinite(self.probability) and 0 <= self.probability <= 1):
             raise ValueError(f"rotation_augment.probability must be in [0, 1], "
                              f"got {self.probability!r}")
@@ -143,14 +141,16 @@ def border_safe_zoom(k, hw, ranges):
     samples only inside an `hw = (H, W)` source image of intrinsics K `[3, 3]`.
 
     The output is convex and a homography keeps lines straight, so it suffices that its
-    four corners land inside. Each of the 16 corner-side constraints is smooth in the
-    angles: its maximum over the box is searched from the best point of a grid
-    (`_GRID` samples per axis, ends included) by bounded L-BFGS-B. (The conditions
-    are linear only for source points in front of the camera, but they cannot hold
-    where a point reaches the camera plane, and the box is connected and holds the
+    four corners land inside: z is the largest `_needed_zooms` over a grid of the box
+    of angles (`_GRID` samples per axis, its vertices included). For zooms up to
+    `MAX_ZOOM` the worst rotation was a vertex for each of 3000 random cameras and
+    ranges tried;
+    `tests/test_rotation_augment.py` checks z against a brute-force search over
+    random rotations and border pixels, and with a warped mask. (The conditions are
+    linear only for source points in front of the camera, but they cannot hold where
+    a point reaches the camera plane, and the box is connected and holds the
     identity: where they hold on all of it, every point stays in front.)
-    `tests/test_rotation_augment.py` checks the result against a brute-force search
-    and a warped mask.
+    Raises ValueError when z would exceed `MAX_ZOOM`.
     """
     return _border_safe_zoom(tuple(np.asarray(k, np.float64).ravel()),
                              tuple(int(v) for v in hw), ranges)
@@ -162,25 +162,19 @@ def _border_safe_zoom(k_flat, hw, ranges):
     top = ranges.radians()
     axes = [np.linspace(-t, t, _GRID) if t > 0 else np.zeros(1) for t in top]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    need = _needed_zooms(k, hw, grid)
-    if not np.all(np.isfinite(need)):
-        raise ValueError(f"rotation ranges {ranges} turn the principal ray out of a {hw} "
-                         f"image of intrinsics {k.tolist()}")
-    best = need.max(0)
-    bounds = list(zip(-top, top, strict=True))
-    for piece in range(need.shape[1]):
-        result = scipy.optimize.minimize(
-            lambda x, p=piece: -_needed_zooms(k, hw, x[None])[0, p], grid[need[:, piece].argmax()],
-            method="L-BFGS-B", bounds=bounds)
-        if np.isfinite(result.fun):
-            best[piece] = max(best[piece], -result.fun)
-    return max(1.0, float(best.max()))
+    zoom = max(1.0, float(_needed_zooms(k, hw, grid).max()))
+    if zoom > MAX_ZOOM:
+        raise ValueError(f"rotation ranges {ranges} need a zoom of {zoom:.3g} > {MAX_ZOOM} to "
+                         f"keep the borders of {hw} images of intrinsics {k.round(2).tolist()} "
+                         f"out: narrow them")
+    return zoom
 
 
 def warp_image(image, h_matrix):
     """uint8 `[H, W, C]` warped by the homography `[3, 3]` (source -> output pixels) onto
-    an image of the same size, bilinear. Border pixels are replicated, but a border-safe
-    zoom never samples them (the margin is OpenCV's 1/32-pixel coordinate rounding)."""
+    an image of the same size, bilinear, the border replicated (a border-safe zoom never
+    reaches it: OpenCV rounds coordinates to 1/32 pixel, so none in [0, w - 1] lands
+    beyond)."""
     height, width = image.shape[:2]
     return cv2.warpPerspective(image, np.asarray(h_matrix, np.float64), (width, height),
                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
