@@ -87,7 +87,8 @@ def test_options_from_model_config():
 
 
 def test_every_robust_loss_means_the_same_to_dense_and_sparse():
-    """One option set: both solvers of a complete graph agree for each loss and weighting."""
+    """One option set: both solvers of a complete graph agree for each loss, weighting and
+    start (the robust start's trees may differ; its L1 steps run to convergence)."""
     n = 5
     rng = np.random.default_rng(0)
     gt = Rotation.random(n, random_state=rng).as_matrix()
@@ -96,12 +97,15 @@ def test_every_robust_loss_means_the_same_to_dense_and_sparse():
     with jax.enable_x64(True):
         rel = jnp.asarray(noise @ gt[j] @ np.swapaxes(gt[i], -1, -2))
         conf = jnp.asarray(rng.uniform(0.1, 1.0, len(i)))
-        for robust, weighting in (("l2", "uniform"), ("cauchy", "confidence"),
-                                  ("l1/2", "confidence")):
-            options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust)
+        for robust, weighting, start, atol in (("l2", "uniform", False, 1e-6),
+                                               ("cauchy", "confidence", False, 1e-6),
+                                               ("l1/2", "confidence", False, 1e-6),
+                                               ("gm", "uniform", True, 1e-5)):
+            options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust,
+                                  robust_start=start, l1_iterations=200, l1_tol_deg=1e-7)
             dense = averaging.cara(rel, conf, options)
             sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, options, cg_tol=1e-12)
             assert bool(dense.ok) and bool(sparse.ok)
             s = np.asarray(sparse.rotations)
             d = np.asarray(dense.rotations)
-            np.testing.assert_allclose(s @ (s[0].T @ d[0]), d, atol=1e-6)
+            np.testing.assert_allclose(s @ (s[0].T @ d[0]), d, atol=atol)

@@ -13,12 +13,16 @@ edge (i, j) carries `R_ij ~ R_j R_i^T` and a confidence `c_ij` in [0, 1].
   makes the solve return the mean-free (minimum-norm) update; `ridge * I`
   keeps it finite when weights vanish.
 
-The options (T, weighting, robust loss, ridge) are `averaging_options.CaraOptions`,
-shared with the edge-list solver `sparse_averaging.sparse_cara`.
+The options (T, weighting, robust loss, ridge, robust start) are
+`averaging_options.CaraOptions`, shared with the edge-list solver
+`sparse_averaging.sparse_cara`. With `robust_start=True` (off by default here: the
+paper's ablations) the tree is taken over the weights times the edges' cycle
+consistency and IRLS-L1 steps precede the T steps (`robust`, `l1_steps`).
 The absolute rotations are world-to-camera and defined up to that gauge.
 """
 
 import functools
+import itertools
 import math
 from typing import NamedTuple
 
@@ -28,6 +32,7 @@ import numpy as np
 
 from earnet_jax import geometry
 from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import robust
 from earnet_jax.averaging.options import finite_or_identity, resolve, robust_weights
 
 
@@ -121,25 +126,74 @@ def cao(rel_rotations, weights, init_rotations, options):
     """
     n = init_rotations.shape[-3]
     edge_i, edge_j = pairs.pair_indices(n)
-    incidence = np.zeros((edge_i.size, n), np.float64)  # row e: -1 at i, +1 at j (B of Eq. 6)
-    incidence[np.arange(edge_i.size), edge_i] = -1.0
-    incidence[np.arange(edge_i.size), edge_j] = 1.0
-    incidence = jnp.asarray(incidence, weights.dtype)
-    robust, ridge = options.robust, options.ridge
+    incidence = _incidence(n, weights.dtype)
+    loss, ridge = options.robust, options.ridge
 
     def step(factor, w, rotations):
         db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
-        if robust is not None:
-            w = w * robust_weights(jnp.sum(db * db, -1), robust, options.robust_alpha_deg)
+        if loss is not None:
+            w = w * robust_weights(jnp.sum(db * db, -1), loss, options.robust_alpha_deg)
             factor = jax.scipy.linalg.cho_factor(_laplacian_system(w, incidence, ridge))
         dv = jax.scipy.linalg.cho_solve(factor, incidence.T @ (w[:, None] * db))  # [N, 3]
         return rotations @ geometry.exp_so3(dv)
 
     factor = None
-    if robust is None:
+    if loss is None:
         factor = jax.scipy.linalg.cho_factor(_laplacian_system(weights, incidence, ridge))
     return jax.lax.fori_loop(0, options.num_iterations, lambda _, r: step(factor, weights, r),
                              init_rotations)
+
+
+def _incidence(n, dtype):
+    """`[P, N]` incidence of the complete graph: row e is -1 at i, +1 at j (B of Eq. 6)."""
+    edge_i, edge_j = pairs.pair_indices(n)
+    incidence = np.zeros((edge_i.size, n), np.float64)
+    incidence[np.arange(edge_i.size), edge_i] = -1.0
+    incidence[np.arange(edge_i.size), edge_j] = 1.0
+    return jnp.asarray(incidence, dtype)
+
+
+def l1_steps(rel_rotations, weights, init_rotations, options):
+    """The robust start's IRLS-L1 steps on one image set, as `sparse_averaging.l1_stage`.
+
+    rel_rotations `[P, 3, 3]`, weights `[P]` (they multiply the L1 weights
+    `robust.l1_weights`), init_rotations `[N, 3, 3]` -> `[N, 3, 3]`. Stops once a
+    step's mean update norm is below `options.l1_tol_deg`, at most
+    `options.l1_iterations` steps, each an exact (Cholesky) solve. The loop has a
+    fixed trip count with the steps after convergence masked out, so that it is
+    differentiable.
+    """
+    n = init_rotations.shape[-3]
+    edge_i, edge_j = pairs.pair_indices(n)
+    incidence = _incidence(n, weights.dtype)
+    tol = math.radians(options.l1_tol_deg)
+
+    def step(_, state):
+        rotations, done = state
+        db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
+        w = weights * robust.l1_weights(jnp.sum(db * db, -1), options.robust_alpha_deg)
+        factor = jax.scipy.linalg.cho_factor(_laplacian_system(w, incidence, options.ridge))
+        dv = jax.scipy.linalg.cho_solve(factor, incidence.T @ (w[:, None] * db))
+        rotations = jnp.where(done, rotations, rotations @ geometry.exp_so3(dv))
+        return rotations, done | (jnp.mean(jnp.sqrt(jnp.sum(dv * dv, -1))) < tol)
+
+    return jax.lax.fori_loop(0, options.l1_iterations, step,
+                             (init_rotations, jnp.zeros((), bool)))[0]
+
+
+def cycle_tree_weights(rel_rotations, weights, alpha_deg):
+    """Robust-start tree weights of one image set: `weights * (1 + cycle scores)` `[P]`
+    over all N(N-1)/2 triangles of the complete graph (`robust.cycle_scores`)."""
+    num_pairs = weights.shape[-1]
+    n = num_images_from_pairs(num_pairs)
+    index = np.zeros((n, n), np.int32)  # pair of (i, j), i < j
+    index[pairs.pair_indices(n)] = np.arange(num_pairs)
+    a, b, c = np.array(list(itertools.combinations(range(n), 3)), np.int32).reshape(-1, 3).T
+    slots = np.stack([index[a, b], index[a, c], index[b, c]], 1)  # u < v < w: all i -> j
+    scores = robust.cycle_scores(rel_rotations, np.arange(num_pairs), slots,
+                                 np.zeros(num_pairs, bool), np.ones(len(a), bool),
+                                 math.radians(robust.CYCLE_SCALE * alpha_deg))
+    return weights * (1.0 + jax.lax.stop_gradient(scores))
 
 
 def tree_init(rel_rotations, weights):
@@ -160,8 +214,10 @@ def cara(rel_rotations, confidences, options=None, *, init="tree", key=None, **o
     rel_rotations: `[..., P, 3, 3]`, `R_ij ~ R_j R_i^T` in `pair_indices(N)` order.
     confidences: `[..., P]` in [0, 1].
     options: CaraOptions (None: its defaults), with `overrides` of its fields
-        (`num_iterations`, `weighting`, `robust`, `robust_alpha_deg`, `ridge`).
-        The spanning tree and the connectivity check use the weighted edges.
+        (`num_iterations`, `weighting`, `robust`, `robust_alpha_deg`, `ridge`,
+        `robust_start`, `l1_iterations`, `l1_tol_deg`). The spanning tree and the
+        connectivity check use the weighted edges (times the cycle consistency
+        with `robust_start=True`, whose L1 steps then run from the start).
     init: "tree" (CAI), "random" (uniform random start, needs `key`; the
         paper's w/o-CAI ablation), or an array `[..., N, 3, 3]` of start rotations.
     Returns AveragingResult with rotations `[..., N, 3, 3]` and ok `[...]`.
@@ -194,10 +250,15 @@ def _cara(rel_rotations, confidences, start, options):
     if start is not None:
         start = jnp.asarray(start, rel.dtype).reshape(-1, n, 3, 3)
 
+    robust_start = options.uses_robust_start(False)
+
     def one_set(rel, w, start):
-        tree, connected = tree_init(rel, w)
+        tree_w = cycle_tree_weights(rel, w, options.robust_alpha_deg) if robust_start else w
+        tree, connected = tree_init(rel, tree_w)
         if start is None:
             start = tree
+        if robust_start:
+            start = l1_steps(rel, w, start, options)
         rot, finite = finite_or_identity(cao(rel, w, start, options))
         return rot, connected & finite
 

@@ -1,12 +1,14 @@
 """Options of the rotation averagers, shared by the dense (`averaging`) and edge-list
 (`sparse_averaging`) solvers: their names, defaults and checks, the IRLS weights of the
-robust losses, and the identity fallback for non-finite solutions.
+robust losses, when the robust start runs, and the identity fallback for non-finite
+solutions.
 
 Works on NumPy arrays (the host solvers) and on JAX arrays or tracers alike.
 """
 
 import dataclasses
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +16,8 @@ import numpy as np
 
 WEIGHTINGS = ("confidence", "uniform")
 ROBUST_LOSSES = (None, "l2", "cauchy", "gm", "l1/2")
+# The redescending losses: with them the edge-list solver starts robustly by default.
+REDESCENDING_LOSSES = ("cauchy", "gm")
 # l1/2 weights r^-1.5 are capped at r = 1e-4 rad, so that exact edges stay finite.
 _L_HALF_MIN_SQ = 1e-8
 
@@ -30,6 +34,15 @@ class CaraOptions:
     robust_alpha_deg: scale alpha of the Cauchy and Geman-McClure losses, degrees.
     ridge: added to the Laplacian's diagonal, so the solve stays finite when
         weights vanish.
+    robust_start: start the T steps from the robust start (`averaging.robust`)
+        instead of the paper's CAI: the maximum spanning tree over the weights
+        times the edges' cycle consistency, then up to `l1_iterations` IRLS-L1
+        steps (Chatterjee & Govindu's L1 stage). None: on for the redescending
+        losses ("cauchy", "gm") on an edge list (`sparse_cara`), off for the
+        dense `cara` (the paper's ablations); `uses_robust_start` resolves it.
+    l1_iterations: most IRLS-L1 steps of the robust start.
+    l1_tol_deg: the robust start stops once the mean update norm of an L1 step
+        is below this, degrees.
     """
 
     num_iterations: int = 3
@@ -37,11 +50,34 @@ class CaraOptions:
     robust: str | None = None
     robust_alpha_deg: float = 5.0
     ridge: float = 1e-6
+    robust_start: bool | None = None
+    l1_iterations: int = 50
+    l1_tol_deg: float = 0.05
 
     def __post_init__(self):
         if self.weighting not in WEIGHTINGS:
             raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         check_robust(self.robust)
+        if self.robust_start not in (None, True, False):
+            raise ValueError(f"robust_start must be None, True or False, got "
+                             f"{self.robust_start!r}")
+        for name in ("num_iterations", "l1_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+        for name in ("robust_alpha_deg", "l1_tol_deg", "ridge"):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.robust_alpha_deg == 0:
+            raise ValueError("robust_alpha_deg must be > 0")
+
+    def uses_robust_start(self, edge_list):
+        """Whether a solver runs the robust start: `robust_start`, or where it is None,
+        `edge_list` (the solver is `sparse_cara`) and a redescending robust loss."""
+        if self.robust_start is not None:
+            return self.robust_start
+        return edge_list and self.robust in REDESCENDING_LOSSES
 
     @classmethod
     def from_model_config(cls, model_config, **overrides):

@@ -5,17 +5,22 @@ Edge e = (edge_i[e], edge_j[e]) carries `R_e ~ R_j R_i^T` and a weight in
 
 - `sparse_cara`: CAI + CAO of `averaging` with the Laplacian applied by
   `segment_sum` and each step's solve done by Jacobi-preconditioned conjugate
-  gradients (`jax.scipy.sparse.linalg.cg`, three right-hand sides as one
-  block-diagonal system). Memory O(N + E). It solves the same system as the
-  dense `averaging.cara` (`L_w + 11^T / N + ridge I`), so the two agree on
-  complete graphs, with the same options (`averaging_options.CaraOptions`).
-  The maximum spanning tree is found on the host (scipy).
+  gradients (`laplacian.solve`, three right-hand sides as one block-diagonal
+  system). Memory O(N + E). It solves the same system as the dense
+  `averaging.cara` (`L_w + 11^T / N + ridge I`), so the two agree on complete
+  graphs, with the same options (`averaging_options.CaraOptions`). With the
+  redescending losses ("cauchy", "gm") it starts robustly by default: a tree
+  over cycle-consistent edges, then IRLS-L1 steps (`l1_stage`; `robust`), so
+  that it needs no weights that flag the outliers. The spanning tree and the
+  triangles are found on the host (scipy, NumPy); the steps are jitted.
 - `classical_robust_averaging_edges`: Chatterjee & Govindu's robust averaging
   in NumPy/SciPy (tree init, L1 stage, IRLS with the robust losses of
   `averaging_options`, Geman-McClure by default).
 """
 
 import functools
+import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +31,7 @@ import scipy.sparse.linalg
 from scipy.spatial.transform import Rotation
 
 from earnet_jax import geometry
+from earnet_jax.averaging import laplacian, robust
 from earnet_jax.averaging.dense import AveragingResult, chain_tree, edge_residuals
 from earnet_jax.averaging.options import (
     check_robust,
@@ -33,6 +39,13 @@ from earnet_jax.averaging.options import (
     resolve,
     robust_weights,
 )
+
+# Relative residual of each CG solve: the T steps after the CAI tree, after the robust
+# start, and the robust start's L1 steps; the most iterations of one solve.
+CG_TOL = 1e-5
+ROBUST_CG_TOL = 1e-3
+L1_CG_TOL = 1e-2
+CG_MAXITER = 300
 
 
 class SpanningTree:
@@ -81,75 +94,176 @@ class SpanningTree:
         return xp.where((self.parent_edge < 0)[:, None, None], xp.eye(3, dtype=rel.dtype), rel)
 
 
-def _laplacian_matvec(x, weights, edge_i, edge_j, num_images, ridge):
-    """`(L_w + 11^T / N + ridge I) x` for x `[N, 3]` via segment sums."""
-    flow = weights[:, None] * (x[edge_j] - x[edge_i])
-    lap = (jax.ops.segment_sum(flow, edge_j, num_images)
-           - jax.ops.segment_sum(flow, edge_i, num_images))
-    return lap + jnp.mean(x, 0, keepdims=True) + ridge * x
+class SolveInfo(NamedTuple):
+    """What `sparse_cara` did (`return_info=True`): int scalars.
+
+    num_triangles: triangles scored for the robust start's tree (0 without it);
+    l1_steps, l1_cg_iterations: IRLS-L1 steps of the robust start and their CG
+    iterations in all; cao_cg_iterations: CG iterations of the T steps in all.
+    """
+
+    num_triangles: int
+    l1_steps: int
+    l1_cg_iterations: int
+    cao_cg_iterations: int
+
+
+def _lie_step(rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
+              cg_maxiter, reweight):
+    """One Lie-algebra step `R_i <- R_i exp(dv_i)`, dv from the weighted solve of
+    `dv_j - dv_i = db_e`, weights `weights * reweight(|db|^2)`: `(rotations [N, 3, 3],
+    mean update norm, CG iterations)`."""
+    db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
+    w = weights * reweight(jnp.sum(db * db, -1))
+    rhs = (jax.ops.segment_sum(w[:, None] * db, edge_j, num_images)
+           - jax.ops.segment_sum(w[:, None] * db, edge_i, num_images))
+    dv, cg_iterations = laplacian.solve(w, rhs, edge_i, edge_j, num_images, ridge, cg_tol,
+                                        cg_maxiter)
+    mean_update = jnp.mean(jnp.sqrt(jnp.sum(dv * dv, -1)))
+    return rotations @ geometry.exp_so3(dv), mean_update, cg_iterations
 
 
 def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, options=None, *,
-               num_images, cg_tol=1e-5, cg_maxiter=300, **overrides):
+               num_images, cg_tol=CG_TOL, cg_maxiter=CG_MAXITER, **overrides):
     """CAO on an edge list (jittable, differentiable).
 
     edge_i, edge_j: `[E]` int; rel_rotations `[E, 3, 3]`; weights `[E]`;
     init_rotations `[N, 3, 3]`; options: CaraOptions with `overrides` of its
-    fields (its weighting is the caller's: the weights are given). Returns
-    `[N, 3, 3]`. Each of the `num_iterations` steps is one CG solve (relative
-    tolerance cg_tol, at most cg_maxiter iterations).
+    fields (its weighting is the caller's: the weights are given; its robust
+    start is the caller's too: start from init_rotations). Returns `[N, 3, 3]`.
+    Each of the `num_iterations` steps is one Jacobi-preconditioned CG solve
+    (`laplacian.solve`: relative residual cg_tol, at most cg_maxiter iterations).
     """
     return _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol,
                        resolve(options, **overrides), num_images=num_images,
-                       cg_maxiter=cg_maxiter)
+                       cg_maxiter=cg_maxiter)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("options", "num_images", "cg_maxiter"))
 def _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol, options, *,
                 num_images, cg_maxiter):
-    """`sparse_cao` with its options resolved (static: one compile per option set)."""
-    robust, ridge = options.robust, options.ridge
+    """`sparse_cao` with its options resolved (static: one compile per option set);
+    returns `(rotations, CG iterations in all)`."""
+    def reweight(residual_sq):
+        return robust_weights(residual_sq, options.robust, options.robust_alpha_deg)
 
-    def step(_, rotations):
-        db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
-        w = weights
-        if robust is not None:
-            w = w * robust_weights(jnp.sum(db * db, -1), robust, options.robust_alpha_deg)
-        rhs = (jax.ops.segment_sum(w[:, None] * db, edge_j, num_images)
-               - jax.ops.segment_sum(w[:, None] * db, edge_i, num_images))
-        diag = (jax.ops.segment_sum(w, edge_i, num_images)
-                + jax.ops.segment_sum(w, edge_j, num_images) + 1.0 / num_images + ridge)
-        dv, _ = jax.scipy.sparse.linalg.cg(
-            lambda x: _laplacian_matvec(x, w, edge_i, edge_j, num_images, ridge), rhs,
-            tol=cg_tol, maxiter=cg_maxiter, M=lambda x: x / diag[:, None])
-        return rotations @ geometry.exp_so3(dv)
+    def step(_, state):
+        rotations, cg_total = state
+        rotations, _, cg_iterations = _lie_step(
+            rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
+            cg_tol, cg_maxiter, reweight)
+        return rotations, cg_total + cg_iterations
 
-    return jax.lax.fori_loop(0, options.num_iterations, step, init_rotations)
+    return jax.lax.fori_loop(0, options.num_iterations, step,
+                             (init_rotations, jnp.zeros((), jnp.int32)))
+
+
+@functools.partial(jax.jit, static_argnames=("options", "num_images", "cg_maxiter"))
+def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *, num_images,
+             cg_maxiter=CG_MAXITER):
+    """The robust start's IRLS-L1 steps on an edge list (jitted; not differentiable).
+
+    edge_i, edge_j `[E]`; rel_rotations `[E, 3, 3]`; weights `[E]` (they multiply
+    the L1 weights `robust.l1_weights`); init_rotations `[N, 3, 3]`; options:
+    CaraOptions. Steps until one's mean update norm is below `options.l1_tol_deg`,
+    at most `options.l1_iterations`; each solve to relative residual `L1_CG_TOL`
+    (inexact Gauss-Newton: the residuals are exact at every step, so the tolerance
+    moves the path, not the fixed point), at most cg_maxiter CG iterations.
+    Returns `(rotations [N, 3, 3], steps, CG iterations in all)`.
+    """
+    tol = math.radians(options.l1_tol_deg)
+
+    def reweight(residual_sq):
+        return robust.l1_weights(residual_sq, options.robust_alpha_deg)
+
+    def not_done(state):
+        _, steps, mean_update, _ = state
+        return (steps < options.l1_iterations) & (mean_update >= tol)
+
+    def step(state):
+        rotations, steps, _, cg_total = state
+        rotations, mean_update, cg_iterations = _lie_step(
+            rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
+            L1_CG_TOL, cg_maxiter, reweight)
+        return rotations, steps + 1, mean_update, cg_total + cg_iterations
+
+    zero = jnp.zeros((), jnp.int32)
+    state = (init_rotations, zero, jnp.asarray(jnp.inf, weights.dtype), zero)
+    rotations, steps, _, cg_total = jax.lax.while_loop(not_done, step, state)
+    return rotations, steps, cg_total
+
+
+def _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images):
+    """`(edge_i, edge_j)` as int32 numpy, or ValueError naming what is wrong: shapes
+    `[E]`, `[E, 3, 3]`, `[E]`, indices in [0, num_images), no self-loops."""
+    edge_i, edge_j = np.asarray(edge_i), np.asarray(edge_j)
+    num_edges = edge_i.shape[0] if edge_i.ndim == 1 else -1
+    if (edge_j.shape != (num_edges,) or np.shape(rel_rotations) != (num_edges, 3, 3)
+            or np.shape(confidences) != (num_edges,)):
+        raise ValueError(f"edge_i {edge_i.shape}, edge_j {edge_j.shape}, rel_rotations "
+                         f"{np.shape(rel_rotations)} and confidences {np.shape(confidences)} "
+                         "must be [E], [E], [E, 3, 3] and [E]")
+    if not (np.issubdtype(edge_i.dtype, np.integer) and np.issubdtype(edge_j.dtype, np.integer)):
+        raise ValueError(f"edge indices must be integers, got {edge_i.dtype}, {edge_j.dtype}")
+    outside = np.sum((edge_i < 0) | (edge_i >= num_images) | (edge_j < 0) | (edge_j >= num_images))
+    if outside:
+        raise ValueError(f"{outside} edges have an index outside [0, {num_images})")
+    loops = int(np.sum(edge_i == edge_j))
+    if loops:
+        raise ValueError(f"{loops} edges join a camera to itself")
+    return edge_i.astype(np.int32), edge_j.astype(np.int32)
 
 
 def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=None, *,
-                cg_tol=1e-5, cg_maxiter=300, **overrides):
+                cg_tol=None, cg_maxiter=CG_MAXITER, return_info=False, **overrides):
     """CARA of one large scene on an edge list.
 
     edge_i, edge_j: `[E]` int; rel_rotations `[E, 3, 3]`; confidences `[E]`.
     options: CaraOptions (None: its defaults, as for the dense `averaging.cara`)
-        with `overrides` of its fields; cg_tol, cg_maxiter: as `sparse_cao`.
-    The spanning tree is built on the host from the (concrete) weights; for
-    gradients call `SpanningTree` and `sparse_cao` directly.
-    Returns AveragingResult with rotations `[N, 3, 3]`, ok `[]`.
+        with `overrides` of its fields. Where `options.uses_robust_start(True)`
+        (by default: robust "cauchy" or "gm") the start is robust: the spanning
+        tree over the weights times the edges' cycle consistency
+        (`robust.cycle_consistency`), then `l1_stage`; otherwise the paper's CAI
+        tree. The T steps (`sparse_cao`) follow; weights (confidences, or ones
+        with weighting="uniform") multiply the robust and L1 weights.
+    cg_tol: relative residual of each of the T steps' CG solves; None: CG_TOL
+        after the CAI tree, ROBUST_CG_TOL after the robust start (near a fixed
+        point already; `benchmarks/averaging.py` measures both). cg_maxiter: the
+        most CG iterations of each solve, L1 steps included.
+    The trees are built on the host from the (concrete) inputs; for gradients
+    call `SpanningTree` and `sparse_cao` directly.
+    Returns AveragingResult with rotations `[N, 3, 3]`, ok `[]`; with return_info,
+    `(result, SolveInfo)`. Raises ValueError for edges out of range, self-loops or
+    mismatched shapes; non-finite inputs give identities and ok False.
     """
     options = resolve(options, **overrides)
+    host_i, host_j = _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images)
     rel = jnp.asarray(rel_rotations)
     weights = jnp.asarray(confidences, rel.dtype)
     if options.weighting == "uniform":
         weights = jnp.ones_like(weights)
-    edge_i, edge_j = jnp.asarray(edge_i, jnp.int32), jnp.asarray(edge_j, jnp.int32)
-    tree = SpanningTree(np.asarray(edge_i), np.asarray(edge_j), np.asarray(weights), num_images)
+    edge_i, edge_j = jnp.asarray(host_i), jnp.asarray(host_j)
+    robust_start = options.uses_robust_start(True)
+    tree_weights, num_triangles = np.asarray(weights), 0
+    if robust_start:
+        scores, num_triangles = robust.cycle_consistency(rel, host_i, host_j, num_images,
+                                                         options.robust_alpha_deg)
+        tree_weights = robust.tree_weights(tree_weights, scores)
+    tree = SpanningTree(host_i, host_j, tree_weights, num_images)
     start = chain_tree(jnp.asarray(tree.parent), tree.to_parent(rel))
-    rot, finite = finite_or_identity(sparse_cao(
-        edge_i, edge_j, rel, weights, start, options, num_images=num_images, cg_tol=cg_tol,
-        cg_maxiter=cg_maxiter))
-    return AveragingResult(rot, finite & tree.connected)
+    l1_steps = l1_cg = jnp.zeros((), jnp.int32)
+    if robust_start:
+        start, l1_steps, l1_cg = l1_stage(edge_i, edge_j, rel, weights, start, options,
+                                          num_images=num_images, cg_maxiter=cg_maxiter)
+    if cg_tol is None:
+        cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
+    rot, cao_cg = _sparse_cao(edge_i, edge_j, rel, weights, start, cg_tol, options,
+                              num_images=num_images, cg_maxiter=cg_maxiter)
+    rot, finite = finite_or_identity(rot)
+    result = AveragingResult(rot, finite & tree.connected)
+    if not return_info:
+        return result
+    return result, SolveInfo(num_triangles, int(l1_steps), int(l1_cg), int(cao_cg))
 
 
 def _np_residuals(rotations, rel, edge_i, edge_j):

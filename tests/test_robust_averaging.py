@@ -1,0 +1,304 @@
+"""The robust start and robust solve against independent references: brute-force triangles,
+scipy sparse solves, scipy minimisation of the Geman-McClure objective, the NumPy
+Chatterjee-Govindu averager, and known-truth graphs with outliers (one whose spanning
+tree must cross them)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+import scipy.sparse
+import scipy.sparse.linalg
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from earnet_jax import geometry
+from earnet_jax import view_pairs as pairs
+from earnet_jax.averaging import dense as averaging
+from earnet_jax.averaging import laplacian, robust
+from earnet_jax.averaging import sparse as sparse_averaging
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def _knn_edges(points, k):
+    """Unique undirected k-nearest-neighbour edges (i < j) of points `[N, 3]`."""
+    _, nb = cKDTree(points).query(points, k + 1)
+    e = np.sort(np.stack([np.repeat(np.arange(len(points)), k), nb[:, 1:].ravel()], 1), 1)
+    e = np.unique(e, axis=0)
+    return e[:, 0].astype(np.int32), e[:, 1].astype(np.int32)
+
+
+def _graph(seed, n, k, noise_deg, outlier_frac):
+    """k-NN graph with ground truth `[N, 3, 3]`, measurements `[E, 3, 3]` (rotvec noise
+    N(0, s^2 I), a random fraction replaced by uniform random rotations), outlier mask."""
+    rng = np.random.default_rng(seed)
+    i, j = _knn_edges(rng.uniform(size=(n, 3)), k)
+    gt = Rotation.random(n, random_state=rng).as_matrix()
+    rel = _measure(gt, i, j, rng, noise_deg)
+    outlier = rng.permutation(len(i)) < round(outlier_frac * len(i))
+    rel[outlier] = Rotation.random(int(outlier.sum()), random_state=rng).as_matrix()
+    return i, j, gt, rel, outlier
+
+
+def _measure(gt, edge_i, edge_j, rng, noise_deg):
+    rel = gt[edge_j] @ np.swapaxes(gt[edge_i], -1, -2)
+    noise = Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg), (len(edge_i), 3)))
+    return noise.as_matrix() @ rel
+
+
+def _errors_deg(pred, gt):
+    """Per-camera error after chordal alignment, via scipy. `[N, 3, 3] x 2 -> [N]`."""
+    pred = np.asarray(pred, np.float64)
+    s = Rotation.from_matrix(np.swapaxes(pred, -1, -2) @ gt).mean().as_matrix()
+    return Rotation.from_matrix(np.swapaxes(pred @ s, -1, -2) @ gt).magnitude() * 180 / np.pi
+
+
+def _robust(i, j, rel, n, **kw):
+    """sparse_cara with uniform weights and its default robust solve for GM."""
+    return sparse_averaging.sparse_cara(i, j, jnp.asarray(rel, jnp.float32), np.ones(len(i)), n,
+                                        weighting="uniform", robust="gm", **kw)
+
+
+def test_triangles_match_brute_force():
+    rng = np.random.default_rng(0)
+    n = 70
+    i, j = _knn_edges(rng.uniform(size=(n, 3)), 7)
+    tri = robust.triangles(i, j, n)
+    edges, flips = tri.edges(), tri.reversed[tri.slots]
+    neighbours = [set() for _ in range(n)]
+    for a, b in zip(i, j, strict=True):
+        neighbours[a].add(b)
+        neighbours[b].add(a)
+    brute = {frozenset((a, b, c)) for a in range(n) for b in neighbours[a]
+             for c in neighbours[a] & neighbours[b]}
+    # Each row is (u->v, u->w, v->w) once the flipped edges are reversed.
+    ends = np.stack([np.where(flips, j[edges], i[edges]), np.where(flips, i[edges], j[edges])], -1)
+    np.testing.assert_array_equal(ends[:, 0, 0], ends[:, 1, 0])  # u
+    np.testing.assert_array_equal(ends[:, 0, 1], ends[:, 2, 0])  # v
+    np.testing.assert_array_equal(ends[:, 1, 1], ends[:, 2, 1])  # w
+    found = {frozenset(t) for t in ends.reshape(-1, 6)}
+    assert len(found) == len(edges) and found == brute
+    # With few out-edges per vertex only some triangles open, none twice.
+    capped = robust.triangles(i, j, n, max_out_degree=2).edges()
+    assert 0 < len(capped) < len(edges)
+    assert {frozenset(np.r_[i[t], j[t]]) for t in capped} <= brute
+
+
+def test_cycle_consistency_scores_match_scipy():
+    n = 60
+    i, j, gt, rel, outlier = _graph(1, n, 7, 1.0, 0.2)
+    scores, count = robust.cycle_consistency(rel, i, j, n, alpha_deg=5.0)
+    # Independently: every triangle (a, b, c) by brute force, its cycle angle by scipy.
+    edge = {}
+    for e, (a, b) in enumerate(zip(i, j, strict=True)):
+        edge[a, b], edge[b, a] = e, e
+    neighbours = [{b for (a, b) in edge if a == v} for v in range(n)]
+
+    def r(a, b):  # R_b R_a^T as measured
+        e = edge[a, b]
+        return rel[e] if i[e] == a else rel[e].T
+
+    expected, total = np.zeros(len(i)), 0
+    scale = np.radians(robust.CYCLE_SCALE * 5.0)
+    for a in range(n):
+        for b in neighbours[a]:
+            for c in neighbours[a] & neighbours[b]:
+                if a < b < c:
+                    total += 1
+                    angle = Rotation.from_matrix(r(a, c).T @ r(b, c) @ r(a, b)).magnitude()
+                    tri = [edge[a, b], edge[a, c], edge[b, c]]
+                    expected[tri] += np.exp(-0.5 * (angle / scale) ** 2)
+    assert count == total
+    np.testing.assert_allclose(scores, expected, atol=1e-4)
+    # Inliers score high, outliers near zero.
+    assert np.median(scores[~outlier]) > 1.0 > 10 * np.median(scores[outlier])
+
+
+def test_laplacian_solve_matches_scipy(x64):
+    rng = np.random.default_rng(2)
+    n = 30
+    i, j = _knn_edges(rng.uniform(size=(n, 3)), 4)
+    w = rng.uniform(0.1, 2.0, len(i))
+    rhs = rng.normal(size=(n, 3))
+    lap = scipy.sparse.coo_matrix((np.r_[-w, -w, w, w], (np.r_[i, j, i, j], np.r_[j, i, i, j])),
+                                  (n, n)).toarray()
+    expected = np.linalg.solve(lap + np.full((n, n), 1.0 / n) + 1e-6 * np.eye(n), rhs)
+    x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-12, 500)
+    np.testing.assert_allclose(x, expected, rtol=1e-8, atol=1e-9)
+    assert 0 < int(iterations) <= 500
+    x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-12, 3)
+    assert int(iterations) == 3 and not np.allclose(x, expected, atol=1e-3)
+
+
+def _gm_objective(rotvecs, fixed, rel, i, j, alpha):
+    """`sum_e r_e^2 / (r_e^2 + a^2)`, r_e the angle of `R_j^T R_e R_i`, `R = exp(x) fixed`.
+
+    Written here from the trace and the skew part (not with the package's log), for
+    jax.grad to give scipy an exact gradient.
+    """
+    x = rotvecs.reshape(-1, 3)
+    theta = jnp.sqrt(jnp.sum(x * x, -1))[:, None, None]
+    a, b, c = (x / theta[..., 0]).T
+    zero = jnp.zeros_like(a)
+    k = jnp.stack([zero, -c, b, c, zero, -a, -b, a, zero], -1).reshape(-1, 3, 3)  # hat(axis)
+    rot = (jnp.eye(3) + jnp.sin(theta) * k + (1 - jnp.cos(theta)) * k @ k) @ fixed
+    m = jnp.swapaxes(rot[j], -1, -2) @ rel @ rot[i]
+    skew = jnp.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]])
+    r = jnp.arctan2(0.5 * jnp.linalg.norm(skew, axis=0), 0.5 * (jnp.trace(m, 0, 1, 2) - 1))
+    return jnp.sum(r**2 / (r**2 + alpha**2))
+
+
+def test_robust_solve_is_the_geman_mcclure_minimum_scipy_finds(x64):
+    """(a) The same robust objective minimised by scipy (L-BFGS on jax.grad) from the
+    ground truth reaches the robust sparse CARA's solution from its tree start."""
+    n = 30
+    i, j, gt, rel, _ = _graph(3, n, 6, 2.0, 0.2)
+    res = sparse_averaging.sparse_cara(i, j, jnp.asarray(rel), np.ones(len(i)), n,
+                                       weighting="uniform", robust="gm", num_iterations=150,
+                                       cg_tol=1e-12)
+    assert bool(res.ok)
+    objective = jax.jit(jax.value_and_grad(
+        lambda x: _gm_objective(x, gt, rel, i, j, np.radians(5.0))))
+    x0 = np.full(3 * n, 1e-9)  # off the rotation-vector origin, where theta / |x| is 0/0
+
+    def fun(x):
+        value, grad = objective(jnp.asarray(x))
+        return float(value), np.asarray(grad)
+
+    found = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B",
+                                    options=dict(gtol=1e-12, ftol=1e-16, maxiter=5000))
+    ref = (Rotation.from_rotvec(found.x.reshape(-1, 3)) * Rotation.from_matrix(gt)).as_matrix()
+    assert _errors_deg(res.rotations, ref).max() < 1e-3
+    assert _errors_deg(ref, gt).max() > 1.0  # the noise moves the minimum away from the truth
+
+
+@pytest.mark.parametrize("outlier_frac, max_gap_deg", [(0.1, 0.05), (0.3, 0.3)])
+def test_robust_sparse_cara_matches_classical_l1_irls(outlier_frac, max_gap_deg):
+    """(a) The NumPy/SciPy Chatterjee-Govindu averager (L1 + IRLS-GM, direct solves) and
+    the jitted float32 solver reach the same rotations; plain L2 does not. (b) Every
+    camera to the noise level (2 deg per axis)."""
+    n, noise = 200, 2.0
+    i, j, gt, rel, _ = _graph(4, n, 10, noise, outlier_frac)
+    ours = _robust(i, j, rel, n)
+    classical = sparse_averaging.classical_robust_averaging_edges(i, j, rel, np.ones(len(i)), n)
+    assert bool(ours.ok) and classical.ok
+    err, ref = _errors_deg(ours.rotations, gt), _errors_deg(classical.rotations, gt)
+    assert np.median(err) <= 1.02 * np.median(ref)
+    assert np.median(_errors_deg(ours.rotations, classical.rotations)) < max_gap_deg
+    assert err.max() < 2 * noise
+    plain = sparse_averaging.sparse_cara(i, j, rel, np.ones(len(i)), n, num_iterations=10)
+    assert np.median(_errors_deg(plain.rotations, gt)) > 5.0
+
+
+def _bridged_clusters(seed, noise_deg):
+    """Two k-NN clusters of 30 cameras joined by 4 bridges of distinct ends (so no
+    triangle holds a bridge): 3 inliers of confidence 0.5 and 1 outlier of confidence 1,
+    the inner edges 0.9. Any spanning tree takes exactly one bridge: the heaviest, the
+    outlier. Returns edges, ground truth, measurements, confidences, outlier bridge id."""
+    rng = np.random.default_rng(seed)
+    a_i, a_j = _knn_edges(rng.uniform(size=(30, 3)), 6)
+    b_i, b_j = _knn_edges(rng.uniform(size=(30, 3)), 6)
+    ends = rng.permutation(30)[:8]
+    bridge_i, bridge_j = ends[:4], 30 + ends[4:]
+    i = np.concatenate([a_i, b_i + 30, bridge_i]).astype(np.int32)
+    j = np.concatenate([a_j, b_j + 30, bridge_j]).astype(np.int32)
+    gt = Rotation.random(60, random_state=rng).as_matrix()
+    rel = _measure(gt, i, j, rng, noise_deg)
+    outlier = len(i) - 1
+    rel[outlier] = Rotation.from_rotvec([0.0, 2.5, 0.0]).as_matrix() @ rel[outlier]
+    conf = np.r_[np.full(len(a_i) + len(b_i), 0.9), 0.5, 0.5, 0.5, 1.0]
+    return i, j, gt, rel, conf, outlier
+
+
+def test_recovers_from_a_spanning_tree_through_an_outlier():
+    """(b) The robust start's tree must take the outlier bridge (checked); its L1 steps
+    bring the far cluster back to the noise level, which GM from the tree alone does not."""
+    n, noise = 60, 1.0
+    i, j, gt, rel, conf, outlier = _bridged_clusters(5, noise)
+    scores, _ = robust.cycle_consistency(rel, i, j, n, alpha_deg=5.0)
+    tree = sparse_averaging.SpanningTree(i, j, robust.tree_weights(conf, scores), n)
+    assert outlier in tree.parent_edge
+    rel32 = jnp.asarray(rel, jnp.float32)
+    res, info = sparse_averaging.sparse_cara(i, j, rel32, conf, n, robust="gm", return_info=True)
+    assert bool(res.ok) and info.l1_steps > 0
+    assert _errors_deg(res.rotations, gt).max() < 2 * noise
+    no_l1 = sparse_averaging.sparse_cara(i, j, rel32, conf, n, robust="gm", l1_iterations=0)
+    assert _errors_deg(no_l1.rotations, gt).max() > 30.0
+
+
+def test_recovers_the_inlier_cameras_from_structured_outliers():
+    """(b) A camera whose edges are all random, and repeated-structure outliers (the same
+    rotation, 180 deg about y, on 15 % of the edges), uniform weights: every camera with
+    less than 40 % wrong edges to the noise level. Ten GM steps after the robust start:
+    the default three leave the most affected cameras a little above it."""
+    n, noise = 150, 2.0
+    i, j, gt, rel, _ = _graph(6, n, 10, noise, 0.0)
+    rng = np.random.default_rng(7)
+    on_bad = (i == 17) | (j == 17)
+    rel[on_bad] = Rotation.random(int(on_bad.sum()), random_state=rng).as_matrix()
+    flipped = ~on_bad & (rng.uniform(size=len(i)) < 0.15)
+    rel[flipped] = Rotation.from_rotvec([0.0, np.pi, 0.0]).as_matrix() @ rel[flipped]
+    wrong = on_bad | flipped
+    inlier = np.array([wrong[(i == c) | (j == c)].mean() < 0.4 for c in range(n)])
+    assert 140 <= inlier.sum() < n
+    res = _robust(i, j, rel, n, num_iterations=10)
+    assert bool(res.ok)
+    assert _errors_deg(np.asarray(res.rotations)[inlier], gt[inlier]).max() < 2 * noise
+    plain = sparse_averaging.sparse_cara(i, j, rel, np.ones(len(i)), n, num_iterations=10)
+    assert np.median(_errors_deg(plain.rotations, gt)) > 5.0
+
+
+def test_batched_dense_cara_with_the_robust_start():
+    """(c) The dense cara, batched over image sets of N = 7 with 2 outlier edges each and
+    uniform weights: with the robust start every camera to the noise level; the classical
+    averager per set (NumPy) agrees."""
+    n, sets, noise = 7, 6, 1.0
+    rng = np.random.default_rng(8)
+    i, j = pairs.pair_indices(n)
+    gt = Rotation.random(sets * n, random_state=rng).as_matrix().reshape(sets, n, 3, 3)
+    rel = np.stack([_measure(g, i, j, rng, noise) for g in gt])
+    for s in range(sets):
+        bad = rng.choice(len(i), 2, replace=False)
+        rel[s, bad] = Rotation.random(2, random_state=rng).as_matrix()
+    rel32, ones = jnp.asarray(rel, jnp.float32), jnp.ones((sets, len(i)))
+    options = dict(weighting="uniform", robust="gm", num_iterations=10, l1_iterations=20)
+    res = averaging.cara(rel32, ones, robust_start=True, **options)
+    plain = averaging.cara(rel32, ones, **options)
+    assert bool(jnp.all(res.ok))
+    errors = np.stack([_errors_deg(res.rotations[s], gt[s]) for s in range(sets)])
+    assert errors.max() < 2 * noise
+    assert max(_errors_deg(plain.rotations[s], gt[s]).max() for s in range(sets)) > 10.0
+    for s in range(sets):
+        classical = sparse_averaging.classical_robust_averaging_edges(i, j, rel[s], np.ones(len(i)),
+                                                                      n, irls_iterations=10)
+        assert _errors_deg(res.rotations[s], classical.rotations).max() < 0.2
+
+
+@pytest.mark.slow
+def test_dense_robust_start_gradients(x64):
+    """The dense robust start is differentiable (its L1 loop has a fixed trip count):
+    reverse-mode gradients match central differences along random directions (small
+    steps: the tree and the stopping test are piecewise constant)."""
+    n = 5
+    rng = np.random.default_rng(9)
+    i, j = pairs.pair_indices(n)
+    rel = jnp.asarray(_measure(Rotation.random(n, random_state=rng).as_matrix(), i, j, rng, 3.0))
+    v = jnp.asarray(rng.normal(0, 0.05, (len(i), 3)))
+    probe = jnp.asarray(rng.normal(size=(n, 3, 3)))
+
+    def f(v):
+        out = averaging.cara(geometry.exp_so3(v) @ rel, jnp.ones(len(i)), weighting="uniform",
+                             robust="gm", robust_start=True, num_iterations=2, l1_iterations=3)
+        return jnp.sum(out.rotations * probe)
+
+    grad = jax.grad(f)(v)
+    for _ in range(3):
+        d = jnp.asarray(rng.normal(size=v.shape))
+        numeric = (f(v + 1e-6 * d) - f(v - 1e-6 * d)) / 2e-6
+        np.testing.assert_allclose(jnp.sum(grad * d), numeric, rtol=1e-6)
