@@ -33,6 +33,34 @@ def test_bad_names_raise_listing_the_valid_ones():
         sparse_averaging.classical_robust_averaging_edges(i, j, rel, conf, 3, robust="huber")
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("robust_start", "yes", "robust_start must be None, True or False, got 'yes'"),
+    ("l1_iterations", -1, "l1_iterations must be an int >= 0, got -1"),
+    ("l1_iterations", 2.5, "l1_iterations must be an int >= 0, got 2.5"),
+    ("num_iterations", True, "num_iterations must be an int >= 0, got True"),
+    ("l1_tol_deg", float("nan"), "l1_tol_deg must be a finite number >= 0, got nan"),
+    ("ridge", -1e-6, "ridge must be a finite number >= 0"),
+    ("robust_alpha_deg", 0.0, "robust_alpha_deg must be > 0"),
+])
+def test_bad_values_raise(field, value, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        CaraOptions(**{field: value})
+    with pytest.raises(ValueError, match="must be"):
+        averaging.cara(jnp.tile(jnp.eye(3), (3, 1, 1)), jnp.ones(3), **{field: value})
+
+
+def test_where_the_robust_start_runs():
+    """Default: edge lists with a redescending loss only; explicit values everywhere."""
+    for robust in (None, "l2", "l1/2", "cauchy", "gm"):
+        default = CaraOptions(robust=robust)
+        assert default.uses_robust_start(True) == (robust in ("cauchy", "gm"))
+        assert not default.uses_robust_start(False)
+        for start in (True, False):
+            options = CaraOptions(robust=robust, robust_start=start)
+            assert options.uses_robust_start(True) == options.uses_robust_start(False) == start
+    assert CaraOptions.from_model_config(dict(robust="gm")).uses_robust_start(True)
+
+
 def _rho(robust, r, a):
     """The robust losses themselves (up to scale), for the IRLS weights `rho'(r) / r`."""
     if robust == "l2":

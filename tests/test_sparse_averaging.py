@@ -110,6 +110,29 @@ def test_disconnected_and_zero_weights():
     assert _errors_deg(np.asarray(res.rotations[:20], np.float64), gt[:20]).mean() < 2.0
 
 
+def test_bad_edge_lists_raise():
+    rel, conf = np.tile(np.eye(3), (3, 1, 1)), np.ones(3)
+    cases = (((np.array([0, 1, 2]), np.array([1, 2, 4])), r"1 edges have an index outside \[0, 4"),
+             ((np.array([0, 1, 2]), np.array([1, 1, 3])), "1 edges join a camera to itself"),
+             ((np.array([0, 1]), np.array([1, 2])), r"must be \[E\], \[E\], \[E, 3, 3\]"),
+             ((np.array([0.0, 1, 2]), np.array([1, 2, 3])), "edge indices must be integers"))
+    for (i, j), message in cases:
+        with pytest.raises(ValueError, match=message):
+            sparse_averaging.sparse_cara(i, j, rel, conf, 4)
+
+
+def test_non_finite_measurements_give_identities_not_ok(caplog):
+    rng = np.random.default_rng(5)
+    i, j = _knn_edges(rng.uniform(size=(30, 3)), 4)
+    rel = _measure(Rotation.random(30, random_state=rng).as_matrix(), i, j, rng, 1.0)
+    rel[3, 0, 0] = np.nan
+    for robust in (None, "gm"):
+        res = sparse_averaging.sparse_cara(i, j, rel, np.ones(len(i)), 30, robust=robust)
+        assert not bool(res.ok)
+        np.testing.assert_array_equal(res.rotations, np.broadcast_to(np.eye(3), (30, 3, 3)))
+    assert caplog.text.count(f"1 of {len(i)} edges are not finite") == 2
+
+
 def test_classical_robust_averaging_rejects_outliers():
     rng = np.random.default_rng(4)
     n, noise = 150, 2.0

@@ -19,6 +19,7 @@ Edge e = (edge_i[e], edge_j[e]) carries `R_e ~ R_j R_i^T` and a weight in
 """
 
 import functools
+import logging
 import math
 from typing import NamedTuple
 
@@ -39,6 +40,8 @@ from earnet_jax.averaging.options import (
     resolve,
     robust_weights,
 )
+
+log = logging.getLogger(__name__)
 
 # Relative residual of each CG solve: the T steps after the CAI tree, after the robust
 # start, and the robust start's L1 steps; the most iterations of one solve.
@@ -240,6 +243,14 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     host_i, host_j = _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images)
     rel = jnp.asarray(rel_rotations)
     weights = jnp.asarray(confidences, rel.dtype)
+    bad = int(jnp.sum(~jnp.all(jnp.isfinite(rel), (-2, -1)) | ~jnp.isfinite(weights)))
+    if bad:
+        # A solve would carry the NaNs into CG's stopping test, which then stops at once.
+        log.warning("sparse_cara: %d of %d edges are not finite; returning identities",
+                        bad, host_i.size)
+        result = AveragingResult(jnp.broadcast_to(jnp.eye(3, dtype=rel.dtype),
+                                                  (num_images, 3, 3)), jnp.asarray(False))
+        return (result, SolveInfo(0, 0, 0, 0)) if return_info else result
     if options.weighting == "uniform":
         weights = jnp.ones_like(weights)
     edge_i, edge_j = jnp.asarray(host_i), jnp.asarray(host_j)
