@@ -1,48 +1,84 @@
-"""Rotation-averaging benchmark on synthetic view graphs: accuracy and time per graph.
+"""Rotation-averaging benchmark on SfM-like view graphs: accuracy, time, peak memory, failures.
 
-Solvers: dense CARA (jitted, batched over image sets of N=7), sparse CARA
-(edge list, CG) on k-NN graphs at large N, the classical robust averager
-(Chatterjee & Govindu, NumPy/SciPy), a plain NumPy/SciPy loop baseline (the
-same tree + weighted Lie-algebra steps as CAO, one graph at a time), and,
-when installed, pycolmap rotation averaging and gtsam Shonan averaging.
+Graphs: cameras at uniform random positions in the unit cube, each joined to its k
+nearest neighbours (k set for about `--edges-per-camera` E/N, real scenes have 10-80),
+uniform random ground-truth rotations, measurements `exp(n) R_j R_i^T` with n ~ N(0,
+s^2 I_3) (s = the noise, per axis). Outlier scenarios (`SCENARIOS`): uniform random
+rotations on 10 / 30 / 50 % of the edges; noise 1 and 5 deg; "bad cameras" (2 % of the
+cameras with every edge random, on top of 10 %); "repeated" structure (20 % of the
+edges off by the same 180 deg turn about y, on top of 5 %). Every solver gets uniform
+weights: nothing tells it which edges are wrong.
 
-Synthetic graphs: uniform random ground-truth rotations; each edge is
-perturbed by `exp(w)`, w ~ N(0, sigma^2 I_3) (sigma = the noise level, per
-axis: the model under which weighted L2 is maximum likelihood); a fraction
-of edges are replaced by uniform random rotations (outliers). Weights:
-oracle (1 inlier / 0 outlier), noisy (U(0.5, 1) inliers, U(0, 0.3)
-outliers) or uniform (all 1). Errors are per-camera degrees after gauge
-alignment; failed graphs count in NT, not NS, and their errors are
-excluded. Times are wall seconds per graph after a warm-up call (no
-compile), for the solve only (graph construction excluded). External
-solvers and the loop baselines run on the first `--external-sets` sets at N=7.
+Solvers (`SOLVERS`): the robust sparse CARA (`sparse_cara(weighting="uniform",
+robust="gm")`: cycle-consistency tree, IRLS-L1, 3 GM steps; "robust10": 10 GM steps),
+the sparse CARA from the CAI tree with GM and without a robust loss (the paper's CAO,
+10 steps), the classical Chatterjee-Govindu L1 + IRLS-GM (NumPy/SciPy), pycolmap's
+rotation averaging and gtsam's Shonan averaging when installed (`pip install
+pycolmap gtsam`; skipped otherwise; Shonan on one graph at 10 %, up to
+`--shonan-max-n`); then the dense batched `cara` on image sets of N = 7 with and
+without the robust start. The default rows are `default_jobs`; `--sizes` runs every
+combination of sizes, `--edges-per-camera`, `--scenarios` and `--solvers` instead.
 
-    python benchmarks/averaging.py [--sets 1000] [--json benchmarks/averaging.json]
+Measured: errors per camera (degrees, after chordal alignment) pooled over the seeds:
+mean, median, acc10 (fraction under 10 deg); fail = runs that raised, returned
+non-finite rotations, ok False or (pycolmap) no pose for some camera, out of the runs;
+ms = wall time of one solve (the JAX solvers after a warm-up call on the same graph,
+so compilation is excluded; median of `--repeats`; host solvers: one call); peak MB =
+the solver's process's peak resident memory above its resident memory just before the
+solve (Linux VmHWM, reset through /proc/self/clear_refs; graph in memory before,
+compilation and XLA buffers included). Each row runs in its own worker process. The
+load average is printed with the table: the machine may be shared. `--phases` times
+the parts of the robust solve and the info lines give its CG iterations.
+
+    python benchmarks/averaging.py                                   # a few minutes
+    python benchmarks/averaging.py --sizes 100000 --scenarios random10 --phases
+    python benchmarks/averaging.py --sizes 1000 --edges-per-camera 10 40 80 \\
+        --solvers robust classical pycolmap
 """
 
 import argparse
 import json
 import os
+import pathlib
+import sys
 import time
 
-# Read when pycolmap / gtsam load (lazily, below): one OpenMP thread per solver
-# keeps their timings stable on a shared machine; glog level 2 silences per-call logs.
+# Read when pycolmap / gtsam load (lazily, below): one OpenMP thread per solver keeps
+# their timings stable on a shared machine; glog level 2 silences per-call logs.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("GLOG_minloglevel", "2")
 
-import jax
-import jax.numpy as jnp
+import common  # puts the checkout on sys.path
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from earnet_jax import view_pairs as pairs
-from earnet_jax.averaging import dense as averaging
-from earnet_jax.averaging import sparse as sparse_averaging
-from earnet_jax.evaluation import metrics
-
-SCENARIOS = [(2.0, 0.0), (2.0, 0.1), (5.0, 0.2), (3.0, 0.4)]  # (noise deg, outlier fraction)
-WEIGHTINGS = ("oracle", "noisy", "uniform")
+# name: (noise deg, random outlier fraction, bad camera fraction, repeated-structure fraction)
+SCENARIOS = {
+    "random10": (2.0, 0.1, 0.0, 0.0),
+    "random30": (2.0, 0.3, 0.0, 0.0),
+    "random50": (2.0, 0.5, 0.0, 0.0),
+    "noise1": (1.0, 0.1, 0.0, 0.0),
+    "noise5": (5.0, 0.1, 0.0, 0.0),
+    "badcams": (2.0, 0.1, 0.02, 0.0),
+    "repeated": (2.0, 0.05, 0.0, 0.2),
+}
+LARGE_SCENARIOS = ("random10", "random30")  # the default scenarios above 1000 cameras
+# The turn of the repeated-structure outliers: the other side of a symmetric building.
+REPEATED_TURN = Rotation.from_rotvec([0.0, np.pi, 0.0]).as_matrix()
+# solver key: table name
+SOLVERS = {
+    "robust": "robust sparse CARA (GM)",
+    "robust10": "robust sparse CARA (GM, T=10)",
+    "tree_gm": "sparse CARA (CAI tree, GM)",
+    "plain": "sparse CARA (CAI tree, L2)",
+    "classical": "classical L1+IRLS-GM (NumPy)",
+    "pycolmap": "pycolmap rotation averaging",
+    "shonan": "gtsam Shonan",
+}
+JAX_SOLVERS = ("robust", "robust10", "tree_gm", "plain")
+# E/N of a k-NN graph of uniform points is about this fraction of k (mutual neighbours).
+_EDGES_PER_K = 0.58
 
 
 def knn_edges(num_images, k, rng):
@@ -54,36 +90,60 @@ def knn_edges(num_images, k, rng):
     return e[:, 0].astype(np.int32), e[:, 1].astype(np.int32)
 
 
-def make_graphs(num_sets, num_images, edge_i, edge_j, noise_deg, outlier_frac, rng):
-    """Ground truth `[S, N, 3, 3]`, measurements `[S, E, 3, 3]` and weights dict of `[S, E]`."""
-    gt = Rotation.random(num_sets * num_images, random_state=rng).as_matrix()
-    gt = gt.reshape(num_sets, num_images, 3, 3)
-    rel = gt[:, edge_j] @ np.swapaxes(gt[:, edge_i], -1, -2)
-    num_edges = len(edge_i)
-    noise = rng.normal(0, np.radians(noise_deg), (num_sets * num_edges, 3))
-    rel = Rotation.from_rotvec(noise).as_matrix().reshape(rel.shape) @ rel
-    num_out = int(round(outlier_frac * num_edges))
-    outlier = np.zeros((num_sets, num_edges), bool)
-    for s in range(num_sets):
-        outlier[s, rng.choice(num_edges, num_out, replace=False)] = True
-    rel[outlier] = Rotation.random(int(outlier.sum()), random_state=rng).as_matrix()
-    weights = dict(
-        oracle=(~outlier).astype(np.float64),
-        noisy=np.where(outlier, rng.uniform(0, 0.3, outlier.shape),
-                       rng.uniform(0.5, 1.0, outlier.shape)),
-        uniform=np.ones(outlier.shape),
-    )
-    return gt, rel, weights
+def make_graph(num_images, edges_per_camera, scenario, seed):
+    """`(edge_i, edge_j, ground truth [N, 3, 3], measurements [E, 3, 3])` of a scenario."""
+    noise_deg, random_frac, bad_frac, repeated_frac = SCENARIOS[scenario]
+    rng = np.random.default_rng(seed)
+    k = max(2, round(edges_per_camera / _EDGES_PER_K))
+    edge_i, edge_j = knn_edges(num_images, k, rng)
+    gt = Rotation.random(num_images, random_state=rng).as_matrix()
+    noise = Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg), (len(edge_i), 3)))
+    rel = noise.as_matrix() @ gt[edge_j] @ np.swapaxes(gt[edge_i], -1, -2)
+    bad_cameras = rng.permutation(num_images)[:round(bad_frac * num_images)]
+    wrong = np.isin(edge_i, bad_cameras) | np.isin(edge_j, bad_cameras)
+    wrong |= rng.uniform(size=len(edge_i)) < random_frac
+    rel[wrong] = Rotation.random(int(wrong.sum()), random_state=rng).as_matrix()
+    repeated = ~wrong & (rng.uniform(size=len(edge_i)) < repeated_frac / (1 - random_frac))
+    rel[repeated] = REPEATED_TURN @ rel[repeated]
+    return edge_i, edge_j, gt, rel
+
+
+def sparse_solver(key):
+    """`solve(edge_i, edge_j, rel, n) -> (rotations or None, info dict)` for a JAX row."""
+    import jax.numpy as jnp
+
+    from earnet_jax.averaging import sparse as sparse_averaging
+
+    kwargs = dict(robust=dict(robust="gm"), robust10=dict(robust="gm", num_iterations=10),
+                  tree_gm=dict(robust="gm", robust_start=False, num_iterations=10),
+                  plain=dict(num_iterations=10))[key]
+
+    def solve(edge_i, edge_j, rel, n):
+        res, info = sparse_averaging.sparse_cara(
+            edge_i, edge_j, jnp.asarray(rel, jnp.float32), np.ones(len(edge_i), np.float32), n,
+            weighting="uniform", return_info=True, **kwargs)
+        rotations = np.asarray(res.rotations, np.float64)
+        return (rotations if bool(res.ok) else None), info._asdict()
+
+    return solve
+
+
+def classical_solver(edge_i, edge_j, rel, n):
+    from earnet_jax.averaging import sparse as sparse_averaging
+
+    res = sparse_averaging.classical_robust_averaging_edges(edge_i, edge_j, rel,
+                                                            np.ones(len(edge_i)), n)
+    return (res.rotations if res.ok else None), {}
 
 
 def pycolmap_solver():
-    """`solve(edge_i, edge_j, rel, w, n) -> (rotations or None, seconds)`, or None if absent."""
+    """pycolmap's rotation averaging (spanning tree, L1, IRLS-GM), or None if absent."""
     try:
         import pycolmap
     except ImportError:
         return None
 
-    def solve(edge_i, edge_j, rel, w, n):
+    def solve(edge_i, edge_j, rel, n):
         rec = pycolmap.Reconstruction()
         rec.add_camera_with_trivial_rig(
             pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 500.0, 640, 480))
@@ -93,190 +153,305 @@ def pycolmap_solver():
         graph = pycolmap.PoseGraph()
         for m, (a, b) in enumerate(zip(edge_i, edge_j, strict=True)):
             e = pycolmap.PoseGraphEdge(pycolmap.Rigid3d(pycolmap.Rotation3d(rel[m]), np.zeros(3)))
-            e.num_matches = int(1000 * w[m]) + 1
+            e.num_matches = 1001  # uniform: every edge the same weight
             graph.add_edge(int(a) + 1, int(b) + 1, e)
         opts = pycolmap.RotationEstimatorOptions()
         opts.random_seed = 0
-        opts.reweighting = pycolmap.RotationAveragingReweighting.INLIER_MATCH_COUNT
-        t = time.perf_counter()
-        success = pycolmap.run_rotation_averaging(opts, graph, rec, [])
-        dt = time.perf_counter() - t
-        if not success:
-            return None, dt
+        if not pycolmap.run_rotation_averaging(opts, graph, rec, []):
+            return None, {}
         try:  # images outside the kept component have no pose
             rot = np.stack([rec.image(k + 1).cam_from_world().rotation.matrix() for k in range(n)])
         except Exception:  # noqa: BLE001 - any missing pose is a failed graph
-            return None, dt
-        return rot, dt
+            return None, {}
+        return rot, {}
 
     return solve
 
 
 def shonan_solver():
-    """gtsam Shonan averaging (edges of zero weight dropped), or None if gtsam is absent."""
+    """gtsam Shonan averaging (certified up to rank 10), or None if gtsam is absent."""
     try:
         import gtsam
     except ImportError:
         return None
 
-    def solve(edge_i, edge_j, rel, w, n):
-        keep = w > 0
-        meas = [gtsam.BinaryMeasurementRot3(int(b), int(a), gtsam.Rot3(r),
-                                            gtsam.noiseModel.Isotropic.Sigma(3, 1 / np.sqrt(c)))
-                for a, b, r, c in zip(edge_i[keep], edge_j[keep], rel[keep], w[keep],
-                                      strict=True)]
-        t = time.perf_counter()
+    def solve(edge_i, edge_j, rel, n):
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+        meas = [gtsam.BinaryMeasurementRot3(int(b), int(a), gtsam.Rot3(r), noise)
+                for a, b, r in zip(edge_i, edge_j, rel, strict=True)]
+        params = gtsam.ShonanAveragingParameters3(
+            gtsam.LevenbergMarquardtParams.CeresDefaults(), "JACOBI")
+        sh = gtsam.ShonanAveraging3(meas, params)
         try:
-            params = gtsam.ShonanAveragingParameters3(
-                gtsam.LevenbergMarquardtParams.CeresDefaults(), "JACOBI")
-            sh = gtsam.ShonanAveraging3(meas, params)
             vals, _ = sh.run(sh.initializeRandomly(), 3, 10)
-            rot = np.stack([vals.atRot3(k).matrix().T for k in range(n)])
-        except Exception:  # noqa: BLE001 - uncertified / disconnected: a failed graph
-            return None, time.perf_counter() - t
-        return rot, time.perf_counter() - t
+        except Exception:  # noqa: BLE001 - not certified by rank 10: a failed graph
+            return None, {}
+        return np.stack([vals.atRot3(k).matrix().T for k in range(n)]), {}
 
     return solve
 
 
-def numpy_loop_solver(num_iterations):
-    """Tree + `num_iterations` weighted Lie-algebra steps in NumPy/SciPy (CAO, unbatched)."""
-    def solve(edge_i, edge_j, rel, w, n):
-        t = time.perf_counter()
-        res = sparse_averaging.classical_robust_averaging_edges(
-            edge_i, edge_j, rel, w, n, l1_iterations=0, robust=None,
-            irls_iterations=num_iterations, tol=0.0)
-        return (res.rotations if res.ok else None), time.perf_counter() - t
-    return solve
+def errors_deg(pred, gt):
+    """Per-camera error after chordal alignment (scipy). `[N, 3, 3] x 2 -> [N]`."""
+    s = Rotation.from_matrix(np.swapaxes(pred, -1, -2) @ gt).mean().as_matrix()
+    return Rotation.from_matrix(np.swapaxes(pred @ s, -1, -2) @ gt).magnitude() * 180 / np.pi
 
 
-def sparse_solver(robust):
-    """Sparse CARA (tree + 10 CAO steps, CG) with an optional robust loss."""
-    def solve(edge_i, edge_j, rel, w, n):
-        t = time.perf_counter()
+def _status_kb(field):
+    """A `kB` field of /proc/self/status (VmRSS, VmHWM), or None off Linux."""
+    try:
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss():
+    """Sets VmHWM to the current RSS (Linux >= 4.0); False where that is not possible."""
+    try:
+        pathlib.Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def phases(edge_i, edge_j, rel, n):
+    """Seconds of each part of the robust sparse CARA's default solve (as `sparse_cara`
+    runs them, warm): triangles and their scores, the tree, the L1 steps, the T steps."""
+    import jax
+    import jax.numpy as jnp
+
+    from earnet_jax.averaging import robust, sparse
+    from earnet_jax.averaging.dense import chain_tree
+    from earnet_jax.averaging.options import CaraOptions
+
+    options = CaraOptions(weighting="uniform", robust="gm")
+    rel32 = jnp.asarray(rel, jnp.float32)
+    ones = np.ones(len(edge_i), np.float32)
+    ei, ej = jnp.asarray(edge_i), jnp.asarray(edge_j)
+    times = {}
+    for _ in range(2):  # the first pass compiles
+        start = time.perf_counter()
+        scores, _ = robust.cycle_consistency(rel32, edge_i, edge_j, n, options.robust_alpha_deg)
+        times["cycles_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        tree = sparse.SpanningTree(edge_i, edge_j, robust.tree_weights(ones, scores), n)
+        init = jax.block_until_ready(chain_tree(jnp.asarray(tree.parent), tree.to_parent(rel32)))
+        times["tree_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        init, _, _ = jax.block_until_ready(sparse.l1_stage(ei, ej, rel32, jnp.asarray(ones), init,
+                                                           options, num_images=n))
+        times["l1_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        jax.block_until_ready(sparse.sparse_cao(ei, ej, rel32, jnp.asarray(ones), init, options,
+                                                num_images=n, cg_tol=sparse.ROBUST_CG_TOL))
+        times["t_steps_s"] = time.perf_counter() - start
+    return times
+
+
+def worker(args):
+    """One solver on one (size, E/N, scenario), every seed: prints one JSON row."""
+    n, epc, scenario, key = args.worker_n, args.worker_epc, args.worker_scenario, args.worker
+    if key in JAX_SOLVERS:
+        solve = sparse_solver(key)
+    else:
+        solve = dict(classical=classical_solver, pycolmap=pycolmap_solver(),
+                     shonan=shonan_solver())[key]
+    errors, fails, times, peaks, infos = [], 0, [], [], []
+    for seed in range(args.seeds):
+        edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, args.seed + seed)
+        rss_before = _status_kb("VmRSS")
+        measured = _reset_peak_rss()
+        try:
+            if key in JAX_SOLVERS:
+                solve(edge_i, edge_j, rel, n)  # warm-up: compiles
+                runs = []
+                for _ in range(args.repeats):
+                    start = time.perf_counter()
+                    rot, info = solve(edge_i, edge_j, rel, n)
+                    runs.append(time.perf_counter() - start)
+                seconds = float(np.median(runs))
+            else:
+                start = time.perf_counter()
+                rot, info = solve(edge_i, edge_j, rel, n)
+                seconds = time.perf_counter() - start
+        except Exception as error:  # noqa: BLE001 - a solver that raises has failed
+            print(f"{key} raised on {scenario} seed {seed}: {error!r}", file=sys.stderr)
+            rot, info, seconds = None, {}, float("nan")
+        if measured and rss_before is not None:
+            peaks.append((_status_kb("VmHWM") - rss_before) / 1024)
+        times.append(seconds)
+        infos.append(info)
+        if rot is None or not np.all(np.isfinite(rot)):
+            fails += 1
+        else:
+            errors.append(errors_deg(rot, gt))
+        if args.phases and key == "robust" and seed == 0:
+            phase_times = phases(edge_i, edge_j, rel, n)
+    err = np.concatenate(errors) if errors else np.array([np.nan])
+    info = {k: float(np.mean([i[k] for i in infos if k in i])) for k in (infos[0] or {})}
+    if args.phases and key == "robust":
+        info.update(phase_times)
+    print(json.dumps(dict(
+        n=n, edges=len(edge_i), edges_per_camera=len(edge_i) / n, scenario=scenario,
+        solver=SOLVERS[key], key=key, mean=float(np.mean(err)), median=float(np.median(err)),
+        acc10=float(np.mean(err < 10)), fails=fails, runs=args.seeds,
+        ms=1e3 * float(np.nanmean(times)), peak_mb=float(np.max(peaks)) if peaks else None,
+        info=info)))
+
+
+def dense_rows(args):
+    """The batched dense cara on `--dense-sets` image sets of N = 7 (in this process)."""
+    import jax
+    import jax.numpy as jnp
+
+    from earnet_jax import view_pairs as pairs
+    from earnet_jax.averaging import dense as averaging
+
+    n = 7
+    edge_i, edge_j = pairs.pair_indices(n)
+    rows = []
+    for scenario in ("random10", "random30"):
+        noise_deg, frac, _, _ = SCENARIOS[scenario]
+        rng = np.random.default_rng(args.seed)
+        gt = Rotation.random(args.dense_sets * n, random_state=rng).as_matrix()
+        gt = gt.reshape(args.dense_sets, n, 3, 3)
+        rel = gt[:, edge_j] @ np.swapaxes(gt[:, edge_i], -1, -2)
+        noise = Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg), (rel.size // 9, 3)))
+        rel = noise.as_matrix().reshape(rel.shape) @ rel
+        wrong = rng.uniform(size=rel.shape[:2]) < frac
+        rel[wrong] = Rotation.random(int(wrong.sum()), random_state=rng).as_matrix()
         rel32 = jnp.asarray(rel, jnp.float32)
-        res = sparse_averaging.sparse_cara(edge_i, edge_j, rel32, w, n, num_iterations=10,
-                                           robust=robust)
-        rot = np.asarray(res.rotations)
-        return (rot if bool(res.ok) else None), time.perf_counter() - t
-    return solve
+        ones = jnp.ones(rel.shape[:2], jnp.float32)
+        for name, kwargs in (("dense cara (GM, robust start)", dict(robust_start=True)),
+                             ("dense cara (GM, CAI tree)", {})):
+            def solve(rel32=rel32, ones=ones, kwargs=kwargs):
+                return jax.block_until_ready(averaging.cara(
+                    rel32, ones, weighting="uniform", robust="gm", num_iterations=10, **kwargs))
+
+            solve()  # warm-up: compiles
+            start = time.perf_counter()
+            res = solve()
+            seconds = (time.perf_counter() - start) / args.dense_sets
+            ok = np.asarray(res.ok)
+            err = np.concatenate([errors_deg(np.asarray(res.rotations[s], np.float64), gt[s])
+                                  for s in np.flatnonzero(ok)] or [np.array([np.nan])])
+            rows.append(dict(n=n, edges=len(edge_i), edges_per_camera=len(edge_i) / n,
+                             scenario=scenario, solver=name, key="dense", mean=float(err.mean()),
+                             median=float(np.median(err)), acc10=float(np.mean(err < 10)),
+                             fails=int((~ok).sum()), runs=args.dense_sets, ms=1e3 * seconds,
+                             peak_mb=None, info={}))
+    return rows
 
 
-def classical_solver(edge_i, edge_j, rel, w, n):
-    t = time.perf_counter()
-    res = sparse_averaging.classical_robust_averaging_edges(edge_i, edge_j, rel, w, n)
-    return (res.rotations if res.ok else None), time.perf_counter() - t
+def format_row(row):
+    peak = "-" if row["peak_mb"] is None else f"{row['peak_mb']:.0f}"
+    return (f"| {row['n']} | {row['edges_per_camera']:.1f} | {row['scenario']} | {row['solver']} "
+            f"| {row['mean']:.2f} | {row['median']:.2f} | {row['acc10']:.3f} "
+            f"| {row['fails']}/{row['runs']} | {row['ms']:.1f} | {peak} |")
 
 
-def summarise(pred, ok, gt):
-    """Accumulates errors of `[S, N, 3, 3]` predictions; returns the summary dict."""
-    acc = metrics.ErrorAccumulator()
-    acc.add(np.asarray(metrics.rotation_errors_deg(jnp.asarray(pred), jnp.asarray(gt))), ok)
-    return acc.summary()
+def checks(rows):
+    """The issue's targets at N = 1000, 10 % and 30 %: robust sparse CARA's median at most
+    1.1x the classical's, and at least 5x faster; lines of text."""
+    lines = []
+    for epc, scenario in sorted({(r["edges_per_camera"], r["scenario"]) for r in rows
+                                 if r["n"] == 1000 and r["scenario"] in LARGE_SCENARIOS}):
+        pick = {r["key"]: r for r in rows if r["n"] == 1000 and r["scenario"] == scenario
+                and r["edges_per_camera"] == epc and r["key"] in ("robust", "classical")}
+        if len(pick) < 2:
+            continue
+        ours, ref = pick["robust"], pick["classical"]
+        ratio, speedup = ours["median"] / ref["median"], ref["ms"] / ours["ms"]
+        verdict = "PASS" if ratio <= 1.1 and speedup >= 5 else "FAIL"
+        lines.append(f"check N=1000 {scenario} E/N={ours['edges_per_camera']:.1f}: robust sparse "
+                     f"CARA median {ours['median']:.2f} deg = {ratio:.2f}x classical "
+                     f"{ref['median']:.2f}, {speedup:.1f}x faster ({ours['ms']:.0f} vs "
+                     f"{ref['ms']:.0f} ms): {verdict}")
+    return lines
 
 
-def run_loop(solve, edge_i, edge_j, rel, w, gt, warmup=True):
-    """Runs a per-graph solver over sets `[S, ...]`: summary and mean seconds per graph.
-
-    The warm-up call compiles JAX solvers; it is skipped for slow host solvers of large graphs.
-    """
-    n = gt.shape[1]
-    if warmup:
-        solve(edge_i, edge_j, rel[0], w[0], n)
-    preds, oks, times = [], [], []
-    for s in range(rel.shape[0]):
-        rot, dt = solve(edge_i, edge_j, rel[s], w[s], n)
-        oks.append(rot is not None)
-        preds.append(np.eye(3)[None].repeat(n, 0) if rot is None else rot)
-        times.append(dt)
-    return summarise(np.stack(preds), np.array(oks), gt), float(np.mean(times))
+def default_jobs():
+    """The default run: `(n, E/N, scenario, solver)`. N = 1000 at E/N = 10 with every
+    scenario and solver (the CAI-tree rows, which fail everywhere, at 10 and 30 % only);
+    N = 1000 at E/N = 4 (k = 7: the graph of the first version of this benchmark) and
+    N = 10 000 at E/N = 10 at 10 and 30 %."""
+    jobs = [(1000, 10.0, sc, key) for key in ("robust", "classical", "pycolmap", "shonan")
+            for sc in SCENARIOS]
+    jobs += [(1000, 10.0, sc, key) for key in ("tree_gm", "plain") for sc in LARGE_SCENARIOS]
+    jobs += [(1000, 4.0, sc, key) for key in ("robust", "classical", "pycolmap")
+             for sc in LARGE_SCENARIOS]
+    jobs += [(10000, 10.0, sc, key) for key in ("robust", "pycolmap") for sc in LARGE_SCENARIOS]
+    return jobs
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sets", type=int, default=1000, help="image sets of N=7 per scenario")
-    parser.add_argument("--external-sets", type=int, default=100,
-                        help="sets of N=7 for the per-graph (loop and external) solvers")
-    parser.add_argument("--sizes", type=int, nargs="*", default=[1000, 10000])
-    parser.add_argument("--knn", type=int, default=7,
-                        help="k of the k-NN graph (undirected degree ~1.4 k)")
-    parser.add_argument("--shonan-max-n", type=int, default=1000,
-                        help="skip Shonan above this N (it takes ~10 s per graph at N=1000)")
+    parser.add_argument("--sizes", type=int, nargs="*",
+                        help="with --edges-per-camera, --scenarios and --solvers: every "
+                             "combination (default: `default_jobs`)")
+    parser.add_argument("--edges-per-camera", type=float, nargs="*", default=[10.0])
+    parser.add_argument("--scenarios", nargs="*", choices=tuple(SCENARIOS),
+                        default=list(LARGE_SCENARIOS))
+    parser.add_argument("--solvers", nargs="*", choices=tuple(SOLVERS), default=["robust"])
+    parser.add_argument("--classical-max-n", type=int, default=1000)
+    parser.add_argument("--shonan-max-n", type=int, default=1000)
+    parser.add_argument("--seeds", type=int, default=2, help="graphs per row")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls of JAX solvers")
+    parser.add_argument("--phases", action="store_true",
+                        help="time the parts of the robust sparse CARA (first graph)")
+    parser.add_argument("--dense-sets", type=int, default=500,
+                        help="image sets of N = 7 for the dense cara (0: skip)")
     parser.add_argument("--json", default="benchmarks/averaging.json")
     parser.add_argument("--seed", type=int, default=0)
+    for name, kind in (("worker", str), ("worker-n", int), ("worker-epc", float),
+                       ("worker-scenario", str)):
+        parser.add_argument(f"--{name}", type=kind, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.worker:
+        return worker(args)
 
-    print(f"cpu cores: {os.cpu_count()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS')}, jax devices: {jax.devices()}")
-    rng = np.random.default_rng(args.seed)
-    externals = {"pycolmap": pycolmap_solver(), "gtsam-shonan": shonan_solver()}
-    for name, solver in externals.items():
-        if solver is None:
-            print(f"{name} not installed: skipped")
+    print(f"cpu: {common.cpu_name()}, {os.cpu_count()} cores, OMP_NUM_THREADS="
+          f"{os.environ.get('OMP_NUM_THREADS')}, load average {os.getloadavg()}")
+    missing = [name for name, solver in (("pycolmap", pycolmap_solver),
+                                         ("shonan", shonan_solver)) if solver() is None]
+    for name in missing:
+        print(f"{name} not installed: skipped")
+    jobs = default_jobs() if args.sizes is None else [
+        (n, epc, sc, key) for n in args.sizes for epc in args.edges_per_camera
+        for key in args.solvers for sc in args.scenarios]
+    print("| N | E/N | scenario | solver | mean | median | acc10 | fail | ms | peak MB |\n"
+          "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|")
     rows = []
-    header = (f"{'N':>6} {'E':>6} {'noise':>5} {'outl':>5} {'weights':>8} {'solver':>22} "
-              f"{'mean':>7} {'median':>7} {'acc10':>6} {'NS/NT':>9} {'ms/graph':>9}")
-    print(header)
-
-    def report(n, e, noise, frac, wname, solver, summary, seconds):
-        row = dict(n=n, edges=e, noise_deg=noise, outliers=frac, weights=wname, solver=solver,
-                   seconds_per_graph=seconds, **summary)
+    for n, epc, scenario, key in jobs:
+        # Shonan takes tens of seconds per graph at N = 1000 (and fails with outliers):
+        # one graph at 10 %.
+        if (key in missing or (key == "classical" and n > args.classical_max_n)
+                or (key == "shonan" and (n > args.shonan_max_n or scenario != "random10"))):
+            continue
+        argv = [f"--worker-n={n}", f"--worker-epc={epc}", f"--worker-scenario={scenario}",
+                f"--seeds={1 if key == 'shonan' else args.seeds}", f"--repeats={args.repeats}",
+                f"--seed={args.seed}", *(["--phases"] if args.phases else [])]
+        row = common.run_worker(__file__, key, argv)
         rows.append(row)
-        print(f"{n:>6} {e:>6} {noise:>5.1f} {frac:>5.2f} {wname:>8} {solver:>22} "
-              f"{summary['mean']:>7.2f} {summary['median']:>7.2f} {summary['acc10']:>6.3f} "
-              f"{summary['ns']:>4}/{summary['nt']:<4} {1e3 * seconds:>9.3f}", flush=True)
-
-    # Dense image sets, N = 7.
-    n = 7
-    edge_i, edge_j = pairs.pair_indices(n)
-    cara = jax.jit(averaging.cara)
-    for noise, frac in SCENARIOS:
-        gt, rel, weights = make_graphs(args.sets, n, edge_i, edge_j, noise, frac, rng)
-        rel32 = jnp.asarray(rel, jnp.float32)
-        sub = slice(0, args.external_sets)
-        for wname in WEIGHTINGS:
-            w32 = jnp.asarray(weights[wname], jnp.float32)
-            jax.block_until_ready(cara(rel32, w32))  # compile / warm-up
-            t = time.perf_counter()
-            res = jax.block_until_ready(cara(rel32, w32))
-            dt = (time.perf_counter() - t) / args.sets
-            report(n, len(edge_i), noise, frac, wname, "cara (batched jit)",
-                   summarise(res.rotations, res.ok, gt), dt)
-            loops = {"numpy loop (tree+3 LS)": numpy_loop_solver(3),
-                     "classical L1+IRLS-GM": classical_solver, **externals}
-            for name, solver in loops.items():
-                if solver is not None:
-                    report(n, len(edge_i), noise, frac, wname, name,
-                           *run_loop(solver, edge_i, edge_j, rel[sub], weights[wname][sub],
-                                     gt[sub]))
-
-    # Large scenes on k-NN graphs.
-    for n in args.sizes:
-        edge_i, edge_j = knn_edges(n, args.knn, rng)
-        scenarios = SCENARIOS[:2] if n <= 1000 else SCENARIOS[1:2]
-        for noise, frac in scenarios:
-            gt, rel, weights = make_graphs(1, n, edge_i, edge_j, noise, frac, rng)
-            for wname in WEIGHTINGS if n <= 1000 else ("oracle", "noisy"):
-                w = weights[wname]
-
-                loops = {"sparse cara (CG)": sparse_solver(None),
-                         "sparse cara (CG, GM)": sparse_solver("gm"), "numpy loop (tree+10 LS)":
-                         numpy_loop_solver(10), "classical L1+IRLS-GM": classical_solver,
-                         **externals}
-                if n > args.shonan_max_n or wname != "oracle":
-                    loops.pop("gtsam-shonan")
-                if wname == "oracle":
-                    loops.pop("sparse cara (CG, GM)")
-                if n > 1000:
-                    loops.pop("classical L1+IRLS-GM")
-                for name, solver in loops.items():
-                    if solver is not None:
-                        report(n, len(edge_i), noise, frac, wname, name,
-                               *run_loop(solver, edge_i, edge_j, rel, w, gt,
-                                         warmup=name.startswith("sparse cara")))
-
+        print(format_row(row), flush=True)
+    if args.dense_sets:
+        for row in dense_rows(args):
+            rows.append(row)
+            print(format_row(row), flush=True)
+    for line in checks(rows):
+        print(line)
+    for row in rows:
+        if row["info"]:
+            print(f"{row['n']} E/N {row['edges_per_camera']:.1f} {row['scenario']} "
+                  f"{row['solver']}: " + ", ".join(
+                      f"{k} {v:.2f}" if k.endswith("_s") else f"{k} {v:.0f}"
+                      for k, v in row["info"].items()))
+    print(f"load average {os.getloadavg()}")
     with open(args.json, "w") as f:
-        json.dump(dict(cpu_cores=os.cpu_count(), rows=rows), f, indent=1)
+        json.dump(dict(cpu=common.cpu_name(), cores=os.cpu_count(), rows=rows), f, indent=1)
     print(f"wrote {args.json}")
 
 
