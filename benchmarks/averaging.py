@@ -10,7 +10,8 @@ edges off by the same 180 deg turn about y, on top of 5 %). Every solver gets un
 weights: nothing tells it which edges are wrong.
 
 Solvers (`SOLVERS`): the robust sparse CARA (`sparse_cara(weighting="uniform",
-robust="gm")`: cycle-consistency tree, IRLS-L1, 3 GM steps; "robust10": 10 GM steps),
+robust="gm")`: cycle-consistency tree, IRLS-L1, 3 GM steps; "robust10": 10 GM steps;
+"cauchy": 3 Cauchy steps),
 the sparse CARA from the CAI tree with GM and without a robust loss (the paper's CAO,
 10 steps), the classical Chatterjee-Govindu L1 + IRLS-GM (NumPy/SciPy), pycolmap's
 rotation averaging and gtsam's Shonan averaging when installed (`pip install
@@ -23,7 +24,8 @@ Measured: errors per camera (degrees, after chordal alignment) pooled over the s
 mean, median, acc10 (fraction under 10 deg); fail = runs that raised, returned
 non-finite rotations, ok False or (pycolmap) no pose for some camera, out of the runs;
 ms = wall time of one solve (the JAX solvers after a warm-up call on the same graph,
-so compilation is excluded; median of `--repeats`; host solvers: one call); peak MB =
+so compilation is excluded; median of `--repeats`; host solvers: one call); cold ms =
+the JAX solvers' first call of the row (compilation included); peak MB =
 the solver's process's peak resident memory above its resident memory just before the
 solve (Linux VmHWM, reset through /proc/self/clear_refs; graph in memory before,
 compilation and XLA buffers included). Each row runs in its own worker process. The
@@ -70,13 +72,14 @@ REPEATED_TURN = Rotation.from_rotvec([0.0, np.pi, 0.0]).as_matrix()
 SOLVERS = {
     "robust": "robust sparse CARA (GM)",
     "robust10": "robust sparse CARA (GM, T=10)",
+    "cauchy": "robust sparse CARA (Cauchy)",
     "tree_gm": "sparse CARA (CAI tree, GM)",
     "plain": "sparse CARA (CAI tree, L2)",
     "classical": "classical L1+IRLS-GM (NumPy)",
     "pycolmap": "pycolmap rotation averaging",
     "shonan": "gtsam Shonan",
 }
-JAX_SOLVERS = ("robust", "robust10", "tree_gm", "plain")
+JAX_SOLVERS = ("robust", "robust10", "cauchy", "tree_gm", "plain")
 # E/N of a k-NN graph of uniform points is about this fraction of k (mutual neighbours).
 _EDGES_PER_K = 0.58
 
@@ -90,12 +93,17 @@ def knn_edges(num_images, k, rng):
     return e[:, 0].astype(np.int32), e[:, 1].astype(np.int32)
 
 
-def make_graph(num_images, edges_per_camera, scenario, seed):
-    """`(edge_i, edge_j, ground truth [N, 3, 3], measurements [E, 3, 3])` of a scenario."""
+def make_graph(num_images, edges_per_camera, scenario, seed, graph_seed=0):
+    """`(edge_i, edge_j, ground truth [N, 3, 3], measurements [E, 3, 3])` of a scenario.
+
+    The view graph depends on (num_images, edges_per_camera, graph_seed) only, so that
+    the seeds of a row vary rotations, noise and outliers on one graph (and the JAX
+    solvers compile once per row).
+    """
     noise_deg, random_frac, bad_frac, repeated_frac = SCENARIOS[scenario]
-    rng = np.random.default_rng(seed)
     k = max(2, round(edges_per_camera / _EDGES_PER_K))
-    edge_i, edge_j = knn_edges(num_images, k, rng)
+    edge_i, edge_j = knn_edges(num_images, k, np.random.default_rng([graph_seed, num_images, k]))
+    rng = np.random.default_rng([graph_seed, num_images, k, seed, list(SCENARIOS).index(scenario)])
     gt = Rotation.random(num_images, random_state=rng).as_matrix()
     noise = Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg), (len(edge_i), 3)))
     rel = noise.as_matrix() @ gt[edge_j] @ np.swapaxes(gt[edge_i], -1, -2)
@@ -115,6 +123,7 @@ def sparse_solver(key):
     from earnet_jax.averaging import sparse as sparse_averaging
 
     kwargs = dict(robust=dict(robust="gm"), robust10=dict(robust="gm", num_iterations=10),
+                  cauchy=dict(robust="cauchy"),
                   tree_gm=dict(robust="gm", robust_start=False, num_iterations=10),
                   plain=dict(num_iterations=10))[key]
 
@@ -259,14 +268,16 @@ def worker(args):
     else:
         solve = dict(classical=classical_solver, pycolmap=pycolmap_solver(),
                      shonan=shonan_solver())[key]
-    errors, fails, times, peaks, infos = [], 0, [], [], []
+    errors, fails, times, peaks, infos, cold = [], 0, [], [], [], []
     for seed in range(args.seeds):
-        edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, args.seed + seed)
+        edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, seed, args.seed)
         rss_before = _status_kb("VmRSS")
         measured = _reset_peak_rss()
         try:
             if key in JAX_SOLVERS:
-                solve(edge_i, edge_j, rel, n)  # warm-up: compiles
+                start = time.perf_counter()
+                solve(edge_i, edge_j, rel, n)  # warm-up: compiles (on the first graph)
+                cold.append(time.perf_counter() - start)
                 runs = []
                 for _ in range(args.repeats):
                     start = time.perf_counter()
@@ -298,7 +309,8 @@ def worker(args):
         n=n, edges=len(edge_i), edges_per_camera=len(edge_i) / n, scenario=scenario,
         solver=SOLVERS[key], key=key, mean=float(np.mean(err)), median=float(np.median(err)),
         acc10=float(np.mean(err < 10)), fails=fails, runs=args.seeds,
-        ms=1e3 * float(np.nanmean(times)), peak_mb=float(np.max(peaks)) if peaks else None,
+        ms=1e3 * float(np.nanmean(times)), cold_ms=1e3 * cold[0] if cold else None,
+        peak_mb=float(np.max(peaks)) if peaks else None,
         info=info)))
 
 
@@ -348,9 +360,10 @@ def dense_rows(args):
 
 def format_row(row):
     peak = "-" if row["peak_mb"] is None else f"{row['peak_mb']:.0f}"
+    cold = "-" if row.get("cold_ms") is None else f"{row['cold_ms']:.0f}"
     return (f"| {row['n']} | {row['edges_per_camera']:.1f} | {row['scenario']} | {row['solver']} "
             f"| {row['mean']:.2f} | {row['median']:.2f} | {row['acc10']:.3f} "
-            f"| {row['fails']}/{row['runs']} | {row['ms']:.1f} | {peak} |")
+            f"| {row['fails']}/{row['runs']} | {row['ms']:.1f} | {cold} | {peak} |")
 
 
 def checks(rows):
@@ -375,12 +388,13 @@ def checks(rows):
 
 def default_jobs():
     """The default run: `(n, E/N, scenario, solver)`. N = 1000 at E/N = 10 with every
-    scenario and solver (the CAI-tree rows, which fail everywhere, at 10 and 30 % only);
-    N = 1000 at E/N = 4 (k = 7: the graph of the first version of this benchmark) and
-    N = 10 000 at E/N = 10 at 10 and 30 %."""
+    scenario (Cauchy on four, the CAI-tree rows, which fail everywhere, on one); N =
+    1000 at E/N = 4 (k = 7: the graph of the first version of this benchmark) and N =
+    10 000 at E/N = 10 at 10 and 30 %."""
     jobs = [(1000, 10.0, sc, key) for key in ("robust", "classical", "pycolmap", "shonan")
             for sc in SCENARIOS]
-    jobs += [(1000, 10.0, sc, key) for key in ("tree_gm", "plain") for sc in LARGE_SCENARIOS]
+    jobs += [(1000, 10.0, sc, "cauchy") for sc in ("random10", "random30", "random50", "noise5")]
+    jobs += [(1000, 10.0, "random10", key) for key in ("tree_gm", "plain")]
     jobs += [(1000, 4.0, sc, key) for key in ("robust", "classical", "pycolmap")
              for sc in LARGE_SCENARIOS]
     jobs += [(10000, 10.0, sc, key) for key in ("robust", "pycolmap") for sc in LARGE_SCENARIOS]
@@ -422,8 +436,8 @@ def main():
     jobs = default_jobs() if args.sizes is None else [
         (n, epc, sc, key) for n in args.sizes for epc in args.edges_per_camera
         for key in args.solvers for sc in args.scenarios]
-    print("| N | E/N | scenario | solver | mean | median | acc10 | fail | ms | peak MB |\n"
-          "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|")
+    print("| N | E/N | scenario | solver | mean | median | acc10 | fail | ms | cold ms | peak MB |"
+          "\n|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for n, epc, scenario, key in jobs:
         # Shonan takes tens of seconds per graph at N = 1000 (and fails with outliers):
