@@ -33,6 +33,34 @@ def test_bad_names_raise_listing_the_valid_ones():
         sparse_averaging.classical_robust_averaging_edges(i, j, rel, conf, 3, robust="huber")
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("robust_start", "yes", "robust_start must be None, True or False, got 'yes'"),
+    ("l1_iterations", -1, "l1_iterations must be an int >= 0, got -1"),
+    ("l1_iterations", 2.5, "l1_iterations must be an int >= 0, got 2.5"),
+    ("num_iterations", True, "num_iterations must be an int >= 0, got True"),
+    ("l1_tol_deg", float("nan"), "l1_tol_deg must be a finite number >= 0, got nan"),
+    ("ridge", -1e-6, "ridge must be a finite number >= 0"),
+    ("robust_alpha_deg", 0.0, "robust_alpha_deg must be > 0"),
+])
+def test_bad_values_raise(field, value, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        CaraOptions(**{field: value})
+    with pytest.raises(ValueError, match="must be"):
+        averaging.cara(jnp.tile(jnp.eye(3), (3, 1, 1)), jnp.ones(3), **{field: value})
+
+
+def test_where_the_robust_start_runs():
+    """Default: edge lists with a redescending loss only; explicit values everywhere."""
+    for robust in (None, "l2", "l1/2", "cauchy", "gm"):
+        default = CaraOptions(robust=robust)
+        assert default.uses_robust_start(True) == (robust in ("cauchy", "gm"))
+        assert not default.uses_robust_start(False)
+        for start in (True, False):
+            options = CaraOptions(robust=robust, robust_start=start)
+            assert options.uses_robust_start(True) == options.uses_robust_start(False) == start
+    assert CaraOptions.from_model_config(dict(robust="gm")).uses_robust_start(True)
+
+
 def _rho(robust, r, a):
     """The robust losses themselves (up to scale), for the IRLS weights `rho'(r) / r`."""
     if robust == "l2":
@@ -87,7 +115,8 @@ def test_options_from_model_config():
 
 
 def test_every_robust_loss_means_the_same_to_dense_and_sparse():
-    """One option set: both solvers of a complete graph agree for each loss and weighting."""
+    """One option set: both solvers of a complete graph agree for each loss, weighting and
+    start (the robust start's trees may differ; its L1 steps run to convergence)."""
     n = 5
     rng = np.random.default_rng(0)
     gt = Rotation.random(n, random_state=rng).as_matrix()
@@ -96,12 +125,15 @@ def test_every_robust_loss_means_the_same_to_dense_and_sparse():
     with jax.enable_x64(True):
         rel = jnp.asarray(noise @ gt[j] @ np.swapaxes(gt[i], -1, -2))
         conf = jnp.asarray(rng.uniform(0.1, 1.0, len(i)))
-        for robust, weighting in (("l2", "uniform"), ("cauchy", "confidence"),
-                                  ("l1/2", "confidence")):
-            options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust)
+        for robust, weighting, start, atol in (("l2", "uniform", False, 1e-6),
+                                               ("cauchy", "confidence", False, 1e-6),
+                                               ("l1/2", "confidence", False, 1e-6),
+                                               ("gm", "uniform", True, 1e-5)):
+            options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust,
+                                  robust_start=start, l1_iterations=200, l1_tol_deg=1e-7)
             dense = averaging.cara(rel, conf, options)
             sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, options, cg_tol=1e-12)
             assert bool(dense.ok) and bool(sparse.ok)
             s = np.asarray(sparse.rotations)
             d = np.asarray(dense.rotations)
-            np.testing.assert_allclose(s @ (s[0].T @ d[0]), d, atol=1e-6)
+            np.testing.assert_allclose(s @ (s[0].T @ d[0]), d, atol=atol)
