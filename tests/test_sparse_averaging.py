@@ -53,9 +53,10 @@ def test_sparse_matches_dense_on_complete_graph(x64, robust):
     i, j = pairs.pair_indices(n)
     rel = jnp.asarray(_measure(gt, i, j, rng, 4.0))
     conf = jnp.asarray(rng.uniform(0.1, 1.0, len(i)))
-    dense = averaging.cara(rel, conf, num_iterations=4, robust=robust)
+    # Both from the CAI tree (the edge-list default for GM is the robust start).
+    dense = averaging.cara(rel, conf, num_iterations=4, robust=robust, robust_start=False)
     sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, num_iterations=4, robust=robust,
-                                          cg_tol=1e-12, cg_maxiter=100)
+                                          robust_start=False, cg_tol=1e-12, cg_maxiter=100)
     assert bool(dense.ok) and bool(sparse.ok)
     assert _errors_deg(np.asarray(sparse.rotations), np.asarray(dense.rotations)).max() < 1e-4
 
