@@ -7,6 +7,9 @@ import os
 import subprocess
 import sys
 
+# The checkout, so that the subprocess imports this earnet_jax whether or not it is installed.
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 def run(x_shape, kernel_shape, strides, padding, kernel_scale=1.0, grad_argnums=(0, 1)):
     """Result dict of the check in a subprocess with `JAX_NUM_CPU_DEVICES=8`.
@@ -21,7 +24,8 @@ def run(x_shape, kernel_shape, strides, padding, kernel_scale=1.0, grad_argnums=
                      padding=padding, kernel_scale=kernel_scale, grad_argnums=grad_argnums)
     out = subprocess.run([sys.executable, __file__, json.dumps(arguments)], capture_output=True,
                          text=True, timeout=300,
-                         env=dict(os.environ, JAX_NUM_CPU_DEVICES="8"))
+                         env=dict(os.environ, JAX_NUM_CPU_DEVICES="8", PYTHONPATH=os.pathsep.join(
+                             p for p in (_REPO, os.environ.get("PYTHONPATH")) if p)))
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.splitlines()[-1])
 
