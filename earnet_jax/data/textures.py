@@ -21,7 +21,6 @@ import re
 
 import cv2
 import numpy as np
-from skimage import data as skimage_data
 
 # Natural photographs of skimage.data that load offline (the package also
 # bundles charts, micrographs and astronomy, whose statistics are not a room's).
@@ -144,6 +143,9 @@ def check_training_frames(frame_ranges, train_sources, held_out_sources):
 
 @functools.cache
 def _skimage_photo(name):
+    # scikit-image (the dev extra) is needed only when photo textures are asked for.
+    from skimage import data as skimage_data
+
     photo = (skimage_data.stereo_motorcycle()[0] if name == "motorcycle"
              else getattr(skimage_data, name)())
     photo.setflags(write=False)  # shared by every texture cut from it
