@@ -70,3 +70,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "cpu_only" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture
+def x64():
+    """Float64 JAX inside the test (references computed at full precision)."""
+    import jax  # here, not at the top: the XLA flags above are set before JAX loads
+
+    with jax.enable_x64(True):
+        yield

@@ -13,12 +13,6 @@ from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging import sparse as sparse_averaging
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def _scene(seed, n, noise_deg=0.0, batch=()):
     """Ground truth `[*batch, N, 3, 3]` and relative rotations with rotvec noise N(0, s^2 I)."""
     rng = np.random.default_rng(seed)

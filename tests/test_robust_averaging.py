@@ -10,7 +10,6 @@ import pytest
 import scipy.optimize
 import scipy.sparse
 import scipy.sparse.linalg
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from earnet_jax import geometry
@@ -18,20 +17,7 @@ from earnet_jax import view_pairs as pairs
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging import laplacian, robust
 from earnet_jax.averaging import sparse as sparse_averaging
-
-
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
-def _knn_edges(points, k):
-    """Unique undirected k-nearest-neighbour edges (i < j) of points `[N, 3]`."""
-    _, nb = cKDTree(points).query(points, k + 1)
-    e = np.sort(np.stack([np.repeat(np.arange(len(points)), k), nb[:, 1:].ravel()], 1), 1)
-    e = np.unique(e, axis=0)
-    return e[:, 0].astype(np.int32), e[:, 1].astype(np.int32)
+from tests.test_sparse_averaging import _knn_edges
 
 
 def _graph(seed, n, k, noise_deg, outlier_frac):

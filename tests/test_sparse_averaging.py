@@ -19,12 +19,6 @@ from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging import sparse as sparse_averaging
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def _knn_edges(points, k):
     """Unique undirected k-nearest-neighbour edges (i < j) of points `[N, 3]`."""
     _, nb = cKDTree(points).query(points, k + 1)
