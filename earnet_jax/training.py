@@ -581,8 +581,8 @@ def train_and_evaluate(config, workdir):
              + tables.markdown_table(rows, tables.ACCURACY_COLUMNS))
         writer.write("test", 0, {f"{name}/{row}": s for row, s in rows})
     if val_names:
-        reports = [(stage, model_selection.Selection(workdir, stage).report())
-                   for stage in stages if model_selection.Selection(workdir, stage).history]
+        selections = [(stage, model_selection.Selection(workdir, stage)) for stage in stages]
+        reports = [(stage, sel.report()) for stage, sel in selections if sel.history]
         _log(f"\nmodel selection on validation ({', '.join(val_names)}; criterion: mean of "
              f"the sources' median errors):\n" + tables.markdown_table(
                  reports, ("selected_step", "selected_value", "last_step", "last_value")))
