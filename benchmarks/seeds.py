@@ -7,9 +7,10 @@ each test source's medians, so that a change is called better only outside the s
 Each run is `train.py --config CONFIG --config.seed=s [overrides] --workdir
 WORKDIR/<variant>/seed<s>`; a finished run (its summary.json written) is read, not
 rerun, so the script resumes where it stopped. A variant is `name:KEY=VALUE,KEY=VALUE`
-("base" with no overrides is always run first). Rows: every row of the test tables,
-plus the validation criterion of each stage's selected model when the config has
-validation sources. Prints one table and writes JSON (`--json`).
+("base" with no overrides is always run first); the key `config` gives the variant its
+own config (`name:config=configs/x.py:arg`), for levers that are not one value. Rows:
+every row of the test tables, plus the validation criterion of each stage's selected
+model when the config has validation sources. Prints one table and writes JSON (`--json`).
 """
 
 import argparse
@@ -25,13 +26,19 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def parse_variant(text):
-    """`name:KEY=VALUE,KEY=VALUE` (or `name`) -> `(name, ["--config.KEY=VALUE", ...])`."""
+    """`name:KEY=VALUE,KEY=VALUE` (or `name`) -> `(name, config or None,
+    ["--config.KEY=VALUE", ...])`; the key `config` is the variant's config path."""
     name, _, rest = text.partition(":")
-    overrides = [f"--config.{kv.strip()}" for kv in rest.split(",") if kv.strip()]
-    for o in overrides:
-        if "=" not in o:
-            raise ValueError(f"variant {name!r}: override {o!r} is not KEY=VALUE")
-    return name, overrides
+    config, overrides = None, []
+    for kv in (kv.strip() for kv in rest.split(",") if kv.strip()):
+        key, eq, value = kv.partition("=")
+        if not eq:
+            raise ValueError(f"variant {name!r}: override {kv!r} is not KEY=VALUE")
+        if key == "config":
+            config = value
+        else:
+            overrides.append(f"--config.{kv}")
+    return name, config, overrides
 
 
 def run_seed(config, workdir, seed, overrides, log):
@@ -88,14 +95,15 @@ def main():
     if args.seeds < 1:
         parser.error("--seeds must be at least 1")
     common = [f"--config.{o}" for o in args.override]
-    variants = [("base", [])] + [parse_variant(v) for v in args.variant]
-    names = [n for n, _ in variants]
+    variants = [("base", None, [])] + [parse_variant(v) for v in args.variant]
+    names = [n for n, _, _ in variants]
     if len(set(names)) != len(names):
         parser.error(f"variant names must be unique: {names}")
 
     table = []
-    for name, overrides in variants:
-        runs = [run_seed(args.config, args.workdir / name / f"seed{s}", s, common + overrides,
+    for name, config, overrides in variants:
+        runs = [run_seed(config or args.config, args.workdir / name / f"seed{s}", s,
+                         common + overrides,
                          lambda m: print(m, file=sys.stderr, flush=True))
                 for s in range(args.seeds)]
         for (source, row), values in collect(runs).items():
@@ -110,7 +118,8 @@ def main():
               f"{t['std']:.2f} | {t['min']:.2f} | {t['max']:.2f} |")
     out = pathlib.Path(args.json or args.workdir / "seeds.json")
     out.write_text(json.dumps(dict(config=args.config, seeds=args.seeds, overrides=args.override,
-                                   variants=dict(variants), rows=table), indent=1))
+                                   variants={n: dict(config=c or args.config, overrides=o)
+                                             for n, c, o in variants}, rows=table), indent=1))
     print(f"wrote {out}")
 
 

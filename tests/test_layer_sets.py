@@ -94,37 +94,50 @@ def _relative_error(a, b):
     return np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30)
 
 
+def _flat(tree):
+    return np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
+
+
 @pytest.mark.cpu_only
 @pytest.mark.parametrize("encoder", model_lib.ENCODERS)
-def test_cpu_and_flax_layer_sets_agree(encoder):
-    """Same variables, same images, the flax set as the reference: training outputs and
-    updated batch statistics (each as a whole), and the gradient of all parameters through the
-    inference forward (running statistics), to 1e-5 relative.
+def test_cpu_and_flax_layer_sets_agree(encoder, x64):
+    """Same variables, same images, the flax set as the reference, each to 1e-5 relative:
+    in float32, the training outputs and updated batch statistics and the gradient of all
+    parameters through the inference forward (running statistics), which covers the
+    direct and Winograd convolutions and their backward passes; in float64, the gradient
+    through the training forward (BatchNorm's, max pooling's, the strided convolutions'
+    and the depthwise backward passes and the barrier, under batch statistics).
 
-    Training-mode gradients are compared on the whole tree: with batch statistics over
-    few pixels a ReLU whose input is zero to rounding can take the other side in either
-    set, which moves single leaves by 1e-3 (measured against a float64 model: either
-    set can be the one off), so only the whole tree is held, to 5e-3."""
-    nets = {name: model_lib.build_model(_config(encoder, name)) for name in ("flax", "cpu")}
-    variables = _variables(nets["flax"])
-    args = (variables["params"], variables["batch_stats"], _images())
+    The training gradient is held to 1e-5 in float64 only: in float32 a ReLU input that
+    is zero to rounding can take the other side in one set, which moves every gradient
+    upstream of it. Measured on this test's ResNet18: one such flip in layer3_0.bn1 put the
+    float32 cpu set 5.8e-4 from a float64 reference and the flax set 7e-7 (on another CPU
+    or seed the flip can fall in either set)."""
     results = {}
-    for name, net in nets.items():
-        train_grad, (out, stats) = jax.jit(jax.grad(_loss_fn(net), has_aux=True))(*args)
-        eval_grad, (eval_out, _) = jax.jit(jax.grad(_loss_fn(net, train=False),
-                                                    has_aux=True))(*args)
-        results[name] = (out, stats, eval_out, eval_grad, train_grad)
-    flax_results, cpu_results = results["flax"], results["cpu"]
-    for a, b in zip(cpu_results[:3], flax_results[:3], strict=True):
-        pairs = zip(a, b, strict=True) if isinstance(a, tuple) else [(a, b)]
-        for x, y in ((x, y) for x, y in pairs if x is not None):  # outputs; batch statistics
-            flat = [np.concatenate([np.ravel(v) for v in jax.tree.leaves(z)]) for z in (x, y)]
-            assert _relative_error(*flat) < 1e-5
-    assert jax.tree.structure(cpu_results[3]) == jax.tree.structure(flax_results[3])
-    for k, tolerance in ((3, 1e-5), (4, 5e-3)):
-        flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(r[k])])
-                for r in (cpu_results, flax_results)]
-        assert _relative_error(*flat) < tolerance
+    for dtype in ("float32", "float64"):
+        nets = {}
+        for name in ("flax", "cpu"):
+            cfg = _config(encoder, name)
+            cfg.dtype = dtype
+            nets[name] = model_lib.build_model(cfg)
+        variables = _variables(nets["flax"])
+        args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
+                            (variables["params"], variables["batch_stats"], _images()))
+        for name, net in nets.items():
+            if dtype == "float32":
+                _, (out, stats) = jax.jit(_loss_fn(net))(*args)
+                for k, value in enumerate(v for v in out if v is not None):
+                    results[name, f"output {k}"] = value
+                results[name, "batch statistics"] = stats
+                results[name, "inference gradient"] = jax.jit(
+                    jax.grad(_loss_fn(net, train=False), has_aux=True))(*args)[0]
+            else:
+                results[name, "training gradient"] = jax.jit(
+                    jax.grad(_loss_fn(net), has_aux=True))(*args)[0]
+    for key in {k for _, k in results}:
+        assert jax.tree.structure(results["cpu", key]) == jax.tree.structure(results["flax", key])
+        error = _relative_error(_flat(results["cpu", key]), _flat(results["flax", key]))
+        assert error < 1e-5, (key, error)
 
 
 def test_resolve_follows_the_devices():
