@@ -45,6 +45,9 @@ from earnet_jax.models import earnet as model_lib
 PRETRAIN = "pretrain"
 E2E = "e2e"
 STAGES = (PRETRAIN, E2E)
+# Test-table rows of each stage's last step, beside the validation-selected model.
+LAST_STEP_ROWS = {PRETRAIN: "pretrained, last step (not selected)",
+                  E2E: "end-to-end, last step (not selected)"}
 # config.e2e.weighting -> the model's CARA (weighting, robust). "uniform" is the paper's
 # "w/o confidence" and "l2" its EAR-Net-l2: one model (the tables give both the same
 # numbers); "cauchy" / "gm" add IRLS weights of those losses (alpha = model.robust_alpha_deg).
@@ -500,7 +503,8 @@ def record_model_settings(config):
 def train_and_evaluate(config, workdir):
     """Runs (or resumes) every stage of `config.stages` in `workdir`, then prints and writes
     (`run_dir.summary_file(workdir)`, `{test source: {row: summary}}`) one test table per test
-    source. Returns `{test source: [(row, summary)]}`."""
+    source; with validation sources the tables also test each stage's last step
+    (`LAST_STEP_ROWS`). Returns `{test source: [(row, summary)]}`."""
     sharding_lib.initialize_distributed(config.distributed, config.coordinator_address,
                                         config.num_processes, config.process_id)
     workdir = pathlib.Path(workdir)
@@ -562,6 +566,14 @@ def train_and_evaluate(config, workdir):
     pretrained = trained.get(PRETRAIN)
     if pretrained is None and config.init_from:
         pretrained = checkpointing.load_variables(config.init_from)
+    # With validation, each stage's last step (its latest training checkpoint) is tested
+    # beside the selected model.
+    last_steps = {}
+    for stage in stages if val_names else ():
+        checkpoints = run_dir.checkpoint_dir(workdir, stage)
+        if stage in trained and checkpoints.is_dir() and any(
+                p.name.isdigit() for p in checkpoints.iterdir()):
+            last_steps[stage] = run_dir.load_model(checkpoints)[1]
     test_tables = {}
     for name, source in sources.data_sources(config, workdir, "test"):
         rows = [("identity", run_eval("identity", None, name))]
@@ -571,6 +583,9 @@ def train_and_evaluate(config, workdir):
             weighting = config.e2e.weighting
             row = f"end-to-end ({'EAR-Net' if weighting == 'confidence' else weighting})"
             rows.append((row, run_eval("model", trained[E2E], name)))
+        for stage, last in last_steps.items():  # what validation selection changed
+            rows.append((LAST_STEP_ROWS[stage], run_eval(
+                "uniform" if stage == PRETRAIN else "model", last, name)))
         if config.final_eval_classical_sets and jax.process_index() == 0:
             rows.append(("SIFT+5pt+IRLS (classical)", classical_summary(
                 config, workdir, source, name, config.final_eval_classical_sets)))

@@ -98,14 +98,32 @@ def test_training_exports_the_validation_selected_model(checkpoint, model):
     with checkpointing.ocp.CheckpointManager(run_dir.model_dir(checkpoint, "e2e")) as m:
         assert m.latest_step() == selected[0]
     # The exported model, evaluated afresh on the validation sets, scores what was recorded.
+    median = _evaluate_afresh(model, checkpoint, "val", "val", model.variables)["median"]
+    assert median == pytest.approx(selected[2]["val"], rel=1e-5)
+
+
+def _evaluate_afresh(model, checkpoint, split, source, variables):
+    """Summary of `variables` (the model's end-to-end row) on a prepared split, by the
+    pipeline and the evaluation engine directly."""
     config = model.run_config
-    index = sources.prepared_index(config, checkpoint, "val", "val")
+    index = sources.prepared_index(config, checkpoint, split, source)
     batches = pipeline.make_dataset(index, image_size=config.data.image_size, batch_size=4,
                                     seed=0, train=False)
     accumulators, _ = evaluation.evaluate_sets(
-        trained.predictor_for(model.config), model.variables, batches,
+        trained.predictor_for(model.config), variables, batches,
         {"m": training.eval_methods(config.model)["model"]}, batch_size=4)
-    assert accumulators["m"].summary()["median"] == pytest.approx(selected[2]["val"], rel=1e-5)
+    return accumulators["m"].summary()
+
+
+def test_training_tests_the_last_step_beside_the_selected_model(checkpoint, model):
+    summary = json.loads(run_dir.summary_file(checkpoint).read_text())["synthetic"]
+    assert list(summary) == ["identity", "end-to-end (EAR-Net)",
+                             training.LAST_STEP_ROWS["e2e"]]
+    _, last = run_dir.load_model(run_dir.checkpoint_dir(checkpoint, "e2e"))
+    for row, variables in (("end-to-end (EAR-Net)", model.variables),
+                           (training.LAST_STEP_ROWS["e2e"], last)):
+        fresh = _evaluate_afresh(model, checkpoint, "test", "synthetic", variables)
+        assert fresh["median"] == pytest.approx(summary[row]["median"], rel=1e-5), row
 
 
 def test_basic_setup(model):
