@@ -73,3 +73,16 @@ def test_disjoint_splits_pass(tmp_path):
     sources.check_disjoint(_split_config(tmp_path, train=("train", None), val=("test", (0, 100)),
                                          test=("test", (100, 200))), tmp_path)
     assert sources.data_sources(_config(), tmp_path, "val") == []  # no flat validation keys
+
+
+def test_rooms_rendered_with_other_settings_stop_the_run(tmp_path):
+    config = runpy.run_path(str(TINY))["get_config"]()
+    config.data.synthetic.update(num_scans=2, num_frames=12)
+    sources.prepare_data(config, tmp_path)
+    rendered = sorted(p.name for p in run_dir.synthetic_data_dir(tmp_path).iterdir())
+    sources.prepare_data(config, tmp_path)  # the same settings: the rooms are reused
+    assert sorted(p.name for p in run_dir.synthetic_data_dir(tmp_path).iterdir()) == rendered
+    config.data.synthetic.num_frames = 13
+    with pytest.raises(ValueError, match=r"rendered with .*\"num_frames\": 12.* asks for "
+                                         r".*\"num_frames\": 13.*delete"):
+        sources.prepare_data(config, tmp_path)

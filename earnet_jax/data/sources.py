@@ -135,6 +135,35 @@ def _render_synthetic(config, workdir, root):
                                size=tuple(syn.render_size), seed=syn.seed,
                                textures=syn.textures, texture_frames=texture_frames)
     log(f"rendered in {time.perf_counter() - start:.0f} s")
+    _render_stamp(root).write_text(_render_settings(config))
+
+
+def _render_stamp(root):
+    return pathlib.Path(root) / "render_config.json"
+
+
+def _render_settings(config):
+    syn = config.data.synthetic.to_dict()
+    return json.dumps({k: syn[k] for k in _RENDER_KEYS}, sort_keys=True, default=list)
+
+
+# The data.synthetic keys that decide what is rendered.
+_RENDER_KEYS = ("num_scans", "num_frames", "render_size", "seed", "textures", "texture_frames")
+
+
+def _check_rendered(config, root):
+    """Stops when the rooms rendered in `root` were rendered with other settings than
+    `config`'s: training would silently use rooms the config does not describe."""
+    stamp = _render_stamp(root)
+    if not stamp.is_file():
+        log(f"warning: {root} holds rooms rendered before their settings were recorded; "
+            f"data.synthetic is not checked against them")
+        return
+    if stamp.read_text() != _render_settings(config):
+        raise ValueError(
+            f"the synthetic rooms in {root} were rendered with {stamp.read_text()}, but "
+            f"the config asks for {_render_settings(config)}: use a new workdir or delete "
+            f"{root} to render them again")
 
 
 def prepare_data(config, workdir):
@@ -147,8 +176,11 @@ def prepare_data(config, workdir):
         for split in SPLITS:
             for name, source in data_sources(config, workdir, split):
                 root = pathlib.Path(source["root"])
-                if source["dataset"] == "synthetic" and not (root / "scannetv2_test.txt").is_file():
-                    _render_synthetic(config, workdir, root)
+                if source["dataset"] == "synthetic":
+                    if not (root / "scannetv2_test.txt").is_file():
+                        _render_synthetic(config, workdir, root)
+                    elif root == run_dir.synthetic_data_dir(workdir):
+                        _check_rendered(config, root)
                 out = run_dir.index_dir(workdir, split, name)
                 shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
                                                "index_seed")}
