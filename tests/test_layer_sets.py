@@ -20,20 +20,23 @@ from earnet_jax.models import layers
 # layer1 go to the direct convolution, layer3's 256 -> 256 3x3 convolutions (4x4 output)
 # to Winograd, the strided ones to the scatter VJP, plus BatchNorm and max pooling.
 SIZE, N = 64, 3
+# The float64 comparison runs smaller: the flax set's grouped (depthwise) convolution is
+# slow in float64 on XLA:CPU, and no float64 path depends on the size.
+SIZE_F64 = 32
 _CUSTOM_PRIMITIVES = ("custom_vjp_call", "custom_vjp_call_jaxpr", "cond", "ffi_call",
                       "custom_partitioning", "custom_call", "optimization_barrier")
 
 
-def _config(encoder, layer_set):
+def _config(encoder, layer_set, size=SIZE):
     cfg = model_lib.default_model_config()
     cfg.update(encoder=encoder, widths=(16, 32, 256), pfa_width=16, rotation_hidden=16,
                confidence_hidden=(16,), num_bins=12, layers=layer_set,
-               image_size=(SIZE, SIZE))
+               image_size=(size, size))
     return cfg
 
 
-def _variables(net):
-    return model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (SIZE, SIZE))
+def _variables(net, size=SIZE):
+    return model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (size, size))
 
 
 def _loss_fn(net, train=True):
@@ -53,8 +56,8 @@ def _loss_fn(net, train=True):
     return loss
 
 
-def _images():
-    return jnp.asarray(np.random.default_rng(2).uniform(0, 255, (2, N, SIZE, SIZE, 3)),
+def _images(size=SIZE):
+    return jnp.asarray(np.random.default_rng(2).uniform(0, 255, (2, N, size, size, 3)),
                        jnp.float32)
 
 
@@ -114,15 +117,15 @@ def test_cpu_and_flax_layer_sets_agree(encoder, x64):
     float32 cpu set 5.8e-4 from a float64 reference and the flax set 7e-7 (on another CPU
     or seed the flip can fall in either set)."""
     results = {}
-    for dtype in ("float32", "float64"):
+    for dtype, size in (("float32", SIZE), ("float64", SIZE_F64)):
         nets = {}
         for name in ("flax", "cpu"):
-            cfg = _config(encoder, name)
+            cfg = _config(encoder, name, size)
             cfg.dtype = dtype
             nets[name] = model_lib.build_model(cfg)
-        variables = _variables(nets["flax"])
+        variables = _variables(nets["flax"], size)
         args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
-                            (variables["params"], variables["batch_stats"], _images()))
+                            (variables["params"], variables["batch_stats"], _images(size)))
         for name, net in nets.items():
             if dtype == "float32":
                 _, (out, stats) = jax.jit(_loss_fn(net))(*args)
