@@ -105,11 +105,11 @@ def _flat(tree):
 @pytest.mark.parametrize("encoder", model_lib.ENCODERS)
 def test_cpu_and_flax_layer_sets_agree(encoder, x64):
     """Same variables, same images, the flax set as the reference, each to 1e-5 relative:
-    in float32, the training outputs and updated batch statistics and the gradient of all
-    parameters through the inference forward (running statistics), which covers the
-    direct and Winograd convolutions and their backward passes; in float64, the gradient
-    through the training forward (BatchNorm's, max pooling's, the strided convolutions'
-    and the depthwise backward passes and the barrier, under batch statistics).
+    in float32, the outputs and the gradient of all parameters through the inference
+    forward (running statistics), which covers the direct and Winograd convolutions and
+    their backward passes; in float64, the outputs, updated batch statistics and gradient
+    of the training forward (BatchNorm's, max pooling's, the strided convolutions' and
+    the depthwise backward passes and the barrier, under batch statistics).
 
     The training gradient is held to 1e-5 in float64 only: in float32 a ReLU input that
     is zero to rounding can take the other side in one set, which moves every gradient
@@ -127,16 +127,13 @@ def test_cpu_and_flax_layer_sets_agree(encoder, x64):
         args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
                             (variables["params"], variables["batch_stats"], _images(size)))
         for name, net in nets.items():
-            if dtype == "float32":
-                _, (out, stats) = jax.jit(_loss_fn(net))(*args)
-                for k, value in enumerate(v for v in out if v is not None):
-                    results[name, f"output {k}"] = value
+            train = dtype == "float64"  # the inference forward in float32 (see above)
+            grad, (out, stats) = jax.jit(jax.grad(_loss_fn(net, train), has_aux=True))(*args)
+            for k, value in enumerate(v for v in out if v is not None):
+                results[name, f"{dtype} output {k}"] = value
+            results[name, f"{dtype} gradient"] = grad
+            if train:
                 results[name, "batch statistics"] = stats
-                results[name, "inference gradient"] = jax.jit(
-                    jax.grad(_loss_fn(net, train=False), has_aux=True))(*args)[0]
-            else:
-                results[name, "training gradient"] = jax.jit(
-                    jax.grad(_loss_fn(net), has_aux=True))(*args)[0]
     for key in {k for _, k in results}:
         assert jax.tree.structure(results["cpu", key]) == jax.tree.structure(results["flax", key])
         error = _relative_error(_flat(results["cpu", key]), _flat(results["flax", key]))
