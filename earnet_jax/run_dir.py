@@ -123,7 +123,7 @@ class ModelLocation(NamedTuple):
     workdir: pathlib.Path | None
 
 
-def _has_steps(directory):
+def has_steps(directory):
     """True when `directory` holds orbax step folders (`<step>/`, digits only)."""
     return any(p.is_dir() and p.name.isdigit() for p in directory.iterdir())
 
@@ -157,7 +157,7 @@ def locate_model(path):
     for exported in exports:
         if checkpointing.is_exported(exported):
             return ModelLocation(exported, config_file(exported), path)
-    if not _has_steps(path):
+    if not has_steps(path):
         stages = sorted(p.name for p in path.glob("checkpoints/*") if p.is_dir())
         hint = (f"; it has training checkpoints of {stages}: pass "
                 f"{checkpoint_dir(path, '<stage>')} to load one" if stages else "")

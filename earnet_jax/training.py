@@ -45,6 +45,8 @@ from earnet_jax.models import earnet as model_lib
 PRETRAIN = "pretrain"
 E2E = "e2e"
 STAGES = (PRETRAIN, E2E)
+# The eval_methods row each stage's models are evaluated with.
+STAGE_EVAL_KIND = {PRETRAIN: "uniform", E2E: "model"}
 # Test-table rows of each stage's last step, beside the validation-selected model.
 LAST_STEP_ROWS = {PRETRAIN: "pretrained, last step (not selected)",
                   E2E: "end-to-end, last step (not selected)"}
@@ -553,7 +555,7 @@ def train_and_evaluate(config, workdir):
         else:
             if variables is None:
                 variables = initial_variables(config, model, workdir)
-            eval_kind = "uniform" if stage == PRETRAIN else "model"
+            eval_kind = STAGE_EVAL_KIND[stage]
             variables = train_stage(
                 config, workdir, stage, model, variables, mesh, writer,
                 partial(run_eval, eval_kind, max_batches=config.eval_num_batches),
@@ -571,8 +573,7 @@ def train_and_evaluate(config, workdir):
     last_steps = {}
     for stage in stages if val_names else ():
         checkpoints = run_dir.checkpoint_dir(workdir, stage)
-        if stage in trained and checkpoints.is_dir() and any(
-                p.name.isdigit() for p in checkpoints.iterdir()):
+        if stage in trained and checkpoints.is_dir() and run_dir.has_steps(checkpoints):
             last_steps[stage] = run_dir.load_model(checkpoints)[1]
     test_tables = {}
     for name, source in sources.data_sources(config, workdir, "test"):
@@ -584,8 +585,7 @@ def train_and_evaluate(config, workdir):
             row = f"end-to-end ({'EAR-Net' if weighting == 'confidence' else weighting})"
             rows.append((row, run_eval("model", trained[E2E], name)))
         for stage, last in last_steps.items():  # what validation selection changed
-            rows.append((LAST_STEP_ROWS[stage], run_eval(
-                "uniform" if stage == PRETRAIN else "model", last, name)))
+            rows.append((LAST_STEP_ROWS[stage], run_eval(STAGE_EVAL_KIND[stage], last, name)))
         if config.final_eval_classical_sets and jax.process_index() == 0:
             rows.append(("SIFT+5pt+IRLS (classical)", classical_summary(
                 config, workdir, source, name, config.final_eval_classical_sets)))
