@@ -19,8 +19,9 @@ def get_config():
     ("constant" as in the paper, or "cosine" with warmup_steps and
     final_lr_fraction), grad_clip_norm (0 = off), encoder_lr_scale (the
     encoder's learning rate relative to the rest: below 1 keeps pretrained
-    features close to where they started), eval_every_steps (0: the
-    config's).
+    features close to where they started), ema_decay (0 = off; else the
+    stage evaluates, selects and exports a moving average of its variables,
+    `training.ema_decay_at`), eval_every_steps (0: the config's).
 
     Data: one dataset by the flat keys (dataset, root, train_split, ...), or
     several by `train_sources` / `test_sources`, each a dict name ->
@@ -35,7 +36,7 @@ def get_config():
     """
     stage = dict(num_steps=1000, num_epochs=0.0, batch_size=8, learning_rate=1e-4,
                  schedule="constant", warmup_steps=0, final_lr_fraction=0.0, grad_clip_norm=0.0,
-                 encoder_lr_scale=1.0, eval_every_steps=0)
+                 encoder_lr_scale=1.0, ema_decay=0.0, eval_every_steps=0)
     return ml_collections.ConfigDict(dict(
         seed=0,
         stages="pretrain,e2e",  # comma-separated, run in order

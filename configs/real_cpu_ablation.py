@@ -16,6 +16,10 @@ The argument after the path (`configs/real_cpu_ablation.py:LEVER`) picks the lev
           colour frames of both real sources' training ranges.
   wide    wider baselines: real training sets sampled by pairwise angle (5-30 deg) with
           the overlap bound lowered to 0.2.
+  ema     a moving average of the variables (decay 0.99) is what is validated and
+          exported (`training.ema_decay_at`).
+
+Levers combine with "+" (`configs/real_cpu_ablation.py:wide+ema`).
 
 The validation split and model selection (the first lever) are on in every variant;
 their effect is read from the full config's runs (selected against last step).
@@ -23,27 +27,31 @@ their effect is read from the full config's runs (selected against last step).
 
 from configs import real_cpu
 
-LEVERS = ("base", "rotaug", "photos", "wide")
+LEVERS = ("base", "rotaug", "photos", "wide", "ema")
 
 
 def get_config(lever="base"):
-    if lever not in LEVERS:
-        raise ValueError(f"real_cpu_ablation: lever must be one of {LEVERS}, got {lever!r}")
+    levers = set(lever.split("+"))
+    if not levers <= set(LEVERS):
+        raise ValueError(f"real_cpu_ablation: lever must be one of {LEVERS} or several "
+                         f"joined by '+', got {lever!r}")
     config = real_cpu.get_config()
     config.data.synthetic.num_scans = 20
     config.pretrain.update(num_steps=300, warmup_steps=20, eval_every_steps=100)
     config.e2e.update(num_steps=0, warmup_steps=0)
     config.final_eval_classical_sets = 0
     train = config.data.train_sources
-    if lever == "rotaug":
+    if "rotaug" in levers:
         config.data.rotation_augment.update(yaw_deg=3.0, pitch_deg=2.0, roll_deg=8.0,
                                             probability=0.5)
-    elif lever == "photos":
+    if "photos" in levers:
         config.data.synthetic.update(textures="photos", texture_frames=(
             (real_cpu.SEVEN_SCENES, tuple(train.sevenscenes.frame_range)),
             (real_cpu.HOLOLENS, tuple(train.hololens.frame_range))))
-    elif lever == "wide":
+    if "wide" in levers:
         for name in ("sevenscenes", "hololens"):
             train[name].update(sampling="angle", angle_range=(5.0, 30.0),
                                overlap_range=(0.2, 0.8))
+    if "ema" in levers:
+        config.pretrain.ema_decay = 0.99
     return config

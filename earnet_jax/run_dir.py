@@ -194,8 +194,10 @@ def model_config_from(config):
 
 def model_variables(state):
     """`{"params", "batch_stats"}` of a restored "state" item: an export's variables,
-    or a training checkpoint's TrainState, whose optimizer state and counters are
+    or a training checkpoint's TrainState, whose moving average is its model when it
+    keeps one (`training.state_model`) and whose optimizer state and counters are
     dropped (a model without BatchNorm has no "batch_stats")."""
+    state = state.get("ema") or state
     return {k: state[k] for k in ("params", "batch_stats") if k in state}
 
 

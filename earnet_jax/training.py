@@ -67,6 +67,9 @@ class TrainState:
     batch_stats: Any
     opt_state: Any
     rng: jax.Array  # uint32 [2], raw PRNG key; step k's key is fold_in(rng, k)
+    # Exponential moving average of {"params", "batch_stats"} (`ema_decay`), the model each
+    # evaluation, selection and export uses; {} when the stage's ema_decay is 0.
+    ema: Any
     nonfinite_total: jax.Array  # int32, skipped updates in this stage
     nonfinite_run: jax.Array  # int32, consecutive skipped updates up to now
 
@@ -96,15 +99,31 @@ def make_optimizer(stage_config, num_steps):
     return optax.chain(*parts)
 
 
-def init_state(variables, tx, seed):
-    """Fresh TrainState from model `variables` {"params", "batch_stats"}."""
+def init_state(variables, tx, seed, ema_decay=0.0):
+    """Fresh TrainState from model `variables` {"params", "batch_stats"}; with
+    `ema_decay` > 0 its moving average starts at `variables`."""
     def zero():  # a new buffer each: the state is donated, leaves must not alias
         return jnp.zeros((), jnp.int32)
 
-    return TrainState(step=zero(), params=variables["params"],
-                      batch_stats=variables.get("batch_stats", {}),
+    model = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+    ema = jax.tree.map(lambda x: jnp.array(x, copy=True), model) if ema_decay > 0 else {}
+    return TrainState(step=zero(), params=model["params"], batch_stats=model["batch_stats"],
                       opt_state=tx.init(variables["params"]),
-                      rng=jax.random.PRNGKey(seed), nonfinite_total=zero(), nonfinite_run=zero())
+                      rng=jax.random.PRNGKey(seed), ema=ema, nonfinite_total=zero(),
+                      nonfinite_run=zero())
+
+
+def state_model(state):
+    """The `{"params", "batch_stats"}` a stage evaluates and exports: the moving average
+    when the state keeps one, else the current variables."""
+    return state.ema or {"params": state.params, "batch_stats": state.batch_stats}
+
+
+def ema_decay_at(decay, step):
+    """Decay of the update after `step` earlier ones: `min(decay, (1 + step) / (10 + step))`,
+    so that the average forgets its starting point within the first few dozen steps
+    (TensorFlow's ExponentialMovingAverage with num_updates)."""
+    return jnp.minimum(decay, (1.0 + step) / (10.0 + step))
 
 
 def stage_loss(model, stage, params, batch_stats, batch, rng):
@@ -127,8 +146,10 @@ def _all_finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
-def train_step(model, tx, stage, state, batch):
+def train_step(model, tx, stage, state, batch, ema_decay=0.0):
     """One Adam update; a non-finite loss or gradient leaves the state unchanged but counted.
+    With `ema_decay` > 0 the update also moves `state.ema` towards the new variables
+    (`ema_decay_at`).
 
     batch: images `[B, N, H, W, 3]` in [0, 255] (uint8 from the pipeline), rotations
     `[B, N, 3, 3]`, and optionally jitter `[B, 3]`: colour-jitter factors applied here.
@@ -148,16 +169,23 @@ def train_step(model, tx, stage, state, batch):
 
     def update():
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        return optax.apply_updates(state.params, updates), batch_stats, opt_state
+        params = optax.apply_updates(state.params, updates)
+        ema = state.ema
+        if ema_decay > 0:
+            d = ema_decay_at(ema_decay, state.step)
+            ema = jax.tree.map(lambda e, v: (d * e + (1 - d) * v).astype(e.dtype), ema,
+                               {"params": params, "batch_stats": batch_stats})
+        return params, batch_stats, opt_state, ema
 
     # One branch, not a select per leaf of params, statistics and Adam moments: 1.13-1.17x
     # per pretraining step at the synthetic config's shapes (Intel Xeon), neutral at the
     # paper's.
-    params, batch_stats, opt_state = jax.lax.cond(
-        finite, update, lambda: (state.params, state.batch_stats, state.opt_state))
+    params, batch_stats, opt_state, ema = jax.lax.cond(
+        finite, update, lambda: (state.params, state.batch_stats, state.opt_state, state.ema))
     skipped = (~finite).astype(jnp.int32)
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state,
+        ema=ema,
         nonfinite_total=state.nonfinite_total + skipped,
         nonfinite_run=jnp.where(finite, 0, state.nonfinite_run + 1))
     return new_state, dict(loss=loss, grad_norm=optax.tree.norm(grads), finite=finite,
@@ -165,10 +193,10 @@ def train_step(model, tx, stage, state, batch):
                            nonfinite_run=new_state.nonfinite_run)
 
 
-def make_train_step(model, tx, stage, mesh):
+def make_train_step(model, tx, stage, mesh, ema_decay=0.0):
     """Jitted `train_step` for `mesh`: state replicated and donated, batch split on 'data'."""
     replicated = sharding_lib.replicated_sharding(mesh)
-    return jax.jit(partial(train_step, model, tx, stage), donate_argnums=0,
+    return jax.jit(partial(train_step, model, tx, stage, ema_decay=ema_decay), donate_argnums=0,
                    in_shardings=(replicated, sharding_lib.batch_sharding(mesh)),
                    out_shardings=(replicated, replicated))
 
@@ -345,7 +373,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn,
     selection = model_selection.Selection(workdir, stage) if validate is not None else None
 
     def run_validation(step, state):
-        host = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+        host = jax.device_get(state_model(state))
         summaries = validate(host)
         value = selection.record(step, summaries, host, config)
         medians = ", ".join(f"{k} {s['median']:.2f}" for k, s in summaries.items())
@@ -357,8 +385,9 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn,
     num_steps = stage_steps(config, workdir, stage)
     tx = make_optimizer(stage_config, num_steps)
     # From host copies: the state is donated to the step, the caller keeps `variables`.
-    state = sharding_lib.replicate(
-        init_state(jax.device_get(variables), tx, config.seed + STAGES.index(stage)), mesh)
+    state = sharding_lib.replicate(init_state(
+        jax.device_get(variables), tx, config.seed + STAGES.index(stage),
+        stage_config.ema_decay), mesh)
     batch_size = sharding_lib.per_process_batch_size(stage_config.batch_size, mesh)
     data_iter = iter(sources.train_dataset(
         config, workdir, batch_size, seed=config.seed + STAGES.index(stage),
@@ -372,7 +401,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn,
     start = start or 0
     if selection is not None and start == 0 and not selection.evaluated(0):
         run_validation(0, state)  # the starting model is a candidate
-    step_fn = make_train_step(model, tx, stage, mesh)
+    step_fn = make_train_step(model, tx, stage, mesh, stage_config.ema_decay)
     progress = Progress(stage, start, num_steps)
     # Step metrics stay on device until the next log line: fetching them every step would
     # wait for each step to finish and stop the host preparing the next batch meanwhile.
@@ -402,7 +431,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn,
                     if not selection.evaluated(step):
                         run_validation(step, state)
                 else:
-                    summary = eval_fn({"params": state.params, "batch_stats": state.batch_stats})
+                    summary = eval_fn(state_model(state))
                     _log(f"[{stage}] step {step} eval: {tables.format_summary(summary)}")
                     writer.write(stage, step, dict(eval=summary))
                 progress.rate(step)  # evaluation time is not training speed
@@ -416,7 +445,7 @@ def train_stage(config, workdir, stage, model, variables, mesh, writer, eval_fn,
     checkpointing.save_train_state(manager, step, state, data_iter, force=True)
     manager.wait_until_finished()
     manager.close()
-    final = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+    final = jax.device_get(state_model(state))
     chosen = step
     if selection is not None:
         if not selection.evaluated(step):

@@ -118,8 +118,10 @@ def interrupted_run(signal_name, at_step, *argv):
 
 def test_resume_after_kill_and_sigterm_matches_uninterrupted_run(tmp_path, tiny_dataset_root,
                                                                   subprocess_env):
+    # The moving average is part of the state a resumed run must restore.
     args = ["--config", TINY, f"--config.data.root={tiny_dataset_root}",
-            "--config.final_eval=False", "--workdir", tmp_path / "b"]
+            "--config.final_eval=False", "--config.e2e.ema_decay=0.9", "--workdir",
+            tmp_path / "b"]
     run_python(["train.py", *args[:-1], tmp_path / "a"], subprocess_env)
     # b starts where a finished pretraining (saves tracing it again): the signals hit e2e.
     for sub in ("data", "models/pretrain"):
@@ -220,6 +222,7 @@ def nonfinite_check(root, workdir):
     # Metrics reach the host at log lines: logging every step makes the abort immediate.
     config = tiny_config(root, max_consecutive_nonfinite=2, checkpoint_every_steps=1,
                          log_every_steps=1)
+    config.pretrain.ema_decay = 0.5  # checkpointed with the state; skipped steps keep it
     mesh = sharding.make_mesh()
     model = model_lib.build_model(config.model)
     size = config.data.image_size
@@ -242,6 +245,8 @@ def nonfinite_check(root, workdir):
     assert int(last["nonfinite_total"]) == 3 and int(last["nonfinite_run"]) == 2
     assert int(before["nonfinite_total"]) == 2 and int(before["nonfinite_run"]) == 1
     jax.tree.map(np.testing.assert_array_equal, last["params"], before["params"])
+    jax.tree.map(np.testing.assert_array_equal, last["ema"], before["ema"])
+    assert _max_abs_diff(last["ema"]["params"], last["params"]) > 0
     assert _max_abs_diff(last["params"], variables["params"]) > 0  # good steps did update
     assert (workdir / "metrics.jsonl").read_text().count('"nonfinite": 1') == 3
 
@@ -284,6 +289,42 @@ def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root):
     config.e2e.weighting = "huber"
     with pytest.raises(ValueError, match="e2e.weighting must be one of"):
         training.record_model_settings(config)
+
+
+def test_moving_average_follows_its_recursion_and_skips_nonfinite_steps(tiny_dataset_root):
+    """With ema_decay, each finite step moves the state's average to
+    `d * average + (1 - d) * new variables`, d = min(decay, (1 + k) / (10 + k)) after k
+    steps (recomputed here in float64 from the fetched variables), a NaN batch leaves it
+    unchanged, and `state_model` (what stages evaluate and export) is the average."""
+    config = tiny_config(tiny_dataset_root)
+    decay = 0.3  # reached at k = 2: the schedule's two regimes within 5 steps
+    model = model_lib.build_model(config.model)
+    size = config.data.image_size
+    variables = jax.device_get(model_lib.init_variables(model, jax.random.PRNGKey(0), 2, size))
+    mesh = sharding.make_mesh()
+    tx = training.make_optimizer(config.pretrain, 5)
+    state = sharding.replicate(training.init_state(variables, tx, 0, decay), mesh)
+    step = training.make_train_step(model, tx, training.PRETRAIN, mesh, decay)
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0, 255, size=(4, 2, *size, 3)).astype(np.float32)
+    rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (4, 2)))
+    expected = jax.tree.map(np.float64, variables)
+    for k in range(5):
+        batch = dict(images=images if k != 3 else np.full_like(images, np.nan),
+                     rotations=rotations)
+        state, metrics = step(state, sharding.global_batch(batch, mesh))
+        assert bool(metrics["finite"]) == (k != 3)
+        if k != 3:
+            d = min(decay, (1 + k) / (10 + k))
+            current = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+            expected = jax.tree.map(lambda e, v, d=d: d * e + (1 - d) * v, expected, current)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                     jax.device_get(state.ema), expected)
+    averaged = jax.device_get(training.state_model(state))
+    jax.tree.map(np.testing.assert_array_equal, averaged, jax.device_get(state.ema))
+    assert _max_abs_diff(averaged["params"], jax.device_get(state.params)) > 1e-4
+    plain = training.init_state(variables, tx, 0)
+    assert plain.ema == {} and training.state_model(plain)["params"] is plain.params
 
 
 def test_cosine_schedule_needs_steps_after_warmup():
