@@ -87,6 +87,9 @@ def get_config():
             frame_step=1,  # keep every k-th frame (ScanNet at 30 fps: 10)
             index_seed=0,
             augment=True,  # colour jitter (earnet_jax.data.augment)
+            # Training sets and pairs in random image order (labels follow) instead of
+            # frame order, so that a walk's turning direction is no prior (pipeline).
+            random_image_order=False,
             # Training images warped by their own random camera rotation, labels turned
             # with them (earnet_jax.data.rotation_augment): angles uniform in +-deg, a
             # `probability` share of the sets; zoomed in just enough that no border shows

@@ -18,6 +18,8 @@ The argument after the path (`configs/real_cpu_ablation.py:LEVER`) picks the lev
           the overlap bound lowered to 0.2.
   ema     a moving average of the variables (decay 0.99) is what is validated and
           exported (`training.ema_decay_at`).
+  order   training pairs and sets in random image order (`data.random_image_order`),
+          not frame order.
 
 Levers combine with "+" (`configs/real_cpu_ablation.py:wide+ema`).
 
@@ -27,7 +29,7 @@ their effect is read from the full config's runs (selected against last step).
 
 from configs import real_cpu
 
-LEVERS = ("base", "rotaug", "photos", "wide", "ema")
+LEVERS = ("base", "rotaug", "photos", "wide", "ema", "order")
 
 
 def get_config(lever="base"):
@@ -54,4 +56,6 @@ def get_config(lever="base"):
                                overlap_range=(0.2, 0.8))
     if "ema" in levers:
         config.pretrain.ema_decay = 0.99
+    if "order" in levers:
+        config.data.random_image_order = True
     return config

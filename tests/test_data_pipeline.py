@@ -193,3 +193,35 @@ def test_jitter_factors_follow_the_set_not_the_batch_layout(prepared):
     evaluation = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=2, seed=4,
                                                  train=False)))
     assert "jitter" not in evaluation
+
+
+@pytest.mark.parametrize("images_per_example", [2, None])
+def test_random_image_order_keeps_each_image_with_its_label(prepared, images_per_example):
+    """random_order: pairs come in both orders and whole sets permuted, each image still
+    beside its own rotation (looked up in the index-order eval pass); without it the
+    images keep their set's order."""
+    eval_sets = list(pipeline.make_dataset(prepared, image_size=32, batch_size=4, seed=0,
+                                           train=False))
+    images = np.concatenate([b["images"] for b in eval_sets])  # [S, N, 32, 32, 3]
+    rotations = np.concatenate([b["rotations"] for b in eval_sets])
+    where = {}  # rotation -> {set: position}; sets share frames
+    for s, rs in enumerate(rotations):
+        for k, r in enumerate(rs):
+            where.setdefault(r.tobytes(), {})[s] = k
+    for random_order in (False, True):
+        it = iter(pipeline.make_dataset(prepared, image_size=32, batch_size=4, seed=3,
+                                        train=True, images_per_example=images_per_example,
+                                        random_order=random_order))
+        orders = []
+        for batch in _take(it, 10):
+            for ims, rs in zip(batch["images"], batch["rotations"], strict=True):
+                found = [where[r.tobytes()] for r in rs]
+                s = min(set.intersection(*(set(f) for f in found)))  # a set holding all
+                for image, f in zip(ims, found, strict=True):
+                    np.testing.assert_array_equal(image, images[s, f[s]])
+                orders.append([f[s] for f in found])
+        in_order = sum(o == sorted(o) for o in orders)  # of 40 examples
+        if not random_order:
+            assert in_order == 40
+        else:  # a pair is in order half the time, a set of 7 in 1 of 5040
+            assert (10 < in_order < 30) if images_per_example == 2 else in_order < 3

@@ -133,15 +133,22 @@ class SetSource(grain.sources.RandomAccessDataSource):
 
 
 class _MakeExample(grain.transforms.RandomMap):
-    def __init__(self, images_per_example, keep_outlier, augment, rotation_ranges=None):
+    def __init__(self, images_per_example, keep_outlier, augment, rotation_ranges=None,
+                 random_order=False):
         self._k = images_per_example
         self._keep_outlier = keep_outlier
         self._augment = augment
         self._rotation_ranges = rotation_ranges
+        self._random_order = random_order
 
     def random_map(self, element, rng):
-        if self._k is not None:  # whole sets pass through uncopied
-            sel = np.sort(rng.choice(len(element["rotations"]), self._k, replace=False))
+        n = len(element["rotations"])
+        if self._k is not None:
+            sel = rng.choice(n, self._k, replace=False)  # in random order
+            element = {k: v[sel if self._random_order else np.sort(sel)]
+                       for k, v in element.items()}
+        elif self._random_order:  # else whole sets pass through uncopied
+            sel = rng.permutation(n)
             element = {k: v[sel] for k, v in element.items()}
         if not self._keep_outlier:
             element = {k: v for k, v in element.items() if k != "outlier"}
@@ -161,7 +168,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                  weights=None, images_per_example: int | None = None, num_workers: int = 0,
                  read_threads: int = READ_AHEAD["read_threads"],
                  prefetch_batches: int = READ_AHEAD["prefetch_batches"], augment: bool = True,
-                 keep_aspect_ratio: bool = False, rotation_augment=None):
+                 keep_aspect_ratio: bool = False, rotation_augment=None,
+                 random_order: bool = False):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
     index_files: one index path, or several for a training mixture.
@@ -179,6 +187,10 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     rotation_augment: `rotation_augment.RotationRanges`, a mapping of its fields (a
         config's `data.rotation_augment`) or None; train only, off at 0 degrees.
         Every index must hold intrinsics then.
+    random_order: (train only) each example's images, with their labels, in a random
+        order instead of the index's (frame order): a walk's sets then carry each
+        relative rotation as often as its inverse, so that the direction the camera
+        turned in the training frames is not learned as a prior.
     """
     if isinstance(index_files, str | pathlib.Path):
         index_files = [index_files]
@@ -202,7 +214,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     # Random map before sharding: each example's randomness follows its global position,
     # so the global batches are the same sets for any number of processes.
     ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train,
-                                    rotation_ranges))
+                                    rotation_ranges, random_order and train))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,

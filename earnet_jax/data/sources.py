@@ -218,6 +218,7 @@ def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None)
         batch_size=batch_size, seed=seed, train=True, images_per_example=images_per_example,
         num_workers=config.data.num_workers, augment=config.data.augment,
         rotation_augment=config.data.get("rotation_augment"),
+        random_order=config.data.get("random_image_order", False),
         **pipeline.read_ahead(config.data))
 
 
