@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 
+import flax
 import grain
 import jax
 import ml_collections
@@ -291,22 +292,37 @@ def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root):
         training.record_model_settings(config)
 
 
-def test_moving_average_follows_its_recursion_and_skips_nonfinite_steps(tiny_dataset_root):
-    """With ema_decay, each finite step moves the state's average to
-    `d * average + (1 - d) * new variables`, d = min(decay, (1 + k) / (10 + k)) after k
-    steps (recomputed here in float64 from the fetched variables), a NaN batch leaves it
-    unchanged, and `state_model` (what stages evaluate and export) is the average."""
-    config = tiny_config(tiny_dataset_root)
+class _PairLogits(flax.linen.Module):
+    """A pair model small enough to compile in a second: BatchNorm over the images'
+    channel means, then a Dense layer to Euler-bin logits (what pretraining needs)."""
+
+    num_bins: int = 12
+
+    @flax.linen.compact
+    def __call__(self, images, train, use_averaging=True):
+        x = flax.linen.BatchNorm(use_running_average=not train)(images.mean(axis=(2, 3)))
+        logits = flax.linen.Dense(3 * self.num_bins)(x.reshape(x.shape[0], -1))
+        return model_lib.ModelOutput(logits.reshape(-1, 1, 3, self.num_bins), None, None,
+                                     None, None)
+
+
+def test_moving_average_follows_its_recursion_and_skips_nonfinite_steps():
+    """With ema_decay, each finite step moves the state's average of params and batch
+    statistics to `d * average + (1 - d) * new variables`, d = min(decay, (1 + k) /
+    (10 + k)) after k steps (recomputed here in float64 from the fetched variables), a
+    NaN batch leaves it unchanged, and `state_model` (what stages evaluate and export) is
+    the average."""
     decay = 0.3  # reached at k = 2: the schedule's two regimes within 5 steps
-    model = model_lib.build_model(config.model)
-    size = config.data.image_size
-    variables = jax.device_get(model_lib.init_variables(model, jax.random.PRNGKey(0), 2, size))
+    model = _PairLogits()
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0, 255, size=(4, 2, 8, 8, 3)).astype(np.float32)
+    variables = jax.device_get(model.init(jax.random.PRNGKey(0), images, train=False))
     mesh = sharding.make_mesh()
-    tx = training.make_optimizer(config.pretrain, 5)
+    stage = ml_collections.ConfigDict(dict(
+        learning_rate=1e-2, schedule="constant", encoder_lr_scale=1.0, grad_clip_norm=0.0))
+    tx = training.make_optimizer(stage, 5)
     state = sharding.replicate(training.init_state(variables, tx, 0, decay), mesh)
     step = training.make_train_step(model, tx, training.PRETRAIN, mesh, decay)
-    rng = np.random.default_rng(0)
-    images = rng.uniform(0, 255, size=(4, 2, *size, 3)).astype(np.float32)
     rotations = np.asarray(geometry.random_rotations(jax.random.PRNGKey(1), (4, 2)))
     expected = jax.tree.map(np.float64, variables)
     for k in range(5):
@@ -322,7 +338,8 @@ def test_moving_average_follows_its_recursion_and_skips_nonfinite_steps(tiny_dat
                      jax.device_get(state.ema), expected)
     averaged = jax.device_get(training.state_model(state))
     jax.tree.map(np.testing.assert_array_equal, averaged, jax.device_get(state.ema))
-    assert _max_abs_diff(averaged["params"], jax.device_get(state.params)) > 1e-4
+    for kind in ("params", "batch_stats"):
+        assert _max_abs_diff(averaged[kind], jax.device_get(getattr(state, kind))) > 1e-3
     plain = training.init_state(variables, tx, 0)
     assert plain.ema == {} and training.state_model(plain)["params"] is plain.params
 
