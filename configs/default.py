@@ -110,6 +110,10 @@ def get_config():
             # Validation: each stage exports its best model on these (earnet_jax.model_selection);
             # their frames must lie outside every train and test source (sources.check_disjoint).
             val_sources={},
+            # Validation also scores every set with its images reversed, and the criterion
+            # averages both orders: selection then does not reward a model that learned
+            # the frames' order (what it gains in order, it loses reversed).
+            val_reversed=False,
         ),
         init_from="",  # exported model dir (workdir/models/<stage>) to start from
         # Encoder weights (needs torch): a .pth state_dict of the encoder's

@@ -14,6 +14,13 @@ end-to-end and SIFT rows. No test frame is used for training, sampling, model
 selection or tuning. Sized for <= 60 minutes on a 2-core CPU, data
 preparation included.
 
+Training pairs and sets come in random image order (`data.random_image_order`): in frame
+order a walk's turning direction is a prior the model learns (`benchmarks/rotation_bias.py`
+shows it). Validation scores each set in index and in reversed order
+(`data.val_reversed`), so that selection does not reward that prior. The real sources'
+training sets are sampled by pairwise angle (5-30 deg, overlap >= 0.2: wider baselines,
+and 400 sets of 7-Scenes instead of 126).
+
 Images keep their aspect ratio (scaled and centre-cropped to 120x160, so the
 PFA correlates 8x10 feature maps); the ImageNet features of the stem and
 the first blocks (to stride 8) are frozen, the rest of the encoder learns
@@ -28,6 +35,8 @@ HOLOLENS = "../shared/data/hololens-sample"
 # are rare in its last 20 % (1 set of 30 found), so its sets (train and test
 # alike, fixed before any training) overlap pairwise by >= 0.3.
 HOLOLENS_OVERLAP = (0.3, 0.8)
+# Training sets of the real sources: pairwise angles of 5-30 deg, overlap >= 0.2.
+WIDE = dict(sampling="angle", angle_range=(5.0, 30.0), overlap_range=(0.2, 0.8))
 
 
 def get_config():
@@ -36,13 +45,14 @@ def get_config():
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
                         confidence_init="zero")
     config.init_encoder = "imagenet"
-    config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0)
+    config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
+                       random_image_order=True, val_reversed=True)
     config.data.synthetic.update(num_scans=60, num_frames=50, render_size=(160, 120))
     config.data.train_sources = dict(
         sevenscenes=dict(dataset="7scenes", root=SEVEN_SCENES, split="all",
-                         frame_range=(0, 340), sets_per_scan=400, weight=0.35),
+                         frame_range=(0, 340), sets_per_scan=400, weight=0.35, **WIDE),
         hololens=dict(dataset="7scenes", root=HOLOLENS, split="all", frame_range=(0, 255),
-                      sets_per_scan=400, overlap_range=HOLOLENS_OVERLAP, weight=0.35),
+                      sets_per_scan=400, weight=0.35, **WIDE),
         synthetic=dict(dataset="synthetic", split="train", sets_per_scan=40, weight=0.3))
     config.data.val_sources = dict(
         sevenscenes=dict(dataset="7scenes", root=SEVEN_SCENES, split="all",

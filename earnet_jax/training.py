@@ -50,6 +50,8 @@ STAGE_EVAL_KIND = {PRETRAIN: "uniform", E2E: "model"}
 # Test-table rows of each stage's last step, beside the validation-selected model.
 LAST_STEP_ROWS = {PRETRAIN: "pretrained, last step (not selected)",
                   E2E: "end-to-end, last step (not selected)"}
+# Validation summaries of sets with their images reversed (`data.val_reversed`).
+VAL_REVERSED_SUFFIX = " reversed"
 # config.e2e.weighting -> the model's CARA (weighting, robust). "uniform" is the paper's
 # "w/o confidence" and "l2" its EAR-Net-l2: one model (the tables give both the same
 # numbers); "cauchy" / "gm" add IRLS weights of those losses (alpha = model.robust_alpha_deg).
@@ -557,21 +559,25 @@ def train_and_evaluate(config, workdir):
     predictor = evaluation.Predictor(model, mesh)  # compiled once, reused by every evaluation
     methods = eval_methods(config.model)
 
-    def run_eval(kind, variables, source=None, max_batches=None, split="test"):
+    def run_eval(kind, variables, source=None, max_batches=None, split="test", reverse=False):
         """Summary of row kind `kind` (`eval_methods`) on a source of `split` (default: its
-        first)."""
+        first), each set's images reversed with `reverse`."""
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
         accumulators, _ = evaluation.evaluate_sets(
             predictor, variables,
-            sources.eval_dataset(config, workdir, eval_batch, source, split),
+            sources.eval_dataset(config, workdir, eval_batch, source, split, reverse),
             {kind: methods[kind]}, batch_size=eval_batch, max_batches=max_batches)
         return accumulators[kind].summary()
 
     val_names = [name for name, _ in sources.data_sources(config, workdir, "val")]
+    val_orders = (False, True) if config.data.val_reversed else (False,)
 
     def validate(kind, variables):
-        return {name: run_eval(kind, variables, name, split="val") for name in val_names}
+        """`{source: summary}`, and `{source reversed: summary}` with `data.val_reversed`."""
+        return {f"{name}{VAL_REVERSED_SUFFIX if reverse else ''}":
+                run_eval(kind, variables, name, split="val", reverse=reverse)
+                for name in val_names for reverse in val_orders}
 
     writer = MetricWriter(workdir)
     variables = None  # made only when needed: initialising traces the whole model
@@ -627,8 +633,9 @@ def train_and_evaluate(config, workdir):
     if val_names:
         selections = [(stage, model_selection.Selection(workdir, stage)) for stage in stages]
         reports = [(stage, sel.report()) for stage, sel in selections if sel.history]
-        _log(f"\nmodel selection on validation ({', '.join(val_names)}; criterion: mean of "
-             f"the sources' median errors):\n" + tables.markdown_table(
+        orders = ", in index and reversed order" if config.data.val_reversed else ""
+        _log(f"\nmodel selection on validation ({', '.join(val_names)}{orders}; criterion: "
+             f"mean of the median errors):\n" + tables.markdown_table(
                  reports, ("selected_step", "selected_value", "last_step", "last_value")))
     writer.close()
     if jax.process_index() == 0:

@@ -40,6 +40,7 @@ def _tiny_config(data_root):
     config.data.val_sources = dict(val=dict(dataset="synthetic", root=str(data_root),
                                             split="train", frame_range=(20, 30),
                                             sets_per_scan=1))
+    config.data.val_reversed = True  # and in reversed image order
     return config
 
 
@@ -97,18 +98,26 @@ def test_training_exports_the_validation_selected_model(checkpoint, model):
     selected = min(history, key=lambda h: h[1])
     with checkpointing.ocp.CheckpointManager(run_dir.model_dir(checkpoint, "e2e")) as m:
         assert m.latest_step() == selected[0]
-    # The exported model, evaluated afresh on the validation sets, scores what was recorded.
+    # The exported model, evaluated afresh on the validation sets (in index order, and
+    # reversed: data.val_reversed), scores what was recorded; the criterion is the mean.
     median = _evaluate_afresh(model, checkpoint, "val", "val", model.variables)["median"]
     assert median == pytest.approx(selected[2]["val"], rel=1e-5)
+    reversed_median = _evaluate_afresh(model, checkpoint, "val", "val", model.variables,
+                                       reverse=True)["median"]
+    assert reversed_median == pytest.approx(selected[2]["val reversed"], rel=1e-5)
+    assert selected[1] == pytest.approx((median + reversed_median) / 2, rel=1e-5)
 
 
-def _evaluate_afresh(model, checkpoint, split, source, variables):
+def _evaluate_afresh(model, checkpoint, split, source, variables, reverse=False):
     """Summary of `variables` (the model's end-to-end row) on a prepared split, by the
-    pipeline and the evaluation engine directly."""
+    pipeline and the evaluation engine directly; `reverse`: each set's images, with their
+    rotations, reversed here."""
     config = model.run_config
     index = sources.prepared_index(config, checkpoint, split, source)
     batches = pipeline.make_dataset(index, image_size=config.data.image_size, batch_size=4,
                                     seed=0, train=False)
+    if reverse:
+        batches = [{k: np.asarray(v)[:, ::-1] for k, v in b.items()} for b in batches]
     accumulators, _ = evaluation.evaluate_sets(
         trained.predictor_for(model.config), variables, batches,
         {"m": training.eval_methods(config.model)["model"]}, batch_size=4)

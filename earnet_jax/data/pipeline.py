@@ -134,12 +134,13 @@ class SetSource(grain.sources.RandomAccessDataSource):
 
 class _MakeExample(grain.transforms.RandomMap):
     def __init__(self, images_per_example, keep_outlier, augment, rotation_ranges=None,
-                 random_order=False):
+                 random_order=False, reverse=False):
         self._k = images_per_example
         self._keep_outlier = keep_outlier
         self._augment = augment
         self._rotation_ranges = rotation_ranges
         self._random_order = random_order
+        self._reverse = reverse
 
     def random_map(self, element, rng):
         n = len(element["rotations"])
@@ -150,6 +151,8 @@ class _MakeExample(grain.transforms.RandomMap):
         elif self._random_order:  # else whole sets pass through uncopied
             sel = rng.permutation(n)
             element = {k: v[sel] for k, v in element.items()}
+        if self._reverse:
+            element = {k: v[::-1] for k, v in element.items()}
         if not self._keep_outlier:
             element = {k: v for k, v in element.items() if k != "outlier"}
         if self._augment:
@@ -169,7 +172,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                  read_threads: int = READ_AHEAD["read_threads"],
                  prefetch_batches: int = READ_AHEAD["prefetch_batches"], augment: bool = True,
                  keep_aspect_ratio: bool = False, rotation_augment=None,
-                 random_order: bool = False):
+                 random_order: bool = False, reverse: bool = False):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
     index_files: one index path, or several for a training mixture.
@@ -191,6 +194,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         order instead of the index's (frame order): a walk's sets then carry each
         relative rotation as often as its inverse, so that the direction the camera
         turned in the training frames is not learned as a prior.
+    reverse: each example's images, with their labels, in reversed order: the same
+        sets as a model would get them in the other order (validation, `val_reversed`).
     """
     if isinstance(index_files, str | pathlib.Path):
         index_files = [index_files]
@@ -214,7 +219,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     # Random map before sharding: each example's randomness follows its global position,
     # so the global batches are the same sets for any number of processes.
     ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train,
-                                    rotation_ranges, random_order and train))
+                                    rotation_ranges, random_order and train, reverse))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,

@@ -222,10 +222,10 @@ def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None)
         **pipeline.read_ahead(config.data))
 
 
-def eval_dataset(config, workdir, batch_size, name=None, split="test"):
+def eval_dataset(config, workdir, batch_size, name=None, split="test", reverse=False):
     """One pass over this process's share of the sets of a source of `split` (default: its
-    first source), in index order."""
+    first source), in index order; `reverse`: each set's images in reversed order."""
     return pipeline.make_dataset(
         prepared_index(config, workdir, split, name), image_size=config.data.image_size,
         keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
-        seed=config.seed, train=False, **pipeline.read_ahead(config.data))
+        seed=config.seed, train=False, reverse=reverse, **pipeline.read_ahead(config.data))
