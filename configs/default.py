@@ -124,6 +124,7 @@ def get_config():
         eval_num_batches=4,  # test batches per periodic evaluation
         final_eval=True,  # test-set summary table after training
         final_eval_classical_sets=0,  # SIFT baseline row on this many test sets (-1 all)
+        final_eval_reversed=False,  # the model rows again, each set's images reversed
         log_every_steps=20,
         checkpoint_every_steps=200,
         max_consecutive_nonfinite=10,

@@ -70,6 +70,7 @@ def get_config():
     config.e2e.update(num_steps=400, batch_size=8, learning_rate=3e-4, schedule="cosine",
                       warmup_steps=20, final_lr_fraction=0.05, encoder_lr_scale=0.1)
     config.final_eval_classical_sets = 30
+    config.final_eval_reversed = True
     config.eval_batch_size = 8
     config.pretrain.eval_every_steps = 250  # on the validation sources
     config.e2e.eval_every_steps = 50

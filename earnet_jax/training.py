@@ -50,8 +50,10 @@ STAGE_EVAL_KIND = {PRETRAIN: "uniform", E2E: "model"}
 # Test-table rows of each stage's last step, beside the validation-selected model.
 LAST_STEP_ROWS = {PRETRAIN: "pretrained, last step (not selected)",
                   E2E: "end-to-end, last step (not selected)"}
-# Validation summaries of sets with their images reversed (`data.val_reversed`).
+# Validation summaries of sets with their images reversed (`data.val_reversed`), and
+# test-table rows (`final_eval_reversed`).
 VAL_REVERSED_SUFFIX = " reversed"
+REVERSED_ROW_SUFFIX = ", images reversed"
 # config.e2e.weighting -> the model's CARA (weighting, robust). "uniform" is the paper's
 # "w/o confidence" and "l2" its EAR-Net-l2: one model (the tables give both the same
 # numbers); "cauchy" / "gm" add IRLS weights of those losses (alpha = model.robust_alpha_deg).
@@ -537,7 +539,9 @@ def train_and_evaluate(config, workdir):
     """Runs (or resumes) every stage of `config.stages` in `workdir`, then prints and writes
     (`run_dir.summary_file(workdir)`, `{test source: {row: summary}}`) one test table per test
     source; with validation sources the tables also test each stage's last step
-    (`LAST_STEP_ROWS`). Returns `{test source: [(row, summary)]}`."""
+    (`LAST_STEP_ROWS`), and with `final_eval_reversed` every model row again on the sets
+    with their images reversed (`REVERSED_ROW_SUFFIX`). Returns
+    `{test source: [(row, summary)]}`."""
     sharding_lib.initialize_distributed(config.distributed, config.coordinator_address,
                                         config.num_processes, config.process_id)
     workdir = pathlib.Path(workdir)
@@ -610,17 +614,23 @@ def train_and_evaluate(config, workdir):
         checkpoints = run_dir.checkpoint_dir(workdir, stage)
         if stage in trained and checkpoints.is_dir() and run_dir.has_steps(checkpoints):
             last_steps[stage] = run_dir.load_model(checkpoints)[1]
+    models = []  # (row, eval kind, variables) of the test tables
+    if pretrained is not None:
+        models.append(("pretrained, uniform averaging", "uniform", pretrained))
+    if E2E in trained:
+        weighting = config.e2e.weighting
+        row = f"end-to-end ({'EAR-Net' if weighting == 'confidence' else weighting})"
+        models.append((row, "model", trained[E2E]))
+    for stage, last in last_steps.items():  # what validation selection changed
+        models.append((LAST_STEP_ROWS[stage], STAGE_EVAL_KIND[stage], last))
+    orders = (False, True) if config.final_eval_reversed else (False,)
     test_tables = {}
     for name, source in sources.data_sources(config, workdir, "test"):
         rows = [("identity", run_eval("identity", None, name))]
-        if pretrained is not None:
-            rows.append(("pretrained, uniform averaging", run_eval("uniform", pretrained, name)))
-        if E2E in trained:
-            weighting = config.e2e.weighting
-            row = f"end-to-end ({'EAR-Net' if weighting == 'confidence' else weighting})"
-            rows.append((row, run_eval("model", trained[E2E], name)))
-        for stage, last in last_steps.items():  # what validation selection changed
-            rows.append((LAST_STEP_ROWS[stage], run_eval(STAGE_EVAL_KIND[stage], last, name)))
+        for reverse in orders:  # reversed: what the model's rows owe to the frames' order
+            rows += [(f"{row}{REVERSED_ROW_SUFFIX if reverse else ''}",
+                      run_eval(kind, variables, name, reverse=reverse))
+                     for row, kind, variables in models]
         if config.final_eval_classical_sets and jax.process_index() == 0:
             rows.append(("SIFT+5pt+IRLS (classical)", classical_summary(
                 config, workdir, source, name, config.final_eval_classical_sets)))

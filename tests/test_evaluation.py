@@ -41,6 +41,7 @@ def _tiny_config(data_root):
                                             split="train", frame_range=(20, 30),
                                             sets_per_scan=1))
     config.data.val_reversed = True  # and in reversed image order
+    config.final_eval_reversed = True
     return config
 
 
@@ -125,14 +126,18 @@ def _evaluate_afresh(model, checkpoint, split, source, variables, reverse=False)
 
 
 def test_training_tests_the_last_step_beside_the_selected_model(checkpoint, model):
+    """... and, with final_eval_reversed, both again on the sets with their images
+    reversed."""
     summary = json.loads(run_dir.summary_file(checkpoint).read_text())["synthetic"]
-    assert list(summary) == ["identity", "end-to-end (EAR-Net)",
-                             training.LAST_STEP_ROWS["e2e"]]
+    models = ["end-to-end (EAR-Net)", training.LAST_STEP_ROWS["e2e"]]
+    reversed_rows = [f"{row}{training.REVERSED_ROW_SUFFIX}" for row in models]
+    assert list(summary) == ["identity", *models, *reversed_rows]
     _, last = run_dir.load_model(run_dir.checkpoint_dir(checkpoint, "e2e"))
-    for row, variables in (("end-to-end (EAR-Net)", model.variables),
-                           (training.LAST_STEP_ROWS["e2e"], last)):
-        fresh = _evaluate_afresh(model, checkpoint, "test", "synthetic", variables)
-        assert fresh["median"] == pytest.approx(summary[row]["median"], rel=1e-5), row
+    for reverse, rows in ((False, models), (True, reversed_rows)):
+        for row, variables in zip(rows, (model.variables, last), strict=True):
+            fresh = _evaluate_afresh(model, checkpoint, "test", "synthetic", variables,
+                                     reverse=reverse)
+            assert fresh["median"] == pytest.approx(summary[row]["median"], rel=1e-5), row
 
 
 def test_basic_setup(model):
