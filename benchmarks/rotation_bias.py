@@ -10,7 +10,11 @@ mean signed error (predicted - true), the least-squares slope of predicted on tr
 (1 = unbiased in scale, 0 = the prediction ignores that axis), the median absolute
 error, and the mean true angle of the split's pairs and of each train source's pairs.
 A model that learned the train pairs' mean as a prior shows a signed error where the
-split's mean differs from it. Prints one table and writes JSON (`--json`).
+split's mean differs from it. A second table gives each source's median absolute error
+(the stage's training evaluation row: uniform averaging after pretraining, the
+model's own CARA end to end) with the sets in index order and with their images
+reversed, and the mean of all those medians (`data.val_reversed`'s criterion on the
+validation split). Prints both tables and writes JSON (`--json`).
 """
 
 import argparse
@@ -25,8 +29,9 @@ from absl import flags
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from earnet_jax import checkpointing, geometry, run_dir  # noqa: E402
+from earnet_jax import checkpointing, geometry, run_dir, training  # noqa: E402
 from earnet_jax.data import make_sets, sources  # noqa: E402
+from earnet_jax.evaluation import engine  # noqa: E402
 from earnet_jax.losses import relative_targets  # noqa: E402
 from earnet_jax.models import earnet as model_lib  # noqa: E402
 
@@ -70,6 +75,26 @@ def bias_rows(config, workdir, stage, split):
     return rows
 
 
+def order_medians(config, workdir, stage, split):
+    """`{source: {"index": median, "reversed": median}}` of the stage's evaluation row."""
+    model_config = run_dir.model_config_from(config)
+    model = model_lib.build_model(model_config)
+    variables = checkpointing.load_variables(run_dir.model_dir(workdir, stage))
+    kind = training.STAGE_EVAL_KIND[stage]
+    method = {kind: training.eval_methods(model_config)[kind]}
+    predictor = engine.Predictor(model)
+    medians = {}
+    for name, _ in sources.data_sources(config, workdir, split):
+        medians[name] = {}
+        for order, reverse in (("index", False), ("reversed", True)):
+            tables, _ = engine.evaluate_sets(
+                predictor, variables,
+                sources.eval_dataset(config, workdir, config.eval_batch_size, name, split,
+                                     reverse), method, batch_size=config.eval_batch_size)
+            medians[name][order] = float(tables[kind].summary()["median"])
+    return medians
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", required=True, type=pathlib.Path)
@@ -89,8 +114,15 @@ def main():
     for row in rows:
         print("| " + " | ".join(f"{row[k]:.2f}" if isinstance(row[k], float) else str(row[k])
                                 for k in header) + " |")
+    medians = order_medians(config, args.workdir, args.stage, args.split)
+    print(f"\nmedian error ({training.STAGE_EVAL_KIND[args.stage]} row), degrees")
+    print("| source | index order | reversed |\n|---|---|---|")
+    for name, m in medians.items():
+        print(f"| {name} | {m['index']:.2f} | {m['reversed']:.2f} |")
+    mean = np.mean([v for m in medians.values() for v in m.values()])
+    print(f"mean of the medians (both orders): {mean:.3f}")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        args.json.write_text(json.dumps(dict(bias=rows, order_medians=medians), indent=1))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,9 @@ only: 300 steps, 20 synthetic rooms, no SIFT rows), each against the base with 3
         --workdir runs/ablation \
         --variant "rotaug:config=configs/real_cpu_ablation.py:rotaug" \
         --variant "photos:config=configs/real_cpu_ablation.py:photos" \
-        --variant "wide:config=configs/real_cpu_ablation.py:wide"
+        --variant "wide:config=configs/real_cpu_ablation.py:wide" \
+        --variant "ema:config=configs/real_cpu_ablation.py:ema" \
+        --variant "order:config=configs/real_cpu_ablation.py:order"
 
 The argument after the path (`configs/real_cpu_ablation.py:LEVER`) picks the lever:
 
