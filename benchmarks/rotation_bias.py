@@ -50,10 +50,8 @@ def label_mean(index_file):
     return euler_deg(relative_targets(rotations)).mean(0)
 
 
-def bias_rows(config, workdir, stage, split):
+def bias_rows(config, workdir, model, variables, split):
     """`[{source, axis, ...}]` for every source of `split`."""
-    model = model_lib.build_model(run_dir.model_config_from(config))
-    variables = checkpointing.load_variables(run_dir.model_dir(workdir, stage))
     predict = jax.jit(lambda v, x: model.apply(v, x, train=False, use_averaging=False))
     train_means = {name: label_mean(run_dir.sets_file(workdir, "train", name))
                    for name, _ in sources.data_sources(config, workdir, "train")}
@@ -75,13 +73,10 @@ def bias_rows(config, workdir, stage, split):
     return rows
 
 
-def order_medians(config, workdir, stage, split):
+def order_medians(config, workdir, model, variables, stage, split):
     """`{source: {"index": median, "reversed": median}}` of the stage's evaluation row."""
-    model_config = run_dir.model_config_from(config)
-    model = model_lib.build_model(model_config)
-    variables = checkpointing.load_variables(run_dir.model_dir(workdir, stage))
     kind = training.STAGE_EVAL_KIND[stage]
-    method = {kind: training.eval_methods(model_config)[kind]}
+    method = {kind: training.eval_methods(run_dir.model_config_from(config))[kind]}
     predictor = engine.Predictor(model)
     medians = {}
     for name, _ in sources.data_sources(config, workdir, split):
@@ -104,7 +99,9 @@ def main():
     args = parser.parse_args()
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
     config = checkpointing.read_config(args.workdir)
-    rows = bias_rows(config, args.workdir, args.stage, args.split)
+    model = model_lib.build_model(run_dir.model_config_from(config))
+    variables = checkpointing.load_variables(run_dir.model_dir(args.workdir, args.stage))
+    rows = bias_rows(config, args.workdir, model, variables, args.split)
     train_keys = [k for k in rows[0] if k.startswith("train_mean_")]
     header = ["source", "axis", "pairs", "mean_error", "slope", "median_abs_error",
               "mean_true", *train_keys]
@@ -114,7 +111,7 @@ def main():
     for row in rows:
         print("| " + " | ".join(f"{row[k]:.2f}" if isinstance(row[k], float) else str(row[k])
                                 for k in header) + " |")
-    medians = order_medians(config, args.workdir, args.stage, args.split)
+    medians = order_medians(config, args.workdir, model, variables, args.stage, args.split)
     print(f"\nmedian error ({training.STAGE_EVAL_KIND[args.stage]} row), degrees")
     print("| source | index order | reversed |\n|---|---|---|")
     for name, m in medians.items():

@@ -59,8 +59,7 @@ def get_config(lever="base"):
             (real_cpu.HOLOLENS, tuple(train.hololens.frame_range))))
     if "wide" in levers:
         for name in ("sevenscenes", "hololens"):
-            train[name].update(sampling="angle", angle_range=(5.0, 30.0),
-                               overlap_range=(0.2, 0.8))
+            train[name].update(real_cpu.WIDE)
     if "ema" in levers:
         config.pretrain.ema_decay = 0.99
     if "order" in levers:

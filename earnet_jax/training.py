@@ -535,6 +535,11 @@ def record_model_settings(config):
     config.model.weighting, config.model.robust = E2E_WEIGHTINGS[config.e2e.weighting]
 
 
+def image_orders(with_reversed):
+    """The `reverse` flags an evaluation runs: index order, and reversed if asked."""
+    return (False, True) if with_reversed else (False,)
+
+
 def train_and_evaluate(config, workdir):
     """Runs (or resumes) every stage of `config.stages` in `workdir`, then prints and writes
     (`run_dir.summary_file(workdir)`, `{test source: {row: summary}}`) one test table per test
@@ -575,7 +580,7 @@ def train_and_evaluate(config, workdir):
         return accumulators[kind].summary()
 
     val_names = [name for name, _ in sources.data_sources(config, workdir, "val")]
-    val_orders = (False, True) if config.data.val_reversed else (False,)
+    val_orders = image_orders(config.data.val_reversed)
 
     def validate(kind, variables):
         """`{source: summary}`, and `{source reversed: summary}` with `data.val_reversed`."""
@@ -623,7 +628,7 @@ def train_and_evaluate(config, workdir):
         models.append((row, "model", trained[E2E]))
     for stage, last in last_steps.items():  # what validation selection changed
         models.append((LAST_STEP_ROWS[stage], STAGE_EVAL_KIND[stage], last))
-    orders = (False, True) if config.final_eval_reversed else (False,)
+    orders = image_orders(config.final_eval_reversed)
     test_tables = {}
     for name, source in sources.data_sources(config, workdir, "test"):
         rows = [("identity", run_eval("identity", None, name))]
@@ -643,8 +648,8 @@ def train_and_evaluate(config, workdir):
     if val_names:
         selections = [(stage, model_selection.Selection(workdir, stage)) for stage in stages]
         reports = [(stage, sel.report()) for stage, sel in selections if sel.history]
-        orders = ", in index and reversed order" if config.data.val_reversed else ""
-        _log(f"\nmodel selection on validation ({', '.join(val_names)}{orders}; criterion: "
+        order_text = ", in index and reversed order" if config.data.val_reversed else ""
+        _log(f"\nmodel selection on validation ({', '.join(val_names)}{order_text}; criterion: "
              f"mean of the median errors):\n" + tables.markdown_table(
                  reports, ("selected_step", "selected_value", "last_step", "last_value")))
     writer.close()
