@@ -57,6 +57,7 @@ def get_config():
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)
             confidence_scale=1000.0,
             circular_decoding=False,
+            decoding_window=0,  # bins each side of the peak decoded; 0: all (paper)
             num_iterations=3,  # CAO iterations T
             weighting="confidence",  # CARA edge weights; e2e.weighting sets it for training
             robust=ml_collections.FieldReference(None, field_type=str),

@@ -138,18 +138,38 @@ def bin_centers(num_bins=360):
     return -math.pi + (jnp.arange(num_bins) + 0.5) * (2 * math.pi / num_bins)
 
 
+def wrap_angle(angle):
+    """Angles `[...]` wrapped into [-pi, pi)."""
+    return jnp.mod(angle + math.pi, 2 * math.pi) - math.pi
+
+
 def angle_to_bin(angle, num_bins=360):
     """Index of the bin holding each angle (wrapped into [-pi, pi)). `[...] -> [...] int32`."""
-    frac = jnp.mod(angle + math.pi, 2 * math.pi) / (2 * math.pi)
+    frac = (wrap_angle(angle) + math.pi) / (2 * math.pi)
     return jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
 
 
-def expected_angle(logits, circular=False):
+def expected_angle(logits, circular=False, window=0):
     """Decodes bin logits `[..., B]` to angles `[...]` (paper Eq. 2).
 
-    `circular=False` is the paper's expectation over bin centres; `circular=True`
-    takes atan2 of the expected sine and cosine, which has no wrap-around bias.
+    `window=0`, `circular=False` is the paper's expectation over all bin centres;
+    `circular=True` takes atan2 of the expected sine and cosine, which has no
+    wrap-around bias. Both pull an angle toward 0 by the probability mass spread over
+    far bins (a flat tail of mass `t` shrinks the angle by a factor `1 - t`).
+    `window=w > 0` takes the expectation over the `2w + 1` bins around the most
+    likely one only (softmax renormalised there, offsets measured from it, so the
+    window may wrap around +-pi), which that tail cannot bias; the result is wrapped
+    into [-pi, pi).
     """
+    if window:
+        num_bins = logits.shape[-1]
+        peak = jnp.argmax(logits, -1)[..., None]  # [..., 1]
+        offsets = jnp.arange(-window, window + 1)  # [2w + 1]
+        local = jnp.take_along_axis(logits, (peak + offsets) % num_bins, -1)
+        probs = jax.nn.softmax(local, -1)
+        width = 2 * math.pi / num_bins
+        peak_angle = bin_centers(num_bins)[peak[..., 0]].astype(probs.dtype)
+        return wrap_angle(peak_angle + width * (probs @ offsets.astype(probs.dtype)))
     probs = jax.nn.softmax(logits, -1)
     centers = bin_centers(logits.shape[-1]).astype(probs.dtype)
     if circular:

@@ -90,6 +90,32 @@ def test_bins_centred_on_zero_and_decoding():
     assert abs(abs(float(geometry.expected_angle(wrap, circular=True))) - math.pi) < 1e-3
 
 
+@pytest.mark.parametrize("peak", [100, 359])  # 359: the window wraps around +-pi
+def test_windowed_decoding_ignores_the_tail_that_shrinks_the_expectation(peak):
+    """Probabilities 0.6 / 0.2 on bins `peak` / `peak + 1` and a flat tail of 0.2:
+    the window's closed form is about `c_peak + 0.25 w`; the paper's full expectation is
+    about `0.6 c_peak + 0.2 c_peak+1`, pulled toward 0 by the tail."""
+    num_bins, width = 360, 2 * math.pi / 360
+    centers = np.asarray(geometry.bin_centers(num_bins), np.float64)
+    probs = np.full(num_bins, 0.2 / (num_bins - 2))
+    probs[peak], probs[(peak + 1) % num_bins] = 0.6, 0.2
+    logits = jnp.log(jnp.asarray(probs, jnp.float32))
+    # Window of 1: bins peak-1 .. peak+1, tail mass 0.2 / 358 on the first.
+    tail = 0.2 / (num_bins - 2)
+    shift = (0.2 - tail) / (0.8 + tail)
+    expected = np.mod(centers[peak] + shift * width + math.pi, 2 * math.pi) - math.pi
+    assert float(geometry.expected_angle(logits, window=1)) == pytest.approx(expected, abs=1e-5)
+    if peak == 100:  # away from the wrap the plain expectation shrinks by the tail
+        # The tail covers every centre but those two, whose sum is 0 over all bins.
+        full = (0.6 - tail) * centers[peak] + (0.2 - tail) * centers[peak + 1]
+        assert float(geometry.expected_angle(logits)) == pytest.approx(full, abs=1e-4)
+        assert abs(full) < 0.85 * abs(expected)
+    # Sharp logits decode to the bin centre with any window.
+    one_hot = 50.0 * jax.nn.one_hot(peak, num_bins)
+    assert float(geometry.expected_angle(one_hot, window=4)) == pytest.approx(
+        centers[peak], abs=1e-5)
+
+
 def test_projection_matches_scipy_nearest_rotation():
     rng = np.random.default_rng(4)
     r = Rotation.random(20, random_state=5).as_matrix()

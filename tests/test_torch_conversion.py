@@ -13,7 +13,7 @@ from absl.testing import flagsaver
 
 torch = pytest.importorskip("torch")
 
-from earnet_jax import run_dir  # noqa: E402
+from earnet_jax import geometry, run_dir  # noqa: E402
 from earnet_jax.averaging import dense as averaging  # noqa: E402
 from earnet_jax.cpu import winograd  # noqa: E402
 from earnet_jax.models import earnet as model_lib  # noqa: E402
@@ -84,6 +84,21 @@ def test_torch_module_reproduces_jax_outputs(converted):
     torch_rot = averaging.cara(jnp.asarray(rel.numpy()), jnp.asarray(conf.numpy()),
                                num_iterations=cfg.num_iterations).rotations
     np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
+
+
+@pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])
+def test_torch_decoding_matches_jax(circular, window):
+    """Bin logits -> angles: the torch module's decoding against `geometry.expected_angle`,
+    with peaks near +-pi so that the window wraps."""
+    logits = np.random.default_rng(2).normal(size=(40, 3, 60)).astype(np.float32)
+    logits[:20, :, 58] += 4.0
+    module = torch_model.TorchEARNet(4, num_bins=60, widths=WIDTHS, pfa_width=8,
+                                     rotation_hidden=8, confidence_hidden=(8,),
+                                     circular_decoding=circular, decoding_window=window)
+    with torch.no_grad():
+        angles = module._decode(torch.from_numpy(logits)).numpy()
+    np.testing.assert_allclose(angles, geometry.expected_angle(jnp.asarray(logits), circular,
+                                                               window), atol=1e-5)
 
 
 def test_torch_module_reproduces_jax_outputs_at_paper_widths(monkeypatch):

@@ -73,6 +73,9 @@ def default_model_config():
             confidence_init="zero",
             confidence_scale=1000.0,
             circular_decoding=False,
+            # Bins each side of the most likely one that the decoded angle averages
+            # over (`geometry.expected_angle`); 0: all bins, the paper's Eq. 2.
+            decoding_window=0,
             num_iterations=3,
             # CARA's edge weights (averaging_options.CaraOptions): "confidence" (EAR-Net),
             # or "uniform" with an optional robust IRLS loss (l2 | cauchy | gm, scale
@@ -222,6 +225,7 @@ class PairHead(nn.Module):
     confidence_init: str = "zero"
     confidence_scale: float = 1000.0
     circular_decoding: bool = False
+    decoding_window: int = 0
     layers: str = "flax"
     dtype: Any = jnp.float32
 
@@ -237,7 +241,8 @@ class PairHead(nn.Module):
         r = nn.relu(dense(self.rotation_hidden, name="rotation_fc1")(x))
         logits = dense(3 * self.num_bins, name="rotation_fc2")(r)
         logits = logits.astype(jnp.float32).reshape(-1, 3, self.num_bins)
-        angles = geometry.expected_angle(logits, circular=self.circular_decoding)  # [M, 3]
+        angles = geometry.expected_angle(logits, self.circular_decoding,
+                                        self.decoding_window)  # [M, 3]
         rel = geometry.euler_to_matrix(angles)
 
         c = x
@@ -274,6 +279,7 @@ class EARNet(nn.Module):
     confidence_init: str = "zero"
     confidence_scale: float = 1000.0
     circular_decoding: bool = False
+    decoding_window: int = 0
     num_iterations: int = 3
     weighting: str = "confidence"
     robust: str | None = None
@@ -298,6 +304,7 @@ class EARNet(nn.Module):
             confidence_init=self.confidence_init,
             confidence_scale=self.confidence_scale,
             circular_decoding=self.circular_decoding,
+            decoding_window=self.decoding_window,
             layers=self.layers,
             dtype=self.dtype,
         )

@@ -168,10 +168,12 @@ class TorchEARNet(nn.Module):
 
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
-                 confidence_scale=1000.0, circular_decoding=False, encoder="resnet18"):
+                 confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
+                 encoder="resnet18"):
         super().__init__()
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
+        self.decoding_window = decoding_window
         self.logit_scale = 1.0 / confidence_scale if confidence_init == "scaled" else 1.0
         self.encoder_name = encoder
         if encoder == "resnet18":
@@ -206,17 +208,27 @@ class TorchEARNet(nn.Module):
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) / math.sqrt(c)
         x = self.pfa(q).mean((2, 3))
         logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
-        probs = torch.softmax(logits, -1)
-        if self.circular_decoding:
-            angles = torch.atan2(probs @ torch.sin(self.bin_centers),
-                                 probs @ torch.cos(self.bin_centers))
-        else:
-            angles = probs @ self.bin_centers
+        angles = self._decode(logits)
         c = x
         for name in self.confidence[:-1]:
             c = F.relu(getattr(self, name)(c))
         c_logits = getattr(self, self.confidence[-1])(c)[:, 0] * self.logit_scale
         return logits, _euler_to_matrix(angles), torch.sigmoid(c_logits)
+
+    def _decode(self, logits):
+        """Bin logits `[M, 3, B]` -> angles `[M, 3]` (`geometry.expected_angle`)."""
+        if self.decoding_window:
+            offsets = torch.arange(-self.decoding_window, self.decoding_window + 1)
+            peak = logits.argmax(-1, keepdim=True)
+            local = logits.gather(-1, (peak + offsets) % self.num_bins)
+            shift = torch.softmax(local, -1) @ offsets.to(logits.dtype)
+            angle = self.bin_centers[peak[..., 0]] + shift * (2 * math.pi / self.num_bins)
+            return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+        probs = torch.softmax(logits, -1)
+        if self.circular_decoding:
+            return torch.atan2(probs @ torch.sin(self.bin_centers),
+                               probs @ torch.cos(self.bin_centers))
+        return probs @ self.bin_centers
 
     def forward(self, images):
         """Image sets `[B, N, 3, H, W]` (RGB in [0, 255]) -> (euler_logits `[B, P, 3, bins]`,
@@ -239,7 +251,7 @@ def build_torch_model(model_config, feature_positions):
         pfa_width=cfg.pfa_width, rotation_hidden=cfg.rotation_hidden,
         confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
-        encoder=cfg.encoder)
+        decoding_window=cfg.decoding_window, encoder=cfg.encoder)
 
 
 def feature_positions(variables):
