@@ -14,12 +14,15 @@ split's mean differs from it. A second table gives each source's median absolute
 (the stage's training evaluation row: uniform averaging after pretraining, the
 model's own CARA end to end) with the sets in index order and with their images
 reversed, and the mean of all those medians (`data.val_reversed`'s criterion on the
-validation split). `--decoding-window W` decodes the same variables with
-`model.decoding_window = W` instead of the run's setting (pretraining does not
-depend on it: its loss reads the logits). Prints both tables and writes JSON (`--json`).
+validation split). `--model KEY=VALUE` (repeatable) runs the same variables with a
+model setting changed, for the settings that change no variable's shape, e.g.
+`--model decoding_window=3 --model symmetric_pairs=True` (pretraining's loss reads
+the logits only, so it is the same for any decoding). Prints both tables and writes
+JSON (`--json`).
 """
 
 import argparse
+import ast
 import json
 import pathlib
 import sys
@@ -97,24 +100,27 @@ def main():
     parser.add_argument("--workdir", required=True, type=pathlib.Path)
     parser.add_argument("--stage", default="pretrain")
     parser.add_argument("--split", default="val", choices=("val", "test", "train"))
-    parser.add_argument("--decoding-window", type=int, default=None,
-                        help="bins each side of the peak (model.decoding_window); "
-                             "default: the run's")
+    parser.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                        help="model setting to change (Python literal), e.g. "
+                             "decoding_window=3")
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
     config = checkpointing.read_config(args.workdir)
     model_config = run_dir.model_config_from(config)
-    if args.decoding_window is not None:
-        model_config.decoding_window = args.decoding_window
+    for setting in args.model:
+        key, value = setting.split("=", 1)
+        if key not in model_config:
+            raise SystemExit(f"--model {setting}: no model setting {key!r}")
+        model_config[key] = ast.literal_eval(value)
     model = model_lib.build_model(model_config)
     variables = checkpointing.load_variables(run_dir.model_dir(args.workdir, args.stage))
     rows = bias_rows(config, args.workdir, model, variables, args.split)
     train_keys = [k for k in rows[0] if k.startswith("train_mean_")]
     header = ["source", "axis", "pairs", "mean_error", "slope", "median_abs_error",
               "mean_true", *train_keys]
-    print(f"{args.workdir} ({args.stage}, {args.split} split, decoding window "
-          f"{model_config.decoding_window}), degrees")
+    changed = ", ".join(args.model) or "the run's model settings"
+    print(f"{args.workdir} ({args.stage}, {args.split} split, {changed}), degrees")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for row in rows:
@@ -129,7 +135,7 @@ def main():
     print(f"mean of the medians (both orders): {mean:.3f}")
     if args.json:
         args.json.write_text(json.dumps(dict(
-            decoding_window=model_config.decoding_window, bias=rows, order_medians=medians,
+            model_settings=args.model, bias=rows, order_medians=medians,
             mean_of_medians=float(mean)), indent=1))
 
 

@@ -10,6 +10,7 @@ from earnet_jax import geometry, run_dir
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.data import prepare
 from earnet_jax.models import earnet as model_lib
+from earnet_jax.view_pairs import pair_indices
 
 N, SIZE = 3, 32
 
@@ -213,3 +214,39 @@ def test_predict_scene_callable_needs_num_images(tiny):
     cfg, variables, _ = tiny
     with pytest.raises(ValueError, match="num_images"):
         earnet_jax.predict_scene(variables, cfg, lambda index: None, np.zeros((1, 2)))
+
+
+def _nearest_rotation(m):
+    """numpy SVD projection onto SO(3), `[..., 3, 3]`."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.ones(m.shape[:-1])
+    d[..., 2] = np.sign(np.linalg.det(u @ vt))
+    return (u * d[..., None, :]) @ vt
+
+
+def test_symmetric_pairs_average_both_directions_and_ignore_image_order(tiny):
+    """Reference: the plain model on the set and on the reversed set, whose pair (a, b)
+    reads the original pair (N-1-b, N-1-a) backwards, combined by an SVD projection."""
+    cfg, variables, images = tiny
+    plain = model_lib.build_model(cfg)
+    cfg = cfg.copy_and_resolve_references()
+    cfg.symmetric_pairs = True
+    symmetric = model_lib.build_model(cfg)
+    apply = jax.jit(lambda net, x: net.apply(variables, x, train=False), static_argnums=0)
+    forward, backward = apply(plain, images), apply(plain, images[:, ::-1])
+    pairs = list(zip(*(k.tolist() for k in pair_indices(N)), strict=True))
+    mirror = np.array([pairs.index((N - 1 - b, N - 1 - a)) for a, b in pairs])
+    rel_back = np.swapaxes(np.asarray(backward.relative_rotations)[:, mirror], -1, -2)
+    expected = _nearest_rotation(np.asarray(forward.relative_rotations, np.float64) + rel_back)
+    expected_conf = 0.5 * (np.asarray(forward.confidences)
+                           + np.asarray(backward.confidences)[:, mirror])
+    out = apply(symmetric, images)
+    np.testing.assert_allclose(out.relative_rotations, expected, atol=1e-5)
+    np.testing.assert_allclose(out.confidences, expected_conf, atol=1e-6)
+    np.testing.assert_array_equal(out.euler_logits, forward.euler_logits)
+    assert np.abs(np.asarray(forward.relative_rotations) - expected).max() > 1e-3
+    # The reversed set gets the same pair estimates, transposed.
+    out_reversed = apply(symmetric, images[:, ::-1])
+    np.testing.assert_allclose(
+        np.swapaxes(np.asarray(out_reversed.relative_rotations)[:, mirror], -1, -2),
+        out.relative_rotations, atol=1e-5)

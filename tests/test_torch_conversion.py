@@ -86,6 +86,23 @@ def test_torch_module_reproduces_jax_outputs(converted):
     np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
 
 
+def test_torch_symmetric_pairs_match_jax(converted):
+    cfg, variables, module = converted
+    cfg = cfg.copy_and_resolve_references()
+    cfg.symmetric_pairs = True
+    images = _images(3, (2, N, SIZE, SIZE, 3))
+    net = model_lib.build_model(cfg)
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
+    module.symmetric_pairs = True
+    try:
+        with torch.no_grad():
+            _, rel, conf = module(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
+    finally:
+        module.symmetric_pairs = False
+    np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
+    np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
+
+
 @pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])
 def test_torch_decoding_matches_jax(circular, window):
     """Bin logits -> angles: the torch module's decoding against `geometry.expected_angle`,

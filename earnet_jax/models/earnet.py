@@ -76,6 +76,8 @@ def default_model_config():
             # Bins each side of the most likely one that the decoded angle averages
             # over (`geometry.expected_angle`); 0: all bins, the paper's Eq. 2.
             decoding_window=0,
+            # Decode each pair in both directions and average (EARNet.decode_pairs).
+            symmetric_pairs=False,
             num_iterations=3,
             # CARA's edge weights (averaging_options.CaraOptions): "confidence" (EAR-Net),
             # or "uniform" with an optional robust IRLS loss (l2 | cauchy | gm, scale
@@ -280,6 +282,7 @@ class EARNet(nn.Module):
     confidence_scale: float = 1000.0
     circular_decoding: bool = False
     decoding_window: int = 0
+    symmetric_pairs: bool = False
     num_iterations: int = 3
     weighting: str = "confidence"
     robust: str | None = None
@@ -321,8 +324,21 @@ class EARNet(nn.Module):
 
     def decode_pairs(self, f_i, f_j, train=False):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
-        relative_rotations `[M, 3, 3]`, confidences `[M]`)."""
-        return self.pair_head(f_i, f_j, train)
+        relative_rotations `[M, 3, 3]`, confidences `[M]`).
+
+        `symmetric_pairs`: the head also reads every pair as (j, i), and the pair's
+        rotation is the nearest rotation to `R_ij + R_ji^T`, its confidence the mean
+        of both: then a set's estimates do not depend on the order of its images
+        (`benchmarks/rotation_bias.py` measures what the order changes without it).
+        The logits stay those of (i, j). Doubles the pair head's work.
+        """
+        if not self.symmetric_pairs:
+            return self.pair_head(f_i, f_j, train)
+        m = f_i.shape[0]
+        logits, rel, conf = self.pair_head(jnp.concatenate([f_i, f_j]),
+                                           jnp.concatenate([f_j, f_i]), train)
+        rel = geometry.project_to_so3(rel[:m] + jnp.swapaxes(rel[m:], -1, -2))
+        return logits[:m], rel, 0.5 * (conf[:m] + conf[m:])
 
     def __call__(self, images, train, use_averaging=True):
         """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.

@@ -146,6 +146,14 @@ def _normalize(module, images):
     return (images.float() / module.pixel_divisor - module.pixel_mean) / module.pixel_std
 
 
+def _project_to_so3(m):
+    """Nearest rotations `[..., 3, 3]` in Frobenius norm (as geometry.project_to_so3)."""
+    u, _, vh = torch.linalg.svd(m)
+    d = torch.ones_like(m[..., 0])
+    d[..., 2] = torch.sign(torch.linalg.det(u @ vh))
+    return (u * d[..., None, :]) @ vh
+
+
 def _euler_to_matrix(angles):
     """`(yaw, pitch, roll)` `[..., 3]` -> `Rz Ry Rx` `[..., 3, 3]` (as geometry.euler_to_matrix)."""
     cy, cp, cr = (torch.cos(angles[..., i]) for i in range(3))
@@ -169,11 +177,12 @@ class TorchEARNet(nn.Module):
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
-                 encoder="resnet18"):
+                 symmetric_pairs=False, encoder="resnet18"):
         super().__init__()
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
+        self.symmetric_pairs = symmetric_pairs
         self.logit_scale = 1.0 / confidence_scale if confidence_init == "scaled" else 1.0
         self.encoder_name = encoder
         if encoder == "resnet18":
@@ -202,7 +211,17 @@ class TorchEARNet(nn.Module):
 
     def decode_pairs(self, f_i, f_j):
         """Feature pairs `[M, C, h, w]` x 2 -> (euler_logits `[M, 3, B]`,
-        relative_rotations `[M, 3, 3]`, confidences `[M]`)."""
+        relative_rotations `[M, 3, 3]`, confidences `[M]`); `symmetric_pairs` as
+        `EARNet.decode_pairs`."""
+        if not self.symmetric_pairs:
+            return self._decode_directed(f_i, f_j)
+        m = f_i.shape[0]
+        logits, rel, conf = self._decode_directed(torch.cat([f_i, f_j]), torch.cat([f_j, f_i]))
+        rel = _project_to_so3(rel[:m] + rel[m:].transpose(-1, -2))
+        return logits[:m], rel, 0.5 * (conf[:m] + conf[m:])
+
+    def _decode_directed(self, f_i, f_j):
+        """The head on pairs (i, j) as given (`decode_pairs` without symmetrisation)."""
         m, c, h, w = f_j.shape
         # Correlation / sqrt(C), channels = positions (h2, w2) of the second image.
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) / math.sqrt(c)
@@ -251,7 +270,8 @@ def build_torch_model(model_config, feature_positions):
         pfa_width=cfg.pfa_width, rotation_hidden=cfg.rotation_hidden,
         confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
-        decoding_window=cfg.decoding_window, encoder=cfg.encoder)
+        decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
+        encoder=cfg.encoder)
 
 
 def feature_positions(variables):
