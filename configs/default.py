@@ -58,7 +58,7 @@ def get_config():
             confidence_scale=1000.0,
             circular_decoding=False,
             decoding_window=0,  # bins each side of the peak decoded; 0: all (paper)
-            symmetric_pairs=False,  # decode (i, j) and (j, i), average: order-free sets
+            symmetric_pairs=False,  # inference: decode (i, j) and (j, i), average
             num_iterations=3,  # CAO iterations T
             weighting="confidence",  # CARA edge weights; e2e.weighting sets it for training
             robust=ml_collections.FieldReference(None, field_type=str),

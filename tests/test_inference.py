@@ -225,8 +225,9 @@ def _nearest_rotation(m):
 
 
 def test_symmetric_pairs_average_both_directions_and_ignore_image_order(tiny):
-    """Reference: the plain model on the set and on the reversed set, whose pair (a, b)
-    reads the original pair (N-1-b, N-1-a) backwards, combined by an SVD projection."""
+    """Reference (inference): the plain model on the set and on the reversed set, whose
+    pair (a, b) reads the original pair (N-1-b, N-1-a) backwards, combined by an SVD
+    projection."""
     cfg, variables, images = tiny
     plain = model_lib.build_model(cfg)
     cfg = cfg.copy_and_resolve_references()
@@ -245,6 +246,10 @@ def test_symmetric_pairs_average_both_directions_and_ignore_image_order(tiny):
     np.testing.assert_allclose(out.confidences, expected_conf, atol=1e-6)
     np.testing.assert_array_equal(out.euler_logits, forward.euler_logits)
     assert np.abs(np.asarray(forward.relative_rotations) - expected).max() > 1e-3
+    # Training steps read each pair once: the option changes nothing there.
+    train = jax.jit(lambda net, x: net.apply(variables, x, train=True, mutable=["batch_stats"]),
+                    static_argnums=0)
+    jax.tree.map(np.testing.assert_array_equal, train(symmetric, images), train(plain, images))
     # The reversed set gets the same pair estimates, transposed.
     out_reversed = apply(symmetric, images[:, ::-1])
     np.testing.assert_allclose(

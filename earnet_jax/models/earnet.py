@@ -76,7 +76,8 @@ def default_model_config():
             # Bins each side of the most likely one that the decoded angle averages
             # over (`geometry.expected_angle`); 0: all bins, the paper's Eq. 2.
             decoding_window=0,
-            # Decode each pair in both directions and average (EARNet.decode_pairs).
+            # At inference, decode each pair in both directions and average
+            # (EARNet.decode_pairs).
             symmetric_pairs=False,
             num_iterations=3,
             # CARA's edge weights (averaging_options.CaraOptions): "confidence" (EAR-Net),
@@ -326,13 +327,16 @@ class EARNet(nn.Module):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
         relative_rotations `[M, 3, 3]`, confidences `[M]`).
 
-        `symmetric_pairs`: the head also reads every pair as (j, i), and the pair's
-        rotation is the nearest rotation to `R_ij + R_ji^T`, its confidence the mean
-        of both: then a set's estimates do not depend on the order of its images
-        (`benchmarks/rotation_bias.py` measures what the order changes without it).
-        The logits stay those of (i, j). Doubles the pair head's work.
+        `symmetric_pairs` (at inference, `train=False`): the head also reads every pair
+        as (j, i), and the pair's rotation is the nearest rotation to `R_ij + R_ji^T`,
+        its confidence the mean of both: then a set's estimates do not depend on the
+        order of its images (`benchmarks/rotation_bias.py` measures what the order
+        changes without it). The logits stay those of (i, j); the pair head's work
+        doubles. Training reads each pair once, as the pipeline orders it
+        (`data.random_image_order` gives both orders), so the option changes no
+        training step before the first evaluation.
         """
-        if not self.symmetric_pairs:
+        if not self.symmetric_pairs or train:
             return self.pair_head(f_i, f_j, train)
         m = f_i.shape[0]
         logits, rel, conf = self.pair_head(jnp.concatenate([f_i, f_j]),
