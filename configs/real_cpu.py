@@ -19,7 +19,9 @@ order a walk's turning direction is a prior the model learns (`benchmarks/rotati
 shows it). Validation scores each set in index and in reversed order
 (`data.val_reversed`), so that selection does not reward that prior. The real sources'
 training sets are sampled by pairwise angle (5-30 deg, overlap >= 0.2: wider baselines,
-and 400 sets of 7-Scenes instead of 126).
+and 400 sets of 7-Scenes instead of 126). At inference the model decodes every pair in
+both directions and averages them (`model.symmetric_pairs`), so that a set's estimates
+do not depend on its order at all; training steps are unchanged by it.
 
 Images keep their aspect ratio (scaled and centre-cropped to 120x160, so the
 PFA correlates 8x10 feature maps); the ImageNet features of the stem and
@@ -43,7 +45,7 @@ def get_config():
     config = default.get_config()
     config.model.update(encoder="efficientnet_lite0", frozen_blocks=6, pfa_width=128,
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
-                        confidence_init="zero")
+                        confidence_init="zero", symmetric_pairs=True)
     config.init_encoder = "imagenet"
     config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
                        random_image_order=True, val_reversed=True)
