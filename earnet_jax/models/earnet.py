@@ -333,8 +333,8 @@ class EARNet(nn.Module):
         order of its images (`benchmarks/rotation_bias.py` measures what the order
         changes without it). The logits stay those of (i, j); the pair head's work
         doubles. Training reads each pair once, as the pipeline orders it
-        (`data.random_image_order` gives both orders), so the option changes no
-        training step before the first evaluation.
+        (`data.random_image_order` gives both orders): the option changes no training
+        step, only what validation (and so model selection) and the predictor see.
         """
         if not self.symmetric_pairs or train:
             return self.pair_head(f_i, f_j, train)
