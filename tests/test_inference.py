@@ -216,18 +216,10 @@ def test_predict_scene_callable_needs_num_images(tiny):
         earnet_jax.predict_scene(variables, cfg, lambda index: None, np.zeros((1, 2)))
 
 
-def _nearest_rotation(m):
-    """numpy SVD projection onto SO(3), `[..., 3, 3]`."""
-    u, _, vt = np.linalg.svd(m)
-    d = np.ones(m.shape[:-1])
-    d[..., 2] = np.sign(np.linalg.det(u @ vt))
-    return (u * d[..., None, :]) @ vt
-
-
 def test_symmetric_pairs_average_both_directions_and_ignore_image_order(tiny):
     """Reference (inference): the plain model on the set and on the reversed set, whose
-    pair (a, b) reads the original pair (N-1-b, N-1-a) backwards, combined by an SVD
-    projection."""
+    pair (a, b) reads the original pair (N-1-b, N-1-a) backwards, combined by the SVD
+    projection (`geometry.project_to_so3`, checked against numpy in test_geometry.py)."""
     cfg, variables, images = tiny
     plain = model_lib.build_model(cfg)
     cfg = cfg.copy_and_resolve_references()
@@ -238,7 +230,7 @@ def test_symmetric_pairs_average_both_directions_and_ignore_image_order(tiny):
     pairs = list(zip(*(k.tolist() for k in pair_indices(N)), strict=True))
     mirror = np.array([pairs.index((N - 1 - b, N - 1 - a)) for a, b in pairs])
     rel_back = np.swapaxes(np.asarray(backward.relative_rotations)[:, mirror], -1, -2)
-    expected = _nearest_rotation(np.asarray(forward.relative_rotations, np.float64) + rel_back)
+    expected = np.asarray(geometry.project_to_so3(forward.relative_rotations + rel_back))
     expected_conf = 0.5 * (np.asarray(forward.confidences)
                            + np.asarray(backward.confidences)[:, mirror])
     out = apply(symmetric, images)

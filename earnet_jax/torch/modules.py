@@ -237,7 +237,8 @@ class TorchEARNet(nn.Module):
     def _decode(self, logits):
         """Bin logits `[M, 3, B]` -> angles `[M, 3]` (`geometry.expected_angle`)."""
         if self.decoding_window:
-            offsets = torch.arange(-self.decoding_window, self.decoding_window + 1)
+            offsets = torch.arange(-self.decoding_window, self.decoding_window + 1,
+                                   device=logits.device)
             peak = logits.argmax(-1, keepdim=True)
             local = logits.gather(-1, (peak + offsets) % self.num_bins)
             shift = torch.softmax(local, -1) @ offsets.to(logits.dtype)
