@@ -136,6 +136,30 @@ def test_pieces_match_full_model(tiny):
     np.testing.assert_allclose(conf, out.confidences[0], atol=1e-6)
 
 
+@pytest.mark.parametrize("kind", ["dot", "cosine"])
+def test_correlation_volume_matches_a_loop_over_positions(kind):
+    """Each entry against numpy: dot product / sqrt(C), or the cosine of the angle between
+    the two feature vectors; a zero vector correlates as 0 and has finite gradients."""
+    rng = np.random.default_rng(0)
+    f_i, f_j = rng.normal(size=(2, 2, 3, 4, 5)).astype(np.float32)
+    f_i[1, 2, 3] = 0.0
+    q = np.asarray(model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j), kind))
+    assert q.shape == (2, 3, 4, 12)
+    for m, a, b, x, y in np.ndindex(2, 3, 4, 3, 4):
+        u, v = f_i[m, a, b].astype(np.float64), f_j[m, x, y].astype(np.float64)
+        if kind == "dot":
+            want = u @ v / np.sqrt(5)
+        else:
+            norm = np.linalg.norm(u) * np.linalg.norm(v)
+            want = u @ v / norm if norm > 0 else 0.0
+        np.testing.assert_allclose(q[m, a, b, 4 * x + y], want, atol=1e-5)
+    grad = jax.grad(lambda f: model_lib.correlation_volume(f, jnp.asarray(f_j), kind).sum())(
+        jnp.asarray(f_i))
+    assert np.isfinite(np.asarray(grad)).all()
+    with pytest.raises(ValueError, match="correlation must be one of"):
+        model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j), "l1")
+
+
 def test_gradients_reach_every_parameter(tiny):
     net, variables, images = tiny
     params = variables["params"]

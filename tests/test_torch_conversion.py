@@ -103,6 +103,24 @@ def test_torch_symmetric_pairs_match_jax(converted):
     np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
 
 
+def test_torch_cosine_correlation_matches_jax(converted):
+    cfg, variables, module = converted
+    cfg = cfg.copy_and_resolve_references()
+    cfg.correlation = "cosine"
+    images = _images(4, (2, N, SIZE, SIZE, 3))
+    net = model_lib.build_model(cfg)
+    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
+    module.correlation = "cosine"
+    try:
+        with torch.no_grad():
+            logits, rel, conf = module(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
+    finally:
+        module.correlation = "dot"
+    np.testing.assert_allclose(logits.numpy(), out.euler_logits, atol=1e-4)
+    np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
+    np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
+
+
 @pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])
 def test_torch_decoding_matches_jax(circular, window):
     """Bin logits -> angles: the torch module's decoding against `geometry.expected_angle`,

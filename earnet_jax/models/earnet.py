@@ -65,6 +65,9 @@ def default_model_config():
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
+            # The PFA's correlation: "dot" (the paper's, divided by sqrt(C)) or "cosine"
+            # (features L2-normalised at each position first; `correlation_volume`).
+            correlation="dot",
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -203,18 +206,37 @@ class ResNetEncoder(nn.Module):
         return x
 
 
-def correlation_volume(f_i, f_j):
+CORRELATIONS = ("dot", "cosine")
+# Added to the squared feature norm before the cosine correlation's rsqrt: a zero feature
+# vector correlates as 0 and its gradient stays finite.
+COSINE_EPSILON = 1e-6
+
+
+def correlation_volume(f_i, f_j, kind="dot"):
     """PFA 4D correlation, channels = positions of the second image.
 
     `[M, h, w, C]` x 2 -> `[M, h, w, h * w]` with
-    `Q[m, h1, w1, h2 * w + w2] = <F_i[m, h1, w1], F_j[m, h2, w2]> / sqrt(C)`.
+    `Q[m, h1, w1, h2 * w + w2] = <F_i[m, h1, w1], F_j[m, h2, w2]> / sqrt(C)` ("dot").
     The paper's sum over C channels grows like sqrt(C) (or C, since ReLU
     features are non-negative); dividing by sqrt(C) keeps the volume's scale
     independent of the encoder width, which stabilises training and keeps
     bfloat16 in range.
+
+    "cosine" correlates unit feature vectors (`Q` in [-1, 1]): the volume then says how
+    alike two positions are, not how strong their features are, so that contrast,
+    texture and lighting of a scene (what a model trained on few scenes memorises) move
+    it less. Compared on validation in docs/experiments.md (`model.correlation`).
     """
+    if kind == "cosine":
+        f_i, f_j = (f * jax.lax.rsqrt(jnp.sum(jnp.square(f), -1, keepdims=True)
+                                      + COSINE_EPSILON) for f in (f_i, f_j))
+        scale = 1.0
+    elif kind == "dot":
+        scale = 1.0 / math.sqrt(f_j.shape[-1])
+    else:
+        raise ValueError(f"correlation must be one of {CORRELATIONS}, got {kind!r}")
     m, h, w, c = f_j.shape
-    q = jnp.einsum("mabc,mxyc->mabxy", f_i, f_j) / math.sqrt(c)
+    q = jnp.einsum("mabc,mxyc->mabxy", f_i, f_j) * scale
     return q.reshape(m, h, w, h * w)
 
 
@@ -223,6 +245,7 @@ class PairHead(nn.Module):
 
     num_bins: int = 360
     pfa_width: int = 512
+    correlation: str = "dot"
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -236,7 +259,8 @@ class PairHead(nn.Module):
     def __call__(self, f_i, f_j, train):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, num_bins]`,
         relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
-        q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype))
+        q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
+                               self.correlation)
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
 
@@ -277,6 +301,7 @@ class EARNet(nn.Module):
     num_bins: int = 360
     widths: Sequence[int] = (64, 128, 256)
     pfa_width: int = 512
+    correlation: str = "dot"
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -303,6 +328,7 @@ class EARNet(nn.Module):
         self.pair_head = PairHead(
             num_bins=self.num_bins,
             pfa_width=self.pfa_width,
+            correlation=self.correlation,
             rotation_hidden=self.rotation_hidden,
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,

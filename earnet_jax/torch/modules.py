@@ -177,8 +177,12 @@ class TorchEARNet(nn.Module):
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
-                 symmetric_pairs=False, encoder="resnet18"):
+                 symmetric_pairs=False, encoder="resnet18", correlation="dot"):
         super().__init__()
+        if correlation not in model_lib.CORRELATIONS:
+            raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
+                             f"got {correlation!r}")
+        self.correlation = correlation
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
@@ -223,8 +227,14 @@ class TorchEARNet(nn.Module):
     def _decode_directed(self, f_i, f_j):
         """The head on pairs (i, j) as given (`decode_pairs` without symmetrisation)."""
         m, c, h, w = f_j.shape
-        # Correlation / sqrt(C), channels = positions (h2, w2) of the second image.
-        q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) / math.sqrt(c)
+        # `model.correlation_volume`: channels = positions (h2, w2) of the second image.
+        if self.correlation == "cosine":
+            f_i, f_j = (f * torch.rsqrt((f * f).sum(1, keepdim=True)
+                                        + model_lib.COSINE_EPSILON) for f in (f_i, f_j))
+            scale = 1.0
+        else:
+            scale = 1.0 / math.sqrt(c)
+        q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
         x = self.pfa(q).mean((2, 3))
         logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
         angles = self._decode(logits)
@@ -272,7 +282,7 @@ def build_torch_model(model_config, feature_positions):
         confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
-        encoder=cfg.encoder)
+        encoder=cfg.encoder, correlation=cfg.correlation)
 
 
 def feature_positions(variables):
