@@ -93,6 +93,9 @@ def get_config():
             # Training sets and pairs in random image order (labels follow) instead of
             # frame order, so that a walk's turning direction is no prior (pipeline).
             random_image_order=False,
+            # Share of training sets flipped left to right, labels mirrored to match
+            # (exact: earnet_jax.data.mirror).
+            mirror_probability=0.0,
             # Training images warped by their own random camera rotation, labels turned
             # with them (earnet_jax.data.rotation_augment): angles uniform in +-deg, a
             # `probability` share of the sets; zoomed in just enough that no border shows

@@ -5,8 +5,8 @@ The host only gathers uint8 sets and draws three numbers per set; jittering
 the pixels there in float32 was the pipeline's bottleneck. The factors come
 from the pipeline's per-element RNG, which follows a set's global position in
 the data stream, so a global batch is jittered the same way for any device or
-process count and after a resume. No geometric augmentation: flips would change
-the rotations.
+process count and after a resume. Geometric augmentations change the labels with
+the images: `rotation_augment` and `mirror`.
 """
 
 import jax.numpy as jnp

@@ -7,12 +7,13 @@
                        # rotations [B, N, 3, 3] float32 world-to-camera ground truth,
                        # outlier [B, N] bool (only for corrupted-set indices),
                        # jitter [B, 3] float32 colour-jitter factors (train, augment)
-                       # (train with rotation_augment: images warped, rotations dR R)
+                       # (train with rotation_augment: images warped, rotations dR R;
+                       # with mirror_probability: images flipped, rotations S R S)
     state = it.get_state()   # JSON-able; it.set_state(state) resumes exactly
 
 Order of operations: source -> (train: global shuffle + repeat) -> (several
 indexes: weighted mixture) -> per-example random map (pair choice, decode, jitter
-factors, rotation warp) -> shard `[process_index::process_count]` -> batch ->
+factors, rotation warp, mirror) -> shard `[process_index::process_count]` -> batch ->
 read-ahead threads -> optional worker processes. (The map is lazy: a process decodes
 only its own shard.)
 
@@ -46,6 +47,7 @@ import numpy as np
 
 from earnet_jax.data import augment as augment_lib
 from earnet_jax.data import intrinsics as intrinsics_lib
+from earnet_jax.data import mirror as mirror_lib
 from earnet_jax.data import rotation_augment as rotation_lib
 from earnet_jax.data.make_sets import load_index
 from earnet_jax.data.prepare import decode_image, image_hw, resize_image
@@ -134,13 +136,14 @@ class SetSource(grain.sources.RandomAccessDataSource):
 
 class _MakeExample(grain.transforms.RandomMap):
     def __init__(self, images_per_example, keep_outlier, augment, rotation_ranges=None,
-                 random_order=False, reverse=False):
+                 random_order=False, reverse=False, mirror_probability=0.0):
         self._k = images_per_example
         self._keep_outlier = keep_outlier
         self._augment = augment
         self._rotation_ranges = rotation_ranges
         self._random_order = random_order
         self._reverse = reverse
+        self._mirror_probability = mirror_probability
 
     def random_map(self, element, rng):
         n = len(element["rotations"])
@@ -164,6 +167,11 @@ class _MakeExample(grain.transforms.RandomMap):
             if rng.random() < self._rotation_ranges.probability:
                 element["images"], element["rotations"] = rotation_lib.augment_images(
                     element["images"], element["rotations"], k, self._rotation_ranges, rng)
+        # Drawn last (and only when on), so the draws above stay what they were without it.
+        if self._mirror_probability > 0 and rng.random() < self._mirror_probability:
+            element = dict(element)
+            element["images"], element["rotations"] = mirror_lib.mirror_set(
+                element["images"], element["rotations"])
         return element
 
 
@@ -172,7 +180,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                  read_threads: int = READ_AHEAD["read_threads"],
                  prefetch_batches: int = READ_AHEAD["prefetch_batches"], augment: bool = True,
                  keep_aspect_ratio: bool = False, rotation_augment=None,
-                 random_order: bool = False, reverse: bool = False):
+                 random_order: bool = False, reverse: bool = False,
+                 mirror_probability: float = 0.0):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
     index_files: one index path, or several for a training mixture.
@@ -196,6 +205,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         turned in the training frames is not learned as a prior.
     reverse: each example's images, with their labels, in reversed order: the same
         sets as a model would get them in the other order (validation, `val_reversed`).
+    mirror_probability: (train only) the share of examples flipped left to right, with
+        their labels mirrored (`earnet_jax.data.mirror`).
     """
     if isinstance(index_files, str | pathlib.Path):
         index_files = [index_files]
@@ -206,6 +217,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     if read_threads < 0 or prefetch_batches < 0:
         raise ValueError(f"read_threads and prefetch_batches must be >= 0, got "
                          f"{read_threads} and {prefetch_batches}")
+    if not 0.0 <= mirror_probability <= 1.0:
+        raise ValueError(f"mirror_probability must be in [0, 1], got {mirror_probability}")
     if len(index_files) > 1 and not train:
         raise ValueError("a mixture of indexes is for training; evaluate each index on its own")
     rotation_ranges = rotation_lib.RotationRanges.from_config(rotation_augment)
@@ -219,7 +232,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     # Random map before sharding: each example's randomness follows its global position,
     # so the global batches are the same sets for any number of processes.
     ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train,
-                                    rotation_ranges, random_order and train, reverse))
+                                    rotation_ranges, random_order and train, reverse,
+                                    mirror_probability if train else 0.0))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
