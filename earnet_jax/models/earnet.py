@@ -223,9 +223,10 @@ def correlation_volume(f_i, f_j, kind="dot"):
     bfloat16 in range.
 
     "cosine" correlates unit feature vectors (`Q` in [-1, 1]): the volume then says how
-    alike two positions are, not how strong their features are, so that contrast,
-    texture and lighting of a scene (what a model trained on few scenes memorises) move
-    it less. Compared on validation in docs/experiments.md (`model.correlation`).
+    alike two positions are, not how strong their features are, which was meant to let
+    a model trained on few scenes depend less on their contrast and texture. On
+    `configs/real_cpu.py` it trailed "dot" on validation (docs/experiments.md, "Mirror
+    augmentation and cosine correlation").
     """
     if kind == "cosine":
         f_i, f_j = (f * jax.lax.rsqrt(jnp.sum(jnp.square(f), -1, keepdims=True)
