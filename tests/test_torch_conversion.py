@@ -86,36 +86,23 @@ def test_torch_module_reproduces_jax_outputs(converted):
     np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
 
 
-def test_torch_symmetric_pairs_match_jax(converted):
+@pytest.mark.parametrize("key, value, seed", [("symmetric_pairs", True, 3),
+                                             ("correlation", "cosine", 4)])
+def test_torch_model_options_match_jax(converted, key, value, seed):
+    """A model option set on both sides (the torch module's attribute of the same name)."""
     cfg, variables, module = converted
     cfg = cfg.copy_and_resolve_references()
-    cfg.symmetric_pairs = True
-    images = _images(3, (2, N, SIZE, SIZE, 3))
+    cfg[key] = value
+    images = _images(seed, (2, N, SIZE, SIZE, 3))
     net = model_lib.build_model(cfg)
     out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
-    module.symmetric_pairs = True
-    try:
-        with torch.no_grad():
-            _, rel, conf = module(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
-    finally:
-        module.symmetric_pairs = False
-    np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
-    np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
-
-
-def test_torch_cosine_correlation_matches_jax(converted):
-    cfg, variables, module = converted
-    cfg = cfg.copy_and_resolve_references()
-    cfg.correlation = "cosine"
-    images = _images(4, (2, N, SIZE, SIZE, 3))
-    net = model_lib.build_model(cfg)
-    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
-    module.correlation = "cosine"
+    default = getattr(module, key)
+    setattr(module, key, value)
     try:
         with torch.no_grad():
             logits, rel, conf = module(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
     finally:
-        module.correlation = "dot"
+        setattr(module, key, default)
     np.testing.assert_allclose(logits.numpy(), out.euler_logits, atol=1e-4)
     np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
     np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
