@@ -53,6 +53,7 @@ def get_config():
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
             correlation="dot",  # PFA correlation: "dot" (paper, / sqrt(C)) or "cosine"
+            correlation_layout="positions",  # PFA channels: "positions" or "displacements"
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

@@ -160,6 +160,49 @@ def test_correlation_volume_matches_a_loop_over_positions(kind):
         model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j), "l1")
 
 
+def test_displacement_volume_matches_a_loop_over_offsets():
+    """Channel (dy, dx) at (a, b) holds the correlation of (a, b) with (a + dy, b + dx),
+    and 0 where that lies outside the map; every pair of positions appears once."""
+    rng = np.random.default_rng(1)
+    h, w = 3, 4
+    q = rng.normal(size=(2, h, w, h * w)).astype(np.float32)
+    d = np.asarray(model_lib.displacement_volume(jnp.asarray(q)))
+    assert d.shape == (2, h, w, (2 * h - 1) * (2 * w - 1))
+    for m, a, b, dy, dx in np.ndindex(2, h, w, 2 * h - 1, 2 * w - 1):
+        y, x = a + dy - (h - 1), b + dx - (w - 1)
+        want = q[m, a, b, y * w + x] if 0 <= y < h and 0 <= x < w else 0.0
+        assert d[m, a, b, dy * (2 * w - 1) + dx] == want
+    np.testing.assert_allclose(d.sum(-1), q.sum(-1), rtol=1e-5)
+
+
+def test_displacement_layout_sees_a_shift_the_same_at_every_position():
+    """Features of the second image = the first's moved one cell right: in the
+    displacements layout every position peaks in the same channel (dy, dx) = (0, 1), in
+    the positions layout each in another one."""
+    rng = np.random.default_rng(2)
+    h, w, c = 3, 5, 64
+    f_i = rng.normal(size=(1, h, w, c)).astype(np.float32)
+    f_j = np.roll(f_i, 1, axis=2)
+    q = model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j))
+    peaks = np.asarray(jnp.argmax(model_lib.displacement_volume(q), -1))[0, :, :-1]
+    assert (peaks == (h - 1) * (2 * w - 1) + w).all()
+    assert len(np.unique(np.asarray(jnp.argmax(q, -1))[0, :, :-1])) == h * (w - 1)
+
+
+@pytest.mark.parametrize("layout, channels", [("positions", 12), ("displacements", 35)])
+def test_correlation_layout_sets_the_pfa_input(layout, channels):
+    cfg = tiny_config()
+    cfg.correlation_layout = layout
+    net = model_lib.build_model(cfg)
+    variables = model_lib.init_variables(net, rbg_key(0), 3, (48, 64))
+    assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == channels
+    out = net.apply(variables, jnp.zeros((1, 3, 48, 64, 3)), train=False)
+    assert np.isfinite(np.asarray(out.rotations)).all()
+    cfg.correlation_layout = "offsets"
+    with pytest.raises(ValueError, match="correlation_layout must be one of"):
+        model_lib.init_variables(model_lib.build_model(cfg), rbg_key(0), 3, (48, 64))
+
+
 def test_gradients_reach_every_parameter(tiny):
     net, variables, images = tiny
     params = variables["params"]

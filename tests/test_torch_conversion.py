@@ -55,7 +55,10 @@ def _randomised(variables, seed):
 @pytest.fixture(scope="module")
 def converted():
     """(model_config, JAX variables with non-trivial BN statistics, TorchEARNet in eval mode)."""
-    cfg = tiny_config()
+    return _converted(tiny_config())
+
+
+def _converted(cfg):
     net = model_lib.build_model(cfg)
     variables = model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (SIZE, SIZE))
     variables = _randomised(variables, 0)
@@ -69,9 +72,10 @@ def _images(seed, shape):
     return np.random.default_rng(seed).uniform(0, 255, shape).astype(np.float32)
 
 
-def test_torch_module_reproduces_jax_outputs(converted):
-    cfg, variables, module = converted
-    images = _images(1, (2, N, SIZE, SIZE, 3))
+def _assert_torch_matches_jax(cfg, variables, module, seed):
+    """Both models on the same image sets: logits, relative rotations and confidences
+    agree. Returns the JAX ModelOutput and the torch (rel, conf)."""
+    images = _images(seed, (2, N, SIZE, SIZE, 3))
     net = model_lib.build_model(cfg)
     out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
     with torch.no_grad():
@@ -79,9 +83,15 @@ def test_torch_module_reproduces_jax_outputs(converted):
     np.testing.assert_allclose(logits.numpy(), out.euler_logits, atol=1e-4)
     np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
     np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
-    assert np.ptp(conf.numpy()) > 1e-3
+    return out, rel.numpy(), conf.numpy()
+
+
+def test_torch_module_reproduces_jax_outputs(converted):
+    cfg, variables, module = converted
+    out, rel, conf = _assert_torch_matches_jax(cfg, variables, module, 1)
+    assert np.ptp(conf) > 1e-3
     # Absolute rotations: the torch module's rel / conf through the JAX CARA.
-    torch_rot = averaging.cara(jnp.asarray(rel.numpy()), jnp.asarray(conf.numpy()),
+    torch_rot = averaging.cara(jnp.asarray(rel), jnp.asarray(conf),
                                num_iterations=cfg.num_iterations).rotations
     np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
 
@@ -93,19 +103,23 @@ def test_torch_model_options_match_jax(converted, key, value, seed):
     cfg, variables, module = converted
     cfg = cfg.copy_and_resolve_references()
     cfg[key] = value
-    images = _images(seed, (2, N, SIZE, SIZE, 3))
-    net = model_lib.build_model(cfg)
-    out = jax.jit(lambda v, x: net.apply(v, x, train=False))(variables, images)
     default = getattr(module, key)
     setattr(module, key, value)
     try:
-        with torch.no_grad():
-            logits, rel, conf = module(torch.from_numpy(images).permute(0, 1, 4, 2, 3))
+        _assert_torch_matches_jax(cfg, variables, module, seed)
     finally:
         setattr(module, key, default)
-    np.testing.assert_allclose(logits.numpy(), out.euler_logits, atol=1e-4)
-    np.testing.assert_allclose(rel.numpy(), out.relative_rotations, atol=1e-4)
-    np.testing.assert_allclose(conf.numpy(), out.confidences, atol=1e-4)
+
+
+def test_torch_displacement_layout_matches_jax():
+    """A model built with `correlation_layout="displacements"` (its own PFA shape),
+    converted and run on both sides."""
+    cfg = tiny_config()
+    cfg.correlation_layout = "displacements"
+    cfg, variables, module = _converted(cfg)
+    h = -(-SIZE // 16)
+    assert torch_model.feature_positions(variables) == (2 * h - 1) ** 2
+    _assert_torch_matches_jax(cfg, variables, module, 5)
 
 
 @pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])

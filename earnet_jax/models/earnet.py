@@ -27,6 +27,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from earnet_jax import geometry
 from earnet_jax.averaging import dense as averaging
@@ -68,6 +69,10 @@ def default_model_config():
             # The PFA's correlation: "dot" (the paper's, divided by sqrt(C)) or "cosine"
             # (features L2-normalised at each position first; `correlation_volume`).
             correlation="dot",
+            # How the PFA's channels index the second image: "positions" (h2, w2), the
+            # paper's; or "displacements" (h2 - h1, w2 - w1) from the first image's
+            # position (`displacement_volume`).
+            correlation_layout="positions",
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -207,6 +212,7 @@ class ResNetEncoder(nn.Module):
 
 
 CORRELATIONS = ("dot", "cosine")
+CORRELATION_LAYOUTS = ("positions", "displacements")
 # Added to the squared feature norm before the cosine correlation's rsqrt: a zero feature
 # vector correlates as 0 and its gradient stays finite.
 COSINE_EPSILON = 1e-6
@@ -241,12 +247,45 @@ def correlation_volume(f_i, f_j, kind="dot"):
     return q.reshape(m, h, w, h * w)
 
 
+def displacement_index(h, w):
+    """Gather table of `displacement_volume`: `[h, w, (2h-1)(2w-1)]` int32.
+
+    Entry `[a, b, (dy + h - 1) * (2w - 1) + dx + w - 1]` is the flat position
+    `(a + dy) * w + b + dx` of the second image, or `h * w` (a zero column) where that
+    position lies outside the map.
+    """
+    a, b, dy, dx = np.meshgrid(np.arange(h), np.arange(w), np.arange(1 - h, h),
+                               np.arange(1 - w, w), indexing="ij")
+    y, x = a + dy, b + dx
+    inside = (y >= 0) & (y < h) & (x >= 0) & (x < w)
+    return np.where(inside, y * w + x, h * w).reshape(h, w, -1).astype(np.int32)
+
+
+def displacement_volume(q):
+    """Re-index a correlation volume by displacement: `[M, h, w, h * w]` ->
+    `[M, h, w, (2h-1)(2w-1)]`, channel `(dy, dx)` = correlation of position (a, b)
+    with (a + dy, b + dx), 0 outside the map.
+
+    In the paper's layout a channel names an absolute position of the second image, and
+    the PFA's convolutions, shared over the first image's positions, cannot tell which
+    position they sit at: they see where the second image matches, not how far the
+    match moved. A camera rotation moves matches by about the same offset wherever
+    they are (yaw, pitch) or by a field that turns (roll), whatever the scene shows;
+    indexed by offset, the same rotation gives the same channels in any room.
+    """
+    m, h, w, _ = q.shape
+    padded = jnp.concatenate([q, jnp.zeros((m, h, w, 1), q.dtype)], axis=-1)
+    index = jnp.asarray(displacement_index(h, w))
+    return jnp.take_along_axis(padded, jnp.broadcast_to(index, (m, *index.shape)), axis=-1)
+
+
 class PairHead(nn.Module):
     """PFA (correlation + residual block + average pool) and the dual-branch decoder."""
 
     num_bins: int = 360
     pfa_width: int = 512
     correlation: str = "dot"
+    correlation_layout: str = "positions"
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -262,6 +301,11 @@ class PairHead(nn.Module):
         relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
                                self.correlation)
+        if self.correlation_layout == "displacements":
+            q = displacement_volume(q)
+        elif self.correlation_layout != "positions":
+            raise ValueError(f"correlation_layout must be one of {CORRELATION_LAYOUTS}, "
+                             f"got {self.correlation_layout!r}")
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
 
@@ -303,6 +347,7 @@ class EARNet(nn.Module):
     widths: Sequence[int] = (64, 128, 256)
     pfa_width: int = 512
     correlation: str = "dot"
+    correlation_layout: str = "positions"
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -330,6 +375,7 @@ class EARNet(nn.Module):
             num_bins=self.num_bins,
             pfa_width=self.pfa_width,
             correlation=self.correlation,
+            correlation_layout=self.correlation_layout,
             rotation_hidden=self.rotation_hidden,
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,
@@ -421,8 +467,9 @@ def build_model(model_config, devices=None):
 def init_variables(model, key, num_images, image_size):
     """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.
 
-    `image_size` is `(H, W)`: the PFA's input channels are
-    `ceil(H/16) ceil(W/16)`, so the parameters fit one image size. Averaging
+    `image_size` is `(H, W)`: the PFA's input channels are h w (`correlation_layout`
+    "positions") or (2h - 1)(2w - 1) ("displacements"), h, w = ceil(H/16), ceil(W/16),
+    so the parameters fit one image size. Averaging
     is skipped (no parameters).
     """
     images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)

@@ -169,20 +169,26 @@ def _euler_to_matrix(angles):
 class TorchEARNet(nn.Module):
     """EAR-Net encoder + PFA + dual-branch decoder, numerically equal to `model.EARNet`.
 
-    feature_positions: `ceil(H/16) ceil(W/16)` of the training image size (the
-    PFA's input channels). encoder: "resnet18" (`widths` apply) or
+    feature_positions: the PFA's input channels, `ceil(H/16) ceil(W/16)` of the
+    training image size (or `(2h - 1)(2w - 1)` with `correlation_layout="displacements"`;
+    `feature_positions(variables)` reads it). encoder: "resnet18" (`widths` apply) or
     "efficientnet_lite0". Build from a model config with `build_torch_model`.
     """
 
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
-                 symmetric_pairs=False, encoder="resnet18", correlation="dot"):
+                 symmetric_pairs=False, encoder="resnet18", correlation="dot",
+                 correlation_layout="positions"):
         super().__init__()
         if correlation not in model_lib.CORRELATIONS:
             raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
                              f"got {correlation!r}")
+        if correlation_layout not in model_lib.CORRELATION_LAYOUTS:
+            raise ValueError(f"correlation_layout must be one of "
+                             f"{model_lib.CORRELATION_LAYOUTS}, got {correlation_layout!r}")
         self.correlation = correlation
+        self.correlation_layout = correlation_layout
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
@@ -235,6 +241,10 @@ class TorchEARNet(nn.Module):
         else:
             scale = 1.0 / math.sqrt(c)
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
+        if self.correlation_layout == "displacements":  # `model.displacement_volume`
+            index = torch.from_numpy(model_lib.displacement_index(h, w)).long()
+            padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
+            q = padded.gather(1, index.permute(2, 0, 1)[None].expand(m, -1, -1, -1))
         x = self.pfa(q).mean((2, 3))
         logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
         angles = self._decode(logits)
@@ -282,11 +292,12 @@ def build_torch_model(model_config, feature_positions):
         confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
-        encoder=cfg.encoder, correlation=cfg.correlation)
+        encoder=cfg.encoder, correlation=cfg.correlation,
+        correlation_layout=cfg.correlation_layout)
 
 
 def feature_positions(variables):
-    """`ceil(H/16) ceil(W/16)` the variables were built for (the PFA's input channels)."""
+    """The PFA's input channels the variables were built for (`TorchEARNet`)."""
     return int(variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2])
 
 
