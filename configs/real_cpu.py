@@ -23,6 +23,11 @@ and 400 sets of 7-Scenes instead of 126). At inference the model decodes every p
 both directions and averages them (`model.symmetric_pairs`), so that a set's estimates
 do not depend on its order at all; training steps are unchanged by it.
 
+The PFA reads its correlation volume by displacement (`model.correlation_layout`): each
+position's channels are offsets into the other image, so that a rotation moves the
+same channels in any room (3 seeds lower on validation than the positions layout, outside
+its spread: docs/experiments.md, "Correlation by displacement").
+
 Images keep their aspect ratio (scaled and centre-cropped to 120x160, so the
 PFA correlates 8x10 feature maps); the ImageNet features of the stem and
 the first blocks (to stride 8) are frozen, the rest of the encoder learns
@@ -45,7 +50,8 @@ def get_config():
     config = default.get_config()
     config.model.update(encoder="efficientnet_lite0", frozen_blocks=6, pfa_width=128,
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
-                        confidence_init="zero", symmetric_pairs=True)
+                        confidence_init="zero", symmetric_pairs=True,
+                        correlation_layout="displacements")
     config.init_encoder = "imagenet"
     config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
                        random_image_order=True, val_reversed=True)
