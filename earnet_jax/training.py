@@ -507,11 +507,12 @@ def _leaves(tree, prefix=""):
 
 def check_resumable(workdir, config):
     """Raises ValueError naming the keys when `workdir` holds a run whose model config
-    differs from `config.model` (its checkpoints would not fit the new model)."""
+    differs from `config.model` (its checkpoints would not fit the new model). A key
+    the run's config lacks (written before the key existed) counts as its default."""
     path = run_dir.config_file(workdir)
     if not path.is_file():
         return
-    old = _leaves(json.loads(path.read_text()).get("model", {}))
+    old = _leaves(json.loads(run_dir.model_config_from(json.loads(path.read_text())).to_json()))
     new = _leaves(json.loads(config.model.to_json()))
     changed = sorted(k for k in old.keys() | new.keys()
                      if old.get(k) != new.get(k) and k not in model_lib.RUNTIME_KEYS)

@@ -9,6 +9,7 @@ of the test session.
 """
 
 import inspect
+import json
 import os
 import pathlib
 import runpy
@@ -26,7 +27,7 @@ import pytest
 from absl import flags
 from jax.sharding import Mesh
 
-from earnet_jax import checkpointing, geometry, sharding, training
+from earnet_jax import checkpointing, geometry, run_dir, sharding, training
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.data import pipeline, sources
 from earnet_jax.evaluation import engine as evaluation
@@ -164,6 +165,23 @@ def test_resume_with_changed_model_config_names_the_keys(tmp_path, subprocess_en
     assert "another model config" in result.stderr
     assert "model.pfa_width: 16 -> 24" in result.stderr
     assert "model.image_size: [32, 32] -> [48, 48]" in result.stderr
+
+
+def test_resume_reads_a_model_key_the_run_predates_as_its_default(tmp_path):
+    """A run written before `model.correlation_layout` existed resumes with the default
+    layout, and refuses the other one."""
+    config = tiny_config(tmp_path / "data")
+    training.record_model_settings(config)
+    checkpointing.write_config(tmp_path / "w", config)
+    path = run_dir.config_file(tmp_path / "w")
+    saved = json.loads(path.read_text())
+    del saved["model"]["correlation_layout"]
+    path.write_text(json.dumps(saved))
+    training.check_resumable(tmp_path / "w", config)
+    config.model.correlation_layout = "displacements"
+    with pytest.raises(ValueError, match="model.correlation_layout: 'positions' -> "
+                                         "'displacements'"):
+        training.check_resumable(tmp_path / "w", config)
 
 
 def overfit_check(root, workdir):
