@@ -18,6 +18,7 @@ Pieces for large scenes, applied on their own with `model.apply(variables,
                          relative rotations, confidences of the M pairs.
 """
 
+import functools
 import math
 from collections.abc import Sequence
 from functools import partial
@@ -247,8 +248,10 @@ def correlation_volume(f_i, f_j, kind="dot"):
     return q.reshape(m, h, w, h * w)
 
 
+@functools.cache
 def displacement_index(h, w):
-    """Gather table of `displacement_volume`: `[h, w, (2h-1)(2w-1)]` int32.
+    """Gather table of `displacement_volume`: `[h, w, (2h-1)(2w-1)]` int32, read-only
+    (cached: the torch module reads it on every forward).
 
     Entry `[a, b, (dy + h - 1) * (2w - 1) + dx + w - 1]` is the flat position
     `(a + dy) * w + b + dx` of the second image, or `h * w` (a zero column) where that
@@ -258,7 +261,9 @@ def displacement_index(h, w):
                                np.arange(1 - w, w), indexing="ij")
     y, x = a + dy, b + dx
     inside = (y >= 0) & (y < h) & (x >= 0) & (x < w)
-    return np.where(inside, y * w + x, h * w).reshape(h, w, -1).astype(np.int32)
+    index = np.where(inside, y * w + x, h * w).reshape(h, w, -1).astype(np.int32)
+    index.flags.writeable = False
+    return index
 
 
 def displacement_volume(q):

@@ -242,7 +242,7 @@ class TorchEARNet(nn.Module):
             scale = 1.0 / math.sqrt(c)
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
         if self.correlation_layout == "displacements":  # `model.displacement_volume`
-            index = torch.from_numpy(model_lib.displacement_index(h, w)).long()
+            index = torch.tensor(model_lib.displacement_index(h, w), dtype=torch.long)
             padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
             q = padded.gather(1, index.permute(2, 0, 1)[None].expand(m, -1, -1, -1))
         x = self.pfa(q).mean((2, 3))
