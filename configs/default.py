@@ -54,6 +54,7 @@ def get_config():
             pfa_width=512,
             correlation="dot",  # PFA correlation: "dot" (paper, / sqrt(C)) or "cosine"
             correlation_layout="positions",  # PFA channels: "positions" or "displacements"
+            pfa_coordinates=False,  # PFA also reads each position's (y, x)
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

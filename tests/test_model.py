@@ -189,10 +189,11 @@ def test_displacement_layout_sees_a_shift_the_same_at_every_position():
     assert len(np.unique(np.asarray(jnp.argmax(q, -1))[0, :, :-1])) == h * (w - 1)
 
 
-@pytest.mark.parametrize("layout, channels", [("positions", 12), ("displacements", 35)])
-def test_correlation_layout_sets_the_pfa_input(layout, channels):
+@pytest.mark.parametrize("layout, coordinates, channels", [
+    ("positions", False, 12), ("displacements", False, 35), ("displacements", True, 37)])
+def test_correlation_layout_sets_the_pfa_input(layout, coordinates, channels):
     cfg = tiny_config()
-    cfg.correlation_layout = layout
+    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates)
     net = model_lib.build_model(cfg)
     variables = model_lib.init_variables(net, rbg_key(0), 3, (48, 64))
     assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == channels
@@ -201,6 +202,43 @@ def test_correlation_layout_sets_the_pfa_input(layout, channels):
     cfg.correlation_layout = "offsets"
     with pytest.raises(ValueError, match="correlation_layout must be one of"):
         model_lib.init_variables(model_lib.build_model(cfg), rbg_key(0), 3, (48, 64))
+
+
+def test_coordinate_grid_is_the_cell_centres():
+    """(y, x) of each cell's centre on a map spanning [-1, 1]: (k + 1/2) 2 / n - 1."""
+    grid = model_lib.coordinate_grid(2, 4)
+    assert grid.shape == (2, 4, 2) and grid.dtype == np.float32
+    np.testing.assert_allclose(grid[:, 0, 0], [-0.5, 0.5])
+    np.testing.assert_allclose(grid[0, :, 1], [-0.75, -0.25, 0.25, 0.75])
+    np.testing.assert_array_equal(grid[:, :, 0], grid[:, :1, 0].repeat(4, 1))
+    with pytest.raises(ValueError):
+        grid[0, 0, 0] = 1.0  # read-only: shared by every caller
+
+
+def test_pfa_coordinates_make_the_head_see_where_a_match_sits():
+    """One matching cell, placed at two cells two or more from every border of a 6 x 7
+    map. Without coordinates the PFA is a convolution shared over positions followed by
+    a mean, so its pooled output is the same for both places; with them it differs."""
+    h, w, c = 6, 7, 16
+    def pfa_mean(head, variables, a, b):
+        f = np.zeros((1, h, w, c), np.float32)
+        f[0, a, b, 0] = 4.0  # its correlation with itself: 4 at displacement (0, 0)
+        _, state = head.apply(variables, f, f, False, capture_intermediates=True,
+                              mutable=["intermediates"])
+        return np.asarray(state["intermediates"]["pfa"]["__call__"][0]).mean((1, 2))
+
+    pooled = {}
+    for coordinates in (False, True):
+        head = model_lib.PairHead(num_bins=12, pfa_width=8, rotation_hidden=8,
+                                  confidence_hidden=(8,), correlation_layout="displacements",
+                                  pfa_coordinates=coordinates)
+        zero = jnp.zeros((1, h, w, c))
+        variables = head.init(rbg_key(1), zero, zero, False)
+        pooled[coordinates] = (pfa_mean(head, variables, 2, 2),
+                               pfa_mean(head, variables, 3, 4))
+    assert np.abs(pooled[False][0]).max() > 1e-2  # the match is seen
+    np.testing.assert_allclose(*pooled[False], atol=1e-6)
+    assert np.abs(pooled[True][0] - pooled[True][1]).max() > 1e-3
 
 
 def test_gradients_reach_every_parameter(tiny):

@@ -111,14 +111,18 @@ def test_torch_model_options_match_jax(converted, key, value, seed):
         setattr(module, key, default)
 
 
-def test_torch_displacement_layout_matches_jax():
-    """A model built with `correlation_layout="displacements"` (its own PFA shape),
-    converted and run on both sides."""
+@pytest.mark.parametrize("layout, coordinates", [("displacements", False),
+                                                 ("displacements", True),
+                                                 ("positions", True)])
+def test_torch_pfa_input_options_match_jax(layout, coordinates):
+    """A model built with another PFA input (`correlation_layout`, `pfa_coordinates`: its
+    own PFA shape), converted and run on both sides."""
     cfg = tiny_config()
-    cfg.correlation_layout = "displacements"
+    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates)
     cfg, variables, module = _converted(cfg)
     h = -(-SIZE // 16)
-    assert torch_model.feature_positions(variables) == (2 * h - 1) ** 2
+    positions = (2 * h - 1) ** 2 if layout == "displacements" else h * h
+    assert torch_model.feature_positions(variables) == positions + 2 * coordinates
     _assert_torch_matches_jax(cfg, variables, module, 5)
 
 

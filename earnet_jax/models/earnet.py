@@ -74,6 +74,9 @@ def default_model_config():
             # paper's; or "displacements" (h2 - h1, w2 - w1) from the first image's
             # position (`displacement_volume`).
             correlation_layout="positions",
+            # Two more PFA input channels: each position's (y, x) in [-1, 1]
+            # (`coordinate_grid`), so that the PFA can weigh a match by where it sits.
+            pfa_coordinates=False,
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -284,6 +287,24 @@ def displacement_volume(q):
     return jnp.take_along_axis(padded, jnp.broadcast_to(index, (m, *index.shape)), axis=-1)
 
 
+@functools.cache
+def coordinate_grid(h, w):
+    """Cell centres of an `h x w` feature map, `[h, w, 2]` float32 (y, x) in (-1, 1),
+    read-only (cached: the torch module reads it on every forward).
+
+    The PFA's convolutions are shared over positions and its pool is a mean, so without
+    these channels it cannot weigh a displacement by where it occurs. That is what tells
+    a roll (the field turns about the centre: +theta and -theta give the same offsets, at
+    mirrored positions) and a forward step (the field spreads out) from each other and
+    from their opposites.
+    """
+    y, x = np.meshgrid((np.arange(h) + 0.5) * 2 / h - 1, (np.arange(w) + 0.5) * 2 / w - 1,
+                       indexing="ij")
+    grid = np.stack([y, x], -1).astype(np.float32)
+    grid.flags.writeable = False
+    return grid
+
+
 class PairHead(nn.Module):
     """PFA (correlation + residual block + average pool) and the dual-branch decoder."""
 
@@ -291,6 +312,7 @@ class PairHead(nn.Module):
     pfa_width: int = 512
     correlation: str = "dot"
     correlation_layout: str = "positions"
+    pfa_coordinates: bool = False
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -311,6 +333,10 @@ class PairHead(nn.Module):
         elif self.correlation_layout != "positions":
             raise ValueError(f"correlation_layout must be one of {CORRELATION_LAYOUTS}, "
                              f"got {self.correlation_layout!r}")
+        if self.pfa_coordinates:
+            m, h, w, _ = q.shape
+            grid = jnp.broadcast_to(jnp.asarray(coordinate_grid(h, w), q.dtype), (m, h, w, 2))
+            q = jnp.concatenate([q, grid], axis=-1)
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
 
@@ -353,6 +379,7 @@ class EARNet(nn.Module):
     pfa_width: int = 512
     correlation: str = "dot"
     correlation_layout: str = "positions"
+    pfa_coordinates: bool = False
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -381,6 +408,7 @@ class EARNet(nn.Module):
             pfa_width=self.pfa_width,
             correlation=self.correlation,
             correlation_layout=self.correlation_layout,
+            pfa_coordinates=self.pfa_coordinates,
             rotation_hidden=self.rotation_hidden,
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,
@@ -473,8 +501,8 @@ def init_variables(model, key, num_images, image_size):
     """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.
 
     `image_size` is `(H, W)`: the PFA's input channels are h w (`correlation_layout`
-    "positions") or (2h - 1)(2w - 1) ("displacements"), h, w = ceil(H/16), ceil(W/16),
-    so the parameters fit one image size. Averaging
+    "positions") or (2h - 1)(2w - 1) ("displacements"), 2 more with `pfa_coordinates`,
+    h, w = ceil(H/16), ceil(W/16), so the parameters fit one image size. Averaging
     is skipped (no parameters).
     """
     images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)

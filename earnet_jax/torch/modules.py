@@ -170,16 +170,17 @@ class TorchEARNet(nn.Module):
     """EAR-Net encoder + PFA + dual-branch decoder, numerically equal to `model.EARNet`.
 
     feature_positions: the PFA's input channels, `ceil(H/16) ceil(W/16)` of the
-    training image size (or `(2h - 1)(2w - 1)` with `correlation_layout="displacements"`;
-    `feature_positions(variables)` reads it). encoder: "resnet18" (`widths` apply) or
-    "efficientnet_lite0". Build from a model config with `build_torch_model`.
+    training image size (or `(2h - 1)(2w - 1)` with `correlation_layout="displacements"`,
+    2 more with `pfa_coordinates`; `feature_positions(variables)` reads it). encoder:
+    "resnet18" (`widths` apply) or "efficientnet_lite0". Build from a model config with
+    `build_torch_model`.
     """
 
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
                  symmetric_pairs=False, encoder="resnet18", correlation="dot",
-                 correlation_layout="positions"):
+                 correlation_layout="positions", pfa_coordinates=False):
         super().__init__()
         if correlation not in model_lib.CORRELATIONS:
             raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
@@ -189,6 +190,7 @@ class TorchEARNet(nn.Module):
                              f"{model_lib.CORRELATION_LAYOUTS}, got {correlation_layout!r}")
         self.correlation = correlation
         self.correlation_layout = correlation_layout
+        self.pfa_coordinates = pfa_coordinates
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
@@ -245,6 +247,9 @@ class TorchEARNet(nn.Module):
             index = torch.tensor(model_lib.displacement_index(h, w), dtype=torch.long)
             padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
             q = padded.gather(1, index.permute(2, 0, 1)[None].expand(m, -1, -1, -1))
+        if self.pfa_coordinates:  # `model.coordinate_grid`
+            grid = torch.tensor(model_lib.coordinate_grid(h, w), dtype=q.dtype)
+            q = torch.cat([q, grid.permute(2, 0, 1)[None].expand(m, -1, -1, -1)], 1)
         x = self.pfa(q).mean((2, 3))
         logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
         angles = self._decode(logits)
@@ -293,7 +298,7 @@ def build_torch_model(model_config, feature_positions):
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
         encoder=cfg.encoder, correlation=cfg.correlation,
-        correlation_layout=cfg.correlation_layout)
+        correlation_layout=cfg.correlation_layout, pfa_coordinates=cfg.pfa_coordinates)
 
 
 def feature_positions(variables):
