@@ -142,12 +142,14 @@ def torch_worker(batch):
     import torch
 
     from earnet_jax.averaging import dense as averaging
+    from earnet_jax.models import earnet as model_lib
     from earnet_jax.torch import modules as torch_model
 
     torch.set_num_threads(os.cpu_count())
     n, size = FLAGS.num_images, FLAGS.image_size
     cfg = _model_config(FLAGS.widths)
-    module = torch_model.build_torch_model(cfg, (size // 16) ** 2).eval()
+    module = torch_model.build_torch_model(
+        cfg, model_lib.pfa_input_channels(cfg, (size, size))).eval()
     x = torch.from_numpy(_images(batch, n, size).astype(np.float32)).permute(0, 1, 4, 2, 3)
     x = x.contiguous()
     flat = x.flatten(0, 1)

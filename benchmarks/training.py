@@ -203,13 +203,15 @@ def torch_worker(shape, stage, steps):
 
     from earnet_jax import geometry, losses
     from earnet_jax.data import prepare
+    from earnet_jax.models import earnet as model_lib
     from earnet_jax.torch import modules as torch_model
 
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)
     config = common.training_config(shape)
     h, w = prepare.image_hw(config.data.image_size)
-    module = torch_model.build_torch_model(config.model, math.ceil(h / 16) * math.ceil(w / 16))
+    module = torch_model.build_torch_model(
+        config.model, model_lib.pfa_input_channels(config.model, (h, w)))
     module.train()
     optimizer = torch.optim.Adam(module.parameters(), lr=config[stage].learning_rate)
     host = common.random_batch(config, stage)

@@ -197,6 +197,7 @@ def test_correlation_layout_sets_the_pfa_input(layout, coordinates, channels):
     net = model_lib.build_model(cfg)
     variables = model_lib.init_variables(net, rbg_key(0), 3, (48, 64))
     assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == channels
+    assert model_lib.pfa_input_channels(cfg, (48, 64)) == channels
     out = net.apply(variables, jnp.zeros((1, 3, 48, 64, 3)), train=False)
     assert np.isfinite(np.asarray(out.rotations)).all()
     cfg.correlation_layout = "offsets"

@@ -497,13 +497,23 @@ def build_model(model_config, devices=None):
     return EARNet(**kwargs)
 
 
+def pfa_input_channels(model_config, image_size):
+    """The PFA's input channels for `(H, W)` images (what `init_variables` builds and
+    `torch.modules.feature_positions` reads back): h w ("positions") or (2h - 1)(2w - 1)
+    ("displacements"), 2 more with `pfa_coordinates`; h, w = ceil(H/16), ceil(W/16)."""
+    h, w = (-(-size // 16) for size in image_size)
+    if model_config.correlation_layout == "displacements":
+        channels = (2 * h - 1) * (2 * w - 1)
+    else:
+        channels = h * w
+    return channels + 2 * bool(model_config.pfa_coordinates)
+
+
 def init_variables(model, key, num_images, image_size):
     """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.
 
-    `image_size` is `(H, W)`: the PFA's input channels are h w (`correlation_layout`
-    "positions") or (2h - 1)(2w - 1) ("displacements"), 2 more with `pfa_coordinates`,
-    h, w = ceil(H/16), ceil(W/16), so the parameters fit one image size. Averaging
-    is skipped (no parameters).
+    `image_size` is `(H, W)`: the PFA's input channels (`pfa_input_channels`) depend on
+    it, so the parameters fit one image size. Averaging is skipped (no parameters).
     """
     images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)
     return jax.jit(partial(model.init, train=False, use_averaging=False))(key, images)
