@@ -169,9 +169,8 @@ def _euler_to_matrix(angles):
 class TorchEARNet(nn.Module):
     """EAR-Net encoder + PFA + dual-branch decoder, numerically equal to `model.EARNet`.
 
-    feature_positions: the PFA's input channels, `ceil(H/16) ceil(W/16)` of the
-    training image size (or `(2h - 1)(2w - 1)` with `correlation_layout="displacements"`,
-    2 more with `pfa_coordinates`; `feature_positions(variables)` reads it). encoder:
+    feature_positions: the PFA's input channels at the training image size
+    (`model.pfa_input_channels`; `feature_positions(variables)` reads it back). encoder:
     "resnet18" (`widths` apply) or "efficientnet_lite0". Build from a model config with
     `build_torch_model`.
     """
