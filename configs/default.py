@@ -55,6 +55,7 @@ def get_config():
             correlation="dot",  # PFA correlation: "dot" (paper, / sqrt(C)) or "cosine"
             correlation_layout="positions",  # PFA channels: "positions" or "displacements"
             pfa_coordinates=False,  # PFA also reads each position's (y, x)
+            pfa_flow=False,  # PFA also reads each position's soft-match displacement
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

@@ -189,11 +189,12 @@ def test_displacement_layout_sees_a_shift_the_same_at_every_position():
     assert len(np.unique(np.asarray(jnp.argmax(q, -1))[0, :, :-1])) == h * (w - 1)
 
 
-@pytest.mark.parametrize("layout, coordinates, channels", [
-    ("positions", False, 12), ("displacements", False, 35), ("displacements", True, 37)])
-def test_correlation_layout_sets_the_pfa_input(layout, coordinates, channels):
+@pytest.mark.parametrize("layout, coordinates, flow, channels", [
+    ("positions", False, False, 12), ("displacements", False, False, 35),
+    ("displacements", True, False, 37), ("displacements", False, True, 40)])
+def test_correlation_layout_sets_the_pfa_input(layout, coordinates, flow, channels):
     cfg = tiny_config()
-    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates)
+    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow)
     net = model_lib.build_model(cfg)
     variables = model_lib.init_variables(net, rbg_key(0), 3, (48, 64))
     assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == channels
@@ -240,6 +241,43 @@ def test_pfa_coordinates_make_the_head_see_where_a_match_sits():
     assert np.abs(pooled[False][0]).max() > 1e-2  # the match is seen
     np.testing.assert_allclose(*pooled[False], atol=1e-6)
     assert np.abs(pooled[True][0] - pooled[True][1]).max() > 1e-3
+
+
+def test_match_flow_against_a_loop_over_positions():
+    """Softmax-weighted displacements, peak, curl and divergence, by a plain loop with the
+    grid written out: cell k sits at (k + 1/2 - n/2) / (max(h, w) / 2)."""
+    rng = np.random.default_rng(3)
+    m, h, w = 2, 3, 4
+    q = rng.normal(size=(m, h, w, h * w)).astype(np.float32)
+    out = np.asarray(model_lib.match_flow(jnp.asarray(q), 0.4))
+    s = max(h, w) / 2
+    ys, xs = np.meshgrid((np.arange(h) + 0.5 - h / 2) / s, (np.arange(w) + 0.5 - w / 2) / s,
+                         indexing="ij")
+    for k in range(m):
+        for a in range(h):
+            for b in range(w):
+                e = np.exp(np.exp(0.4) * q[k, a, b].astype(np.float64))
+                prob = e / e.sum()
+                dy = prob @ ys.ravel() - ys[a, b]
+                dx = prob @ xs.ravel() - xs[a, b]
+                y, x = ys[a, b], xs[a, b]
+                np.testing.assert_allclose(
+                    out[k, a, b], [dy, dx, prob.max(), x * dy - y * dx, x * dx + y * dy],
+                    atol=1e-5)
+
+
+def test_match_flow_reads_a_one_cell_shift():
+    """The second image is the first moved one cell right: where the match lies inside
+    the map, the flow is one cell in x (2 / max(h, w)), none in y, with a sharp peak."""
+    rng = np.random.default_rng(4)
+    h, w, c = 4, 6, 64
+    f_i = rng.normal(size=(1, h, w, c)).astype(np.float32)
+    f_j = np.roll(f_i, 1, axis=2)
+    q = model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j))
+    out = np.asarray(model_lib.match_flow(q, np.log(4.0)))[0, :, :-1]  # last column: no match
+    np.testing.assert_allclose(out[..., 1], 2 / max(h, w), atol=1e-3)
+    np.testing.assert_allclose(out[..., 0], 0.0, atol=1e-3)
+    assert (out[..., 2] > 0.99).all()
 
 
 def test_gradients_reach_every_parameter(tiny):

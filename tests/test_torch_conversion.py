@@ -111,18 +111,19 @@ def test_torch_model_options_match_jax(converted, key, value, seed):
         setattr(module, key, default)
 
 
-@pytest.mark.parametrize("layout, coordinates", [("displacements", False),
-                                                 ("displacements", True),
-                                                 ("positions", True)])
-def test_torch_pfa_input_options_match_jax(layout, coordinates):
-    """A model built with another PFA input (`correlation_layout`, `pfa_coordinates`: its
-    own PFA shape), converted and run on both sides."""
+@pytest.mark.parametrize("layout, coordinates, flow", [("displacements", False, False),
+                                                       ("displacements", True, False),
+                                                       ("positions", True, False),
+                                                       ("displacements", False, True)])
+def test_torch_pfa_input_options_match_jax(layout, coordinates, flow):
+    """A model built with another PFA input (`correlation_layout`, `pfa_coordinates`,
+    `pfa_flow`: its own PFA shape), converted and run on both sides."""
     cfg = tiny_config()
-    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates)
+    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow)
     cfg, variables, module = _converted(cfg)
     h = -(-SIZE // 16)
     positions = (2 * h - 1) ** 2 if layout == "displacements" else h * h
-    assert torch_model.feature_positions(variables) == positions + 2 * coordinates
+    assert torch_model.feature_positions(variables) == positions + 2 * coordinates + 5 * flow
     _assert_torch_matches_jax(cfg, variables, module, 5)
 
 

@@ -77,6 +77,10 @@ def default_model_config():
             # Two more PFA input channels: each position's (y, x) in [-1, 1]
             # (`coordinate_grid`), so that the PFA can weigh a match by where it sits.
             pfa_coordinates=False,
+            # Five more PFA input channels from a soft match of each position (`match_flow`):
+            # its expected displacement (dy, dx), the match's peak probability, and the
+            # displacement's curl and divergence about the image centre.
+            pfa_flow=False,
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -305,6 +309,52 @@ def coordinate_grid(h, w):
     return grid
 
 
+FLOW_CHANNELS = 5
+
+
+@functools.cache
+def isotropic_grid(h, w):
+    """Cell centres of an `h x w` map about its centre, `[h, w, 2]` float32 (y, x) in
+    cells divided by max(h, w) / 2: one unit for both axes, so that a turn of the image
+    about its centre moves every cell along (-x, y) times the angle. Read-only."""
+    s = max(h, w) / 2
+    y, x = np.meshgrid((np.arange(h) + 0.5 - h / 2) / s, (np.arange(w) + 0.5 - w / 2) / s,
+                       indexing="ij")
+    grid = np.stack([y, x], -1).astype(np.float32)
+    grid.flags.writeable = False
+    return grid
+
+
+def match_flow(q, log_scale):
+    """Soft matches of a correlation volume: `[M, h, w, h * w]` (positions layout) ->
+    `[M, h, w, 5]` float32 (dy, dx, peak, curl, div).
+
+    Each position of the first image matches the second image's positions with
+    probabilities `softmax(q exp(log_scale))`; (dy, dx) is the expected displacement and
+    peak the largest probability, both in the units of `isotropic_grid`. About the centre
+    (y, x): curl = x dy - y dx and div = x dx + y dy. For a camera that only rotates by
+    small angles the displacement field is to first order a shift (pan, tilt) plus a
+    turn about the centre (roll), so the PFA's mean pool over these channels holds the
+    shift and the roll's angle times the mean of x^2 + y^2, whatever the scene shows,
+    with sub-cell resolution (a cell of an 8 x 10 map spans ~6 deg).
+    """
+    m, h, w, _ = q.shape
+    grid = jnp.asarray(isotropic_grid(h, w))
+    p = jax.nn.softmax(q.astype(jnp.float32) * jnp.exp(log_scale), axis=-1)
+    flow = p @ grid.reshape(h * w, 2) - grid  # [M, h, w, 2]
+    y, x = grid[..., 0], grid[..., 1]
+    dy, dx = flow[..., 0], flow[..., 1]
+    return jnp.stack([dy, dx, jnp.max(p, -1), x * dy - y * dx, x * dx + y * dy], -1)
+
+
+class MatchFlow(nn.Module):
+    """`match_flow` with its softmax scale learned (`log_scale`, 0 at init)."""
+
+    @nn.compact
+    def __call__(self, q):
+        return match_flow(q, self.param("log_scale", nn.initializers.zeros, ()))
+
+
 class PairHead(nn.Module):
     """PFA (correlation + residual block + average pool) and the dual-branch decoder."""
 
@@ -313,6 +363,7 @@ class PairHead(nn.Module):
     correlation: str = "dot"
     correlation_layout: str = "positions"
     pfa_coordinates: bool = False
+    pfa_flow: bool = False
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -328,6 +379,7 @@ class PairHead(nn.Module):
         relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
                                self.correlation)
+        flow = MatchFlow(name="flow")(q).astype(q.dtype) if self.pfa_flow else None
         if self.correlation_layout == "displacements":
             q = displacement_volume(q)
         elif self.correlation_layout != "positions":
@@ -337,6 +389,8 @@ class PairHead(nn.Module):
             m, h, w, _ = q.shape
             grid = jnp.broadcast_to(jnp.asarray(coordinate_grid(h, w), q.dtype), (m, h, w, 2))
             q = jnp.concatenate([q, grid], axis=-1)
+        if flow is not None:
+            q = jnp.concatenate([q, flow], axis=-1)
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
 
@@ -380,6 +434,7 @@ class EARNet(nn.Module):
     correlation: str = "dot"
     correlation_layout: str = "positions"
     pfa_coordinates: bool = False
+    pfa_flow: bool = False
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -409,6 +464,7 @@ class EARNet(nn.Module):
             correlation=self.correlation,
             correlation_layout=self.correlation_layout,
             pfa_coordinates=self.pfa_coordinates,
+            pfa_flow=self.pfa_flow,
             rotation_hidden=self.rotation_hidden,
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,
@@ -500,13 +556,15 @@ def build_model(model_config, devices=None):
 def pfa_input_channels(model_config, image_size):
     """The PFA's input channels for `(H, W)` images (what `init_variables` builds and
     `torch.modules.feature_positions` reads back): h w ("positions") or (2h - 1)(2w - 1)
-    ("displacements"), 2 more with `pfa_coordinates`; h, w = ceil(H/16), ceil(W/16)."""
+    ("displacements"), 2 more with `pfa_coordinates`, `FLOW_CHANNELS` more with `pfa_flow`;
+    h, w = ceil(H/16), ceil(W/16)."""
     h, w = (-(-size // 16) for size in image_size)
     if model_config.correlation_layout == "displacements":
         channels = (2 * h - 1) * (2 * w - 1)
     else:
         channels = h * w
-    return channels + 2 * bool(model_config.pfa_coordinates)
+    return (channels + 2 * bool(model_config.pfa_coordinates)
+            + FLOW_CHANNELS * bool(model_config.pfa_flow))
 
 
 def init_variables(model, key, num_images, image_size):

@@ -179,7 +179,7 @@ class TorchEARNet(nn.Module):
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
                  symmetric_pairs=False, encoder="resnet18", correlation="dot",
-                 correlation_layout="positions", pfa_coordinates=False):
+                 correlation_layout="positions", pfa_coordinates=False, pfa_flow=False):
         super().__init__()
         if correlation not in model_lib.CORRELATIONS:
             raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
@@ -190,6 +190,10 @@ class TorchEARNet(nn.Module):
         self.correlation = correlation
         self.correlation_layout = correlation_layout
         self.pfa_coordinates = pfa_coordinates
+        if pfa_flow:  # `model.MatchFlow`
+            self.flow = nn.Module()
+            self.flow.log_scale = nn.Parameter(torch.zeros(()))
+        self.pfa_flow = pfa_flow
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
@@ -242,6 +246,7 @@ class TorchEARNet(nn.Module):
         else:
             scale = 1.0 / math.sqrt(c)
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
+        flow = self._match_flow(q) if self.pfa_flow else None
         if self.correlation_layout == "displacements":  # `model.displacement_volume`
             index = torch.tensor(model_lib.displacement_index(h, w), dtype=torch.long)
             padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
@@ -249,6 +254,8 @@ class TorchEARNet(nn.Module):
         if self.pfa_coordinates:  # `model.coordinate_grid`
             grid = torch.tensor(model_lib.coordinate_grid(h, w), dtype=q.dtype)
             q = torch.cat([q, grid.permute(2, 0, 1)[None].expand(m, -1, -1, -1)], 1)
+        if flow is not None:
+            q = torch.cat([q, flow], 1)
         x = self.pfa(q).mean((2, 3))
         logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
         angles = self._decode(logits)
@@ -257,6 +264,15 @@ class TorchEARNet(nn.Module):
             c = F.relu(getattr(self, name)(c))
         c_logits = getattr(self, self.confidence[-1])(c)[:, 0] * self.logit_scale
         return logits, _euler_to_matrix(angles), torch.sigmoid(c_logits)
+
+    def _match_flow(self, q):
+        """`model.match_flow`: correlation `[M, h * w, h, w]` -> `[M, 5, h, w]`."""
+        h, w = q.shape[2:]
+        grid = torch.tensor(model_lib.isotropic_grid(h, w), dtype=q.dtype).permute(2, 0, 1)
+        p = torch.softmax(q * self.flow.log_scale.exp(), 1)
+        dy, dx = (torch.einsum("mkab,k->mab", p, g.flatten()) - g for g in grid)
+        y, x = grid
+        return torch.stack([dy, dx, p.amax(1), x * dy - y * dx, x * dx + y * dy], 1)
 
     def _decode(self, logits):
         """Bin logits `[M, 3, B]` -> angles `[M, 3]` (`geometry.expected_angle`)."""
@@ -297,7 +313,8 @@ def build_torch_model(model_config, feature_positions):
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
         encoder=cfg.encoder, correlation=cfg.correlation,
-        correlation_layout=cfg.correlation_layout, pfa_coordinates=cfg.pfa_coordinates)
+        correlation_layout=cfg.correlation_layout, pfa_coordinates=cfg.pfa_coordinates,
+        pfa_flow=cfg.pfa_flow)
 
 
 def feature_positions(variables):
