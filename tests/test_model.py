@@ -245,18 +245,22 @@ def test_pfa_coordinates_make_the_head_see_where_a_match_sits():
 
 def test_match_flow_against_a_loop_over_positions():
     """Softmax-weighted displacements, peak, curl and divergence, by a plain loop with the
-    grid written out: cell k sits at (k + 1/2 - n/2) / (max(h, w) / 2)."""
+    grid written out: cell k sits at (k + 1/2 - n/2) / (max(h, w) / 2); the softmax reads
+    each position's correlations standardised, so scaling the volume changes nothing."""
     rng = np.random.default_rng(3)
     m, h, w = 2, 3, 4
     q = rng.normal(size=(m, h, w, h * w)).astype(np.float32)
     out = np.asarray(model_lib.match_flow(jnp.asarray(q), 0.4))
+    np.testing.assert_allclose(model_lib.match_flow(jnp.asarray(50 * q + 3), 0.4), out,
+                               atol=1e-5)
     s = max(h, w) / 2
     ys, xs = np.meshgrid((np.arange(h) + 0.5 - h / 2) / s, (np.arange(w) + 0.5 - w / 2) / s,
                          indexing="ij")
     for k in range(m):
         for a in range(h):
             for b in range(w):
-                e = np.exp(np.exp(0.4) * q[k, a, b].astype(np.float64))
+                z = (q[k, a, b] - q[k, a, b].mean()) / q[k, a, b].std()
+                e = np.exp(np.exp(0.4) * z.astype(np.float64))
                 prob = e / e.sum()
                 dy = prob @ ys.ravel() - ys[a, b]
                 dx = prob @ xs.ravel() - xs[a, b]
@@ -274,7 +278,7 @@ def test_match_flow_reads_a_one_cell_shift():
     f_i = rng.normal(size=(1, h, w, c)).astype(np.float32)
     f_j = np.roll(f_i, 1, axis=2)
     q = model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j))
-    out = np.asarray(model_lib.match_flow(q, np.log(4.0)))[0, :, :-1]  # last column: no match
+    out = np.asarray(model_lib.match_flow(q, np.log(3.0)))[0, :, :-1]  # last column: no match
     np.testing.assert_allclose(out[..., 1], 2 / max(h, w), atol=1e-3)
     np.testing.assert_allclose(out[..., 0], 0.0, atol=1e-3)
     assert (out[..., 2] > 0.99).all()

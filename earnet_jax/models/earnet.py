@@ -310,6 +310,9 @@ def coordinate_grid(h, w):
 
 
 FLOW_CHANNELS = 5
+# Added to the variance of a position's correlations before `match_flow`'s rsqrt: a
+# position that matches everywhere alike (a zero feature) gets uniform probabilities.
+FLOW_EPSILON = 1e-6
 
 
 @functools.cache
@@ -330,17 +333,25 @@ def match_flow(q, log_scale):
     `[M, h, w, 5]` float32 (dy, dx, peak, curl, div).
 
     Each position of the first image matches the second image's positions with
-    probabilities `softmax(q exp(log_scale))`; (dy, dx) is the expected displacement and
-    peak the largest probability, both in the units of `isotropic_grid`. About the centre
-    (y, x): curl = x dy - y dx and div = x dx + y dy. For a camera that only rotates by
-    small angles the displacement field is to first order a shift (pan, tilt) plus a
-    turn about the centre (roll), so the PFA's mean pool over these channels holds the
-    shift and the roll's angle times the mean of x^2 + y^2, whatever the scene shows,
-    with sub-cell resolution (a cell of an 8 x 10 map spans ~6 deg).
+    probabilities `softmax(z exp(log_scale))`, z its correlations standardised over the
+    second image's positions (zero mean, unit variance: the raw dot volume of a trained
+    encoder spreads by ~50 between positions, which makes the softmax a hard argmax, a
+    flow in whole cells with no gradient to its scale). (dy, dx) is the expected
+    displacement and peak the largest probability, both in the units of
+    `isotropic_grid`. About the centre (y, x): curl = x dy - y dx and div = x dx + y dy.
+    For a camera that only rotates by small angles the displacement field is to first
+    order a shift (pan, tilt) plus a turn about the centre (roll), so the PFA's mean pool
+    over these channels holds the shift and the roll's angle times the mean of
+    x^2 + y^2, whatever the scene shows, with sub-cell resolution (a cell of an 8 x 10
+    map spans ~6 deg).
     """
     m, h, w, _ = q.shape
     grid = jnp.asarray(isotropic_grid(h, w))
-    p = jax.nn.softmax(q.astype(jnp.float32) * jnp.exp(log_scale), axis=-1)
+    q = q.astype(jnp.float32)
+    centred = q - jnp.mean(q, -1, keepdims=True)
+    z = centred * jax.lax.rsqrt(jnp.mean(jnp.square(centred), -1, keepdims=True)
+                                + FLOW_EPSILON)
+    p = jax.nn.softmax(z * jnp.exp(log_scale), axis=-1)
     flow = p @ grid.reshape(h * w, 2) - grid  # [M, h, w, 2]
     y, x = grid[..., 0], grid[..., 1]
     dy, dx = flow[..., 0], flow[..., 1]
@@ -348,11 +359,14 @@ def match_flow(q, log_scale):
 
 
 class MatchFlow(nn.Module):
-    """`match_flow` with its softmax scale learned (`log_scale`, 0 at init)."""
+    """`match_flow` with its softmax scale learned (`log_scale`, 1 at init: on the
+    features of a trained encoder the peak probability is then ~0.6, against ~0.2 at 0,
+    where the flat tail pulls every expected match toward the map's centre;
+    `benchmarks/flow_probe.py` reads these channels)."""
 
     @nn.compact
     def __call__(self, q):
-        return match_flow(q, self.param("log_scale", nn.initializers.zeros, ()))
+        return match_flow(q, self.param("log_scale", nn.initializers.ones, ()))
 
 
 class PairHead(nn.Module):

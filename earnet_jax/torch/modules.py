@@ -192,7 +192,7 @@ class TorchEARNet(nn.Module):
         self.pfa_coordinates = pfa_coordinates
         if pfa_flow:  # `model.MatchFlow`
             self.flow = nn.Module()
-            self.flow.log_scale = nn.Parameter(torch.zeros(()))
+            self.flow.log_scale = nn.Parameter(torch.ones(()))
         self.pfa_flow = pfa_flow
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
@@ -269,7 +269,9 @@ class TorchEARNet(nn.Module):
         """`model.match_flow`: correlation `[M, h * w, h, w]` -> `[M, 5, h, w]`."""
         h, w = q.shape[2:]
         grid = torch.tensor(model_lib.isotropic_grid(h, w), dtype=q.dtype).permute(2, 0, 1)
-        p = torch.softmax(q * self.flow.log_scale.exp(), 1)
+        centred = q - q.mean(1, keepdim=True)
+        z = centred * torch.rsqrt(centred.square().mean(1, keepdim=True) + model_lib.FLOW_EPSILON)
+        p = torch.softmax(z * self.flow.log_scale.exp(), 1)
         dy, dx = (torch.einsum("mkab,k->mab", p, g.flatten()) - g for g in grid)
         y, x = grid
         return torch.stack([dy, dx, p.amax(1), x * dy - y * dx, x * dx + y * dy], 1)
