@@ -44,7 +44,9 @@ from rotation_bias import AXES, euler_deg  # noqa: E402
 
 def pair_features(model, variables, log_scales):
     """Jitted `images [B, N, H, W, 3]` -> (probe features `[B P, 10 S]`, the head's
-    relative rotations `[B, P, 3, 3]`), S = len(log_scales)."""
+    relative rotations `[B, P, 3, 3]`, spread and peaks `[1 + S]`), S = len(log_scales):
+    the correlations' standard deviation over the second image's positions and the mean
+    peak probability at each scale, both averaged over the batch's positions."""
     correlation = model.correlation
 
     @jax.jit
@@ -56,31 +58,35 @@ def pair_features(model, variables, log_scales):
         i, j = pair_indices(n)
         f_i, f_j = (feats[:, k].reshape(-1, *feats.shape[2:]) for k in (i, j))
         q = model_lib.correlation_volume(f_i, f_j, correlation)
-        stats = []
+        stats, peaks = [], [jnp.std(q, -1).mean()]
         for log_scale in log_scales:
             flow = model_lib.match_flow(q, log_scale)  # [M, h, w, 5]
             peak = flow[..., 2:3]
             stats += [flow.mean((1, 2)), (flow * peak).sum((1, 2)) / peak.sum((1, 2))]
+            peaks.append(peak.mean())
         out = model.apply(variables, images, train=False, use_averaging=False)
-        return jnp.concatenate(stats, -1), out.relative_rotations
+        return jnp.concatenate(stats, -1), out.relative_rotations, jnp.stack(peaks)
 
     return run
 
 
 def collect(config, workdir, run, split, batches):
-    """`{source: (features [M, F], true [M, 3], head [M, 3])}`, angles in degrees."""
+    """`{source: (features [M, F], true [M, 3], head [M, 3], spread and peaks [1 + S])}`,
+    angles in degrees."""
     result = {}
     for name, _ in sources.data_sources(config, workdir, split):
-        xs, true, head = [], [], []
+        xs, true, head, peaks = [], [], [], []
         dataset = sources.eval_dataset(config, workdir, config.eval_batch_size, name, split)
         for k, batch in enumerate(dataset):
             if k == batches:
                 break
-            x, rel = run(jnp.asarray(batch["images"]))
+            x, rel, peak = run(jnp.asarray(batch["images"]))
             xs.append(np.asarray(x, np.float64))
+            peaks.append(np.asarray(peak)[None])
             head.append(euler_deg(rel))
             true.append(euler_deg(relative_targets(np.asarray(batch["rotations"]))))
-        result[name] = tuple(np.concatenate(a) for a in (xs, true, head))
+        result[name] = (*(np.concatenate(a) for a in (xs, true, head)),
+                        np.concatenate(peaks).mean(0))
     return result
 
 
@@ -95,7 +101,7 @@ def fit_ridge(x, y, ridge):
 
 def rows_for(val, predict):
     rows = []
-    for name, (x, true, head) in val.items():
+    for name, (x, true, head, _) in val.items():
         for reader, predicted in (("head", head), ("probe", predict(x))):
             error = np.abs(predicted - true)
             for a, axis in enumerate(AXES):
@@ -140,9 +146,15 @@ def main():
             print(f"| {name} | {axis} | {head['pairs']} | {head['median_abs_error']:.2f} | "
                   f"{probe['median_abs_error']:.2f} | {head['slope']:.2f} | "
                   f"{probe['slope']:.2f} |")
+    matches = {name: dict(correlation_spread=float(v[3][0]),
+                          mean_peak=[float(p) for p in v[3][1:]]) for name, v in val.items()}
+    for name, m in matches.items():
+        peaks = ", ".join(f"{p:.2f}" for p in m["mean_peak"])
+        print(f"{name}: correlation spread over positions {m['correlation_spread']:.1f}, "
+              f"mean peak probability at the log-scales {peaks}")
     if args.json:
         args.json.write_text(json.dumps(dict(train_pairs=train_pairs, log_scales=log_scales,
-                                             rows=rows), indent=1))
+                                             rows=rows, matches=matches), indent=1))
 
 
 if __name__ == "__main__":
