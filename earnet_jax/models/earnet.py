@@ -335,10 +335,10 @@ def match_flow(q, log_scale):
     Each position of the first image matches the second image's positions with
     probabilities `softmax(z exp(log_scale))`, z its correlations standardised over the
     second image's positions (zero mean, unit variance: the raw dot volume of a trained
-    encoder spreads by ~50 between positions, which makes the softmax a hard argmax, a
-    flow in whole cells with no gradient to its scale). (dy, dx) is the expected
-    displacement and peak the largest probability, both in the units of
-    `isotropic_grid`. About the centre (y, x): curl = x dy - y dx and div = x dx + y dy.
+    encoder spreads by ~50 between positions, `benchmarks/flow_probe.py` prints it, which
+    makes the softmax a hard argmax, a flow in whole cells with no gradient to its scale).
+    (dy, dx) is the expected displacement and peak the largest probability, both in the
+    units of `isotropic_grid`. About the centre (y, x): curl = x dy - y dx and div = x dx + y dy.
     For a camera that only rotates by small angles the displacement field is to first
     order a shift (pan, tilt) plus a turn about the centre (roll), so the PFA's mean pool
     over these channels holds the shift and the roll's angle times the mean of
