@@ -61,9 +61,8 @@ def pair_features(model, variables, log_scales):
         stats, peaks = [], [jnp.std(q, -1).mean()]
         for log_scale in log_scales:
             flow = model_lib.match_flow(q, log_scale)  # [M, h, w, 5]
-            peak = flow[..., 2:3]
-            stats += [flow.mean((1, 2)), (flow * peak).sum((1, 2)) / peak.sum((1, 2))]
-            peaks.append(peak.mean())
+            stats.append(model_lib.pooled_flow(flow))
+            peaks.append(flow[..., 2].mean())
         out = model.apply(variables, images, train=False, use_averaging=False)
         return jnp.concatenate(stats, -1), out.relative_rotations, jnp.stack(peaks)
 

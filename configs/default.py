@@ -56,6 +56,7 @@ def get_config():
             correlation_layout="positions",  # PFA channels: "positions" or "displacements"
             pfa_coordinates=False,  # PFA also reads each position's (y, x)
             pfa_flow=False,  # PFA also reads each position's soft-match displacement
+            head_flow=False,  # rotation branch also reads the pooled soft-match flow
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

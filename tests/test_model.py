@@ -284,6 +284,48 @@ def test_match_flow_reads_a_one_cell_shift():
     assert (out[..., 2] > 0.99).all()
 
 
+def test_pooled_flow_against_numpy_means():
+    """Plain means over positions, then means weighted by each position's peak."""
+    flow = np.random.default_rng(5).uniform(0.1, 1.0, size=(2, 3, 4, 5)).astype(np.float32)
+    out = np.asarray(model_lib.pooled_flow(jnp.asarray(flow)))
+    assert out.shape == (2, model_lib.POOLED_FLOW_FEATURES)
+    for k in range(2):
+        cells = flow[k].reshape(-1, 5).astype(np.float64)
+        weighted = np.average(cells, axis=0, weights=cells[:, 2])
+        np.testing.assert_allclose(out[k], np.r_[cells.mean(0), weighted], rtol=1e-5)
+
+
+def test_head_flow_adds_a_path_from_the_pooled_flow_to_the_angles():
+    """`head_flow` leaves the PFA's input as it is and adds `flow_bn` and a bias-free
+    `rotation_flow_fc` into the rotation branch's hidden layer: with that layer's kernel
+    zero the head gives the logits of the same head without it; with any other kernel
+    the logits change."""
+    h, w, c = 3, 4, 16
+    rng = np.random.default_rng(6)
+    f_i, f_j = (jnp.asarray(rng.normal(size=(2, h, w, c)), jnp.float32) for _ in range(2))
+    fields = dict(num_bins=12, pfa_width=8, rotation_hidden=8, confidence_hidden=(8,),
+                  correlation_layout="displacements")
+    plain = model_lib.PairHead(**fields)
+    with_flow = model_lib.PairHead(**fields, head_flow=True)
+    variables = with_flow.init(rbg_key(1), f_i, f_j, False)
+    params = variables["params"]
+    assert params["pfa"]["conv1"]["kernel"].shape[2] == (2 * h - 1) * (2 * w - 1)
+    assert params["rotation_flow_fc"]["kernel"].shape == (model_lib.POOLED_FLOW_FEATURES, 8)
+    assert "bias" not in params["rotation_flow_fc"]
+    assert "flow_bn" in variables["batch_stats"]
+    zeroed = {**params, "rotation_flow_fc": {"kernel": jnp.zeros((10, 8))}}
+    base = {"params": {k: v for k, v in params.items()
+                       if k not in ("flow", "flow_bn", "rotation_flow_fc")},
+            "batch_stats": {k: v for k, v in variables["batch_stats"].items()
+                            if k != "flow_bn"}}
+    reference = plain.apply(base, f_i, f_j, False)[0]
+    np.testing.assert_allclose(
+        with_flow.apply({**variables, "params": zeroed}, f_i, f_j, False)[0], reference,
+        atol=1e-6)
+    changed = with_flow.apply(variables, f_i, f_j, False)[0]
+    assert np.abs(np.asarray(changed) - np.asarray(reference)).max() > 1e-4
+
+
 def test_gradients_reach_every_parameter(tiny):
     net, variables, images = tiny
     params = variables["params"]

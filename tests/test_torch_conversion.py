@@ -111,15 +111,17 @@ def test_torch_model_options_match_jax(converted, key, value, seed):
         setattr(module, key, default)
 
 
-@pytest.mark.parametrize("layout, coordinates, flow", [("displacements", False, False),
-                                                       ("displacements", True, False),
-                                                       ("positions", True, False),
-                                                       ("displacements", False, True)])
-def test_torch_pfa_input_options_match_jax(layout, coordinates, flow):
+@pytest.mark.parametrize("layout, coordinates, flow, head_flow", [
+    ("displacements", False, False, False), ("displacements", True, False, False),
+    ("positions", True, False, False), ("displacements", False, True, False),
+    ("displacements", False, False, True)])
+def test_torch_pfa_input_options_match_jax(layout, coordinates, flow, head_flow):
     """A model built with another PFA input (`correlation_layout`, `pfa_coordinates`,
-    `pfa_flow`: its own PFA shape), converted and run on both sides."""
+    `pfa_flow`: its own PFA shape) or with `head_flow` (the pooled flow's BatchNorm and
+    dense layer), converted and run on both sides."""
     cfg = tiny_config()
-    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow)
+    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow,
+               head_flow=head_flow)
     cfg, variables, module = _converted(cfg)
     h = -(-SIZE // 16)
     positions = (2 * h - 1) ** 2 if layout == "displacements" else h * h

@@ -81,6 +81,10 @@ def default_model_config():
             # its expected displacement (dy, dx), the match's peak probability, and the
             # displacement's curl and divergence about the image centre.
             pfa_flow=False,
+            # The rotation branch also reads the pair's pooled match flow (`pooled_flow`,
+            # batch-normalised) through its own dense layer into its hidden layer: the
+            # matches' mean motion reaches the angles without passing the PFA's block.
+            head_flow=False,
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -358,6 +362,21 @@ def match_flow(q, log_scale):
     return jnp.stack([dy, dx, jnp.max(p, -1), x * dy - y * dx, x * dx + y * dy], -1)
 
 
+POOLED_FLOW_FEATURES = 2 * FLOW_CHANNELS
+
+
+def pooled_flow(flow):
+    """`match_flow` channels `[M, h, w, 5]` -> their means over positions `[M, 10]`: plain,
+    then weighted by each position's peak probability (a position whose match is sure,
+    not spread over a blank wall or off the map, counts more).
+
+    A linear read of these means from a pretrained encoder beat the trained head on the
+    HoloLens validation frames' `Rz` and pan (`benchmarks/flow_probe.py`)."""
+    peak = flow[..., 2:3]
+    return jnp.concatenate([flow.mean((1, 2)), (flow * peak).sum((1, 2)) / peak.sum((1, 2))],
+                           -1)
+
+
 class MatchFlow(nn.Module):
     """`match_flow` with its softmax scale learned (`log_scale`, 1 at init: on the
     features of a trained encoder the peak probability is then ~0.6, against ~0.2 at 0,
@@ -378,6 +397,7 @@ class PairHead(nn.Module):
     correlation_layout: str = "positions"
     pfa_coordinates: bool = False
     pfa_flow: bool = False
+    head_flow: bool = False
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -393,7 +413,9 @@ class PairHead(nn.Module):
         relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
                                self.correlation)
-        flow = MatchFlow(name="flow")(q).astype(q.dtype) if self.pfa_flow else None
+        flow = None
+        if self.pfa_flow or self.head_flow:
+            flow = MatchFlow(name="flow")(q).astype(q.dtype)
         if self.correlation_layout == "displacements":
             q = displacement_volume(q)
         elif self.correlation_layout != "positions":
@@ -403,13 +425,17 @@ class PairHead(nn.Module):
             m, h, w, _ = q.shape
             grid = jnp.broadcast_to(jnp.asarray(coordinate_grid(h, w), q.dtype), (m, h, w, 2))
             q = jnp.concatenate([q, grid], axis=-1)
-        if flow is not None:
+        if self.pfa_flow:
             q = jnp.concatenate([q, flow], axis=-1)
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
 
         dense = partial(nn.Dense, dtype=self.dtype, kernel_init=_dense_init)
-        r = nn.relu(dense(self.rotation_hidden, name="rotation_fc1")(x))
+        r = dense(self.rotation_hidden, name="rotation_fc1")(x)
+        if self.head_flow:
+            pooled = _batch_norm(self.layers, train, self.dtype, "flow_bn")(pooled_flow(flow))
+            r = r + dense(self.rotation_hidden, use_bias=False, name="rotation_flow_fc")(pooled)
+        r = nn.relu(r)
         logits = dense(3 * self.num_bins, name="rotation_fc2")(r)
         logits = logits.astype(jnp.float32).reshape(-1, 3, self.num_bins)
         angles = geometry.expected_angle(logits, self.circular_decoding,
@@ -449,6 +475,7 @@ class EARNet(nn.Module):
     correlation_layout: str = "positions"
     pfa_coordinates: bool = False
     pfa_flow: bool = False
+    head_flow: bool = False
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -479,6 +506,7 @@ class EARNet(nn.Module):
             correlation_layout=self.correlation_layout,
             pfa_coordinates=self.pfa_coordinates,
             pfa_flow=self.pfa_flow,
+            head_flow=self.head_flow,
             rotation_hidden=self.rotation_hidden,
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,

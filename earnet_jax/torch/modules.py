@@ -179,7 +179,8 @@ class TorchEARNet(nn.Module):
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
                  symmetric_pairs=False, encoder="resnet18", correlation="dot",
-                 correlation_layout="positions", pfa_coordinates=False, pfa_flow=False):
+                 correlation_layout="positions", pfa_coordinates=False, pfa_flow=False,
+                 head_flow=False):
         super().__init__()
         if correlation not in model_lib.CORRELATIONS:
             raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
@@ -190,10 +191,11 @@ class TorchEARNet(nn.Module):
         self.correlation = correlation
         self.correlation_layout = correlation_layout
         self.pfa_coordinates = pfa_coordinates
-        if pfa_flow:  # `model.MatchFlow`
+        if pfa_flow or head_flow:  # `model.MatchFlow`
             self.flow = nn.Module()
             self.flow.log_scale = nn.Parameter(torch.ones(()))
         self.pfa_flow = pfa_flow
+        self.head_flow = head_flow
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
@@ -209,6 +211,10 @@ class TorchEARNet(nn.Module):
         _register_normalization(self, encoder)
         self.pfa = BasicBlock(feature_positions, pfa_width)
         self.rotation_fc1 = nn.Linear(pfa_width, rotation_hidden)
+        if head_flow:  # `model.pooled_flow` into the rotation branch
+            self.flow_bn = nn.BatchNorm1d(model_lib.POOLED_FLOW_FEATURES)
+            self.rotation_flow_fc = nn.Linear(model_lib.POOLED_FLOW_FEATURES, rotation_hidden,
+                                              bias=False)
         self.rotation_fc2 = nn.Linear(rotation_hidden, 3 * num_bins)
         sizes = (pfa_width, *confidence_hidden, 1)
         self.confidence = [f"confidence_fc{k}" for k in range(1, len(sizes))]
@@ -246,7 +252,7 @@ class TorchEARNet(nn.Module):
         else:
             scale = 1.0 / math.sqrt(c)
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
-        flow = self._match_flow(q) if self.pfa_flow else None
+        flow = self._match_flow(q) if self.pfa_flow or self.head_flow else None
         if self.correlation_layout == "displacements":  # `model.displacement_volume`
             index = torch.tensor(model_lib.displacement_index(h, w), dtype=torch.long)
             padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
@@ -254,10 +260,15 @@ class TorchEARNet(nn.Module):
         if self.pfa_coordinates:  # `model.coordinate_grid`
             grid = torch.tensor(model_lib.coordinate_grid(h, w), dtype=q.dtype)
             q = torch.cat([q, grid.permute(2, 0, 1)[None].expand(m, -1, -1, -1)], 1)
-        if flow is not None:
+        if self.pfa_flow:
             q = torch.cat([q, flow], 1)
         x = self.pfa(q).mean((2, 3))
-        logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
+        r = self.rotation_fc1(x)
+        if self.head_flow:
+            peak = flow[:, 2:3]
+            pooled = torch.cat([flow.mean((2, 3)), (flow * peak).sum((2, 3)) / peak.sum((2, 3))], 1)
+            r = r + self.rotation_flow_fc(self.flow_bn(pooled))
+        logits = self.rotation_fc2(F.relu(r)).reshape(m, 3, self.num_bins)
         angles = self._decode(logits)
         c = x
         for name in self.confidence[:-1]:
@@ -316,7 +327,7 @@ def build_torch_model(model_config, feature_positions):
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
         encoder=cfg.encoder, correlation=cfg.correlation,
         correlation_layout=cfg.correlation_layout, pfa_coordinates=cfg.pfa_coordinates,
-        pfa_flow=cfg.pfa_flow)
+        pfa_flow=cfg.pfa_flow, head_flow=cfg.head_flow)
 
 
 def feature_positions(variables):
@@ -342,7 +353,7 @@ def _torch_module_name(path):
 
 
 def _is_batch_norm(flax_module):
-    return flax_module.startswith("bn") or flax_module == "downsample_bn"
+    return flax_module.startswith("bn") or flax_module.endswith("_bn")
 
 
 def _torch_key(collection, module, leaf):
