@@ -83,7 +83,8 @@ def default_model_config():
             pfa_flow=False,
             # The rotation branch also reads the pair's pooled match flow (`pooled_flow`,
             # batch-normalised) through its own dense layer into its hidden layer: the
-            # matches' mean motion reaches the angles without passing the PFA's block.
+            # matches' mean motion reaches the angles without passing the PFA's block
+            # (3 seeds of configs/real_cpu.py worse on validation: docs/experiments.md).
             head_flow=False,
             rotation_hidden=512,
             confidence_hidden=(512, 256),
