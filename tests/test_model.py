@@ -313,7 +313,8 @@ def test_head_flow_adds_a_path_from_the_pooled_flow_to_the_angles():
     assert params["rotation_flow_fc"]["kernel"].shape == (model_lib.POOLED_FLOW_FEATURES, 8)
     assert "bias" not in params["rotation_flow_fc"]
     assert "flow_bn" in variables["batch_stats"]
-    zeroed = {**params, "rotation_flow_fc": {"kernel": jnp.zeros((10, 8))}}
+    zeroed = {**params, "rotation_flow_fc": {"kernel": jnp.zeros_like(
+        params["rotation_flow_fc"]["kernel"])}}
     base = {"params": {k: v for k, v in params.items()
                        if k not in ("flow", "flow_bn", "rotation_flow_fc")},
             "batch_stats": {k: v for k, v in variables["batch_stats"].items()
