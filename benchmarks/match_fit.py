@@ -1,0 +1,208 @@
+"""Rotations fitted to the encoder's own matches, next to the trained head: do a run's
+features hold the relative rotations of new frames in a form that plain geometry reads?
+
+    python benchmarks/match_fit.py --workdir runs/real [--stage pretrain] [--split val]
+
+For every pair of every set of each source of the split, the features of one encoder
+unit (`--unit`, default `blocks_4`: Lite0's last unit at stride 8, frozen ImageNet
+weights in configs/real_cpu.py) are L2-normalised at each position and matched by
+mutual nearest neighbour; each match is placed to sub-cell precision by a parabola
+through the correlations about its peak. With the prepared index's intrinsics the
+matches give three estimates of the pair's rotation `R_ij = R_j R_i^T`:
+
+  head       the trained pair head (pretraining's pair output, one direction).
+  refined    the rotation nearest the matches' bearings (weighted Kabsch), reweighted
+             from the head's estimate by a Cauchy loss of scale `--scale` (radians on
+             the unit sphere; 8 iterations): it ignores the camera's translation.
+  essential  cv2.findEssentialMat (RANSAC, 1 px) and cv2.recoverPose on the matches:
+             translation included; the head's estimate where it fails or where fewer
+             than 8 matches are mutual.
+
+Prints per source the number of pairs and the median and mean geodesic error of each
+(and of identity), in degrees, and writes JSON (`--json`). A diagnostic: nothing here
+selects a model or a setting.
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import flags
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from earnet_jax import checkpointing, geometry, run_dir  # noqa: E402
+from earnet_jax.data import sources  # noqa: E402
+from earnet_jax.losses import relative_targets  # noqa: E402
+from earnet_jax.models import earnet as model_lib  # noqa: E402
+from earnet_jax.view_pairs import pair_indices  # noqa: E402
+
+ESTIMATES = ("identity", "head", "refined", "essential")
+MIN_MATCHES = 8
+
+
+def pair_correlations(model, variables, unit):
+    """Jitted `images [B, N, H, W, 3]` -> (cosine correlations of the unit's features
+    `[B P, h, w, h, w]`, the head's relative rotations `[B P, 3, 3]`)."""
+
+    @jax.jit
+    def run(images):
+        b, n = images.shape[:2]
+        _, state = model.apply(variables, images.reshape(b * n, *images.shape[2:]),
+                               method=model_lib.EARNet.encode, capture_intermediates=True,
+                               mutable=["intermediates"])
+        f = state["intermediates"]["encoder"][unit]["__call__"][0]
+        f = f / jnp.linalg.norm(f, axis=-1, keepdims=True)
+        f = f.reshape(b, n, *f.shape[1:])
+        i, j = pair_indices(n)
+        q = jnp.einsum("mabc,mdec->mabde", *(f[:, k].reshape(-1, *f.shape[2:]) for k in (i, j)))
+        out = model.apply(variables, images, train=False, use_averaging=False)
+        return q, out.relative_rotations.reshape(-1, 3, 3)
+
+    return run
+
+
+def _parabola_offset(before, peak, after, inside):
+    """Sub-cell offset of a peak from its two neighbours, in (-0.5, 0.5); 0 at a border."""
+    curvature = before - 2 * peak + after
+    flat = np.abs(curvature) <= 1e-9
+    offset = 0.5 * (before - after) / np.where(flat, np.inf, curvature)
+    return np.clip(offset, -0.5, 0.5) * inside
+
+
+def mutual_matches(q, image_hw):
+    """Correlations `[M, h, w, h, w]` -> (first image's pixels `[h w, 2]`, matched pixels
+    in the second `[M, h w, 2]`, mutual `[M, h w]` bool); pixels (x, y), centres at
+    integers (`data.intrinsics`)."""
+    m, h, w = q.shape[:3]
+    sy, sx = image_hw[0] / h, image_hw[1] / w
+    flat = q.reshape(m, h * w, h * w)
+    forward, backward = flat.argmax(-1), flat.argmax(-2)
+    mutual = np.take_along_axis(backward, forward, -1) == np.arange(h * w)[None]
+    py, px = np.divmod(forward, w)
+    volume = q.reshape(m, h * w, h, w)
+    rows, cols = np.arange(m)[:, None], np.arange(h * w)[None]
+
+    def at(y, x):
+        return volume[rows, cols, np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)]
+
+    peak = at(py, px)
+    oy = _parabola_offset(at(py - 1, px), peak, at(py + 1, px), (py > 0) & (py < h - 1))
+    ox = _parabola_offset(at(py, px - 1), peak, at(py, px + 1), (px > 0) & (px < w - 1))
+    yy, xx = np.divmod(np.arange(h * w), w)
+    first = np.stack([(xx + 0.5) * sx - 0.5, (yy + 0.5) * sy - 0.5], -1)
+    second = np.stack([(px + ox + 0.5) * sx - 0.5, (py + oy + 0.5) * sy - 0.5], -1)
+    return first, second, mutual
+
+
+def _bearings(k, pixels):
+    """Unit rays `[M, K, 3]` of pixels `[M, K, 2]` through intrinsics `[M, 3, 3]`."""
+    rays = np.einsum("mab,mkb->mka", np.linalg.inv(k),
+                     np.concatenate([pixels, np.ones(pixels.shape[:-1] + (1,))], -1))
+    return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+
+
+def _kabsch(x, y, weights):
+    """Rotations `[M, 3, 3]` minimising `sum_k w_k |y_k - R x_k|^2` (x, y `[M, K, 3]`)."""
+    u, _, vt = np.linalg.svd(np.einsum("mk,mki,mkj->mij", weights, y, x))
+    u[..., :, -1] *= np.sign(np.linalg.det(u @ vt))[:, None]
+    return u @ vt
+
+
+def refined_rotations(k, first, second, mutual, start, scale, iterations=8):
+    """Rotation-only fit to the mutual matches by IRLS (Cauchy, `scale`) from `start`."""
+    b1 = _bearings(k, np.broadcast_to(first, second.shape))
+    b2 = _bearings(k, second)
+    rotations = start
+    for _ in range(iterations):
+        residual = np.linalg.norm(b2 - np.einsum("mab,mkb->mka", rotations, b1), axis=-1)
+        rotations = _kabsch(b1, b2, mutual / (1 + np.square(residual / scale)))
+    return rotations
+
+
+def essential_rotations(k, first, second, mutual, fallback):
+    """cv2's five-point RANSAC and pose recovery per pair; `fallback` where it fails."""
+    out = fallback.copy()
+    for p in range(len(out)):
+        keep = mutual[p]
+        if keep.sum() < MIN_MATCHES:
+            continue
+        a, b = first[keep].astype(np.float64), second[p][keep].astype(np.float64)
+        try:
+            essential, inliers = cv2.findEssentialMat(a, b, k[p], method=cv2.RANSAC,
+                                                      prob=0.999, threshold=1.0)
+        except cv2.error:  # degenerate sample (solvePoly)
+            continue
+        if essential is None or essential.shape != (3, 3):
+            continue
+        _, rotation, _, _ = cv2.recoverPose(essential, a, b, k[p], mask=inliers)
+        out[p] = rotation
+    return out
+
+
+def source_errors(config, workdir, run, name, split, scale):
+    """`{estimate: geodesic errors [pairs]}` in degrees for one source."""
+    intrinsics = np.load(sources.prepared_index(config, workdir, split, name))["intrinsics"]
+    dataset = sources.eval_dataset(config, workdir, config.eval_batch_size, name, split)
+    errors, seen = {e: [] for e in ESTIMATES}, 0
+    for batch in dataset:
+        images = np.asarray(batch["images"])
+        b, n = images.shape[:2]
+        q, head = (np.asarray(a, np.float64) for a in run(jnp.asarray(images)))
+        true = np.asarray(relative_targets(np.asarray(batch["rotations"]))).reshape(-1, 3, 3)
+        # Every image of a set shares one camera in these sources; one K per pair.
+        i, _ = pair_indices(n)
+        k = intrinsics[seen:seen + b][:, i].reshape(-1, 3, 3)
+        seen += b
+        first, second, mutual = mutual_matches(q, images.shape[2:4])
+        estimates = dict(identity=np.broadcast_to(np.eye(3), head.shape), head=head,
+                         refined=refined_rotations(k, first, second, mutual, head, scale),
+                         essential=essential_rotations(k, first, second, mutual, head))
+        for e, rotations in estimates.items():
+            errors[e].append(np.asarray(geometry.geodesic_angle(rotations, true)))
+    return {e: np.degrees(np.concatenate(v)) for e, v in errors.items()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workdir", required=True, type=pathlib.Path)
+    parser.add_argument("--stage", default="pretrain")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--unit", default="blocks_4", help="encoder unit whose output is matched")
+    parser.add_argument("--scale", type=float, default=0.02, help="Cauchy scale of the refit")
+    parser.add_argument("--json", type=pathlib.Path, default=None)
+    args = parser.parse_args()
+    flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
+    config = checkpointing.read_config(args.workdir)
+    model = model_lib.build_model(run_dir.model_config_from(config))
+    variables = checkpointing.load_variables(run_dir.model_dir(args.workdir, args.stage))
+    run = pair_correlations(model, variables, args.unit)
+    rows = []
+    for name, _ in sources.data_sources(config, args.workdir, args.split):
+        errors = source_errors(config, args.workdir, run, name, args.split, args.scale)
+        for e in ESTIMATES:
+            rows.append(dict(source=name, estimate=e, pairs=len(errors[e]),
+                             median_deg=float(np.median(errors[e])),
+                             mean_deg=float(np.mean(errors[e]))))
+    print(f"{args.workdir} ({args.stage}), {args.split} pairs, matches of {args.unit}; "
+          f"geodesic error, degrees")
+    print("| source | pairs | " + " | ".join(f"{e} median / mean" for e in ESTIMATES) + " |")
+    print("|---|---|" + "---|" * len(ESTIMATES))
+    for name in dict.fromkeys(r["source"] for r in rows):
+        cells = {r["estimate"]: r for r in rows if r["source"] == name}
+        print(f"| {name} | {cells['head']['pairs']} | " + " | ".join(
+            f"{cells[e]['median_deg']:.2f} / {cells[e]['mean_deg']:.2f}" for e in ESTIMATES)
+              + " |")
+    if args.json:
+        args.json.write_text(json.dumps(dict(unit=args.unit, scale=args.scale, rows=rows),
+                                        indent=1))
+
+
+if __name__ == "__main__":
+    main()
