@@ -149,6 +149,9 @@ def essential_rotations(k, first, second, mutual, fallback):
 def source_errors(config, workdir, run, name, split, scale):
     """`{estimate: geodesic errors [pairs]}` in degrees for one source."""
     intrinsics = np.load(sources.prepared_index(config, workdir, split, name))["intrinsics"]
+    if not np.allclose(intrinsics, intrinsics[:, :1]):
+        raise ValueError(f"source {name!r}: the images of a set have different intrinsics; "
+                         f"the fits take one camera per pair")
     dataset = sources.eval_dataset(config, workdir, config.eval_batch_size, name, split)
     errors, seen = {e: [] for e in ESTIMATES}, 0
     for batch in dataset:
@@ -156,7 +159,6 @@ def source_errors(config, workdir, run, name, split, scale):
         b, n = images.shape[:2]
         q, head = (np.asarray(a, np.float64) for a in run(jnp.asarray(images)))
         true = np.asarray(relative_targets(np.asarray(batch["rotations"]))).reshape(-1, 3, 3)
-        # Every image of a set shares one camera in these sources; one K per pair.
         i, _ = pair_indices(n)
         k = intrinsics[seen:seen + b][:, i].reshape(-1, 3, 3)
         seen += b
