@@ -37,7 +37,7 @@ from absl import flags
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from earnet_jax import checkpointing, geometry, run_dir  # noqa: E402
+from earnet_jax import geometry, run_dir  # noqa: E402
 from earnet_jax.data import sources  # noqa: E402
 from earnet_jax.losses import relative_targets  # noqa: E402
 from earnet_jax.models import earnet as model_lib  # noqa: E402
@@ -181,10 +181,10 @@ def main():
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
-    config = checkpointing.read_config(args.workdir)
-    model = model_lib.build_model(run_dir.model_config_from(config))
-    variables = checkpointing.load_variables(run_dir.model_dir(args.workdir, args.stage))
-    run = pair_correlations(model, variables, args.unit)
+    loaded = run_dir.load_model_and_config(run_dir.model_dir(args.workdir, args.stage))
+    config = loaded.run_config
+    run = pair_correlations(model_lib.build_model(loaded.model_config), loaded.variables,
+                            args.unit)
     rows = []
     for name, _ in sources.data_sources(config, args.workdir, args.split):
         errors = source_errors(config, args.workdir, run, name, args.split, args.scale)
