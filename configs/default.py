@@ -49,11 +49,14 @@ def get_config():
         model=dict(
             encoder="resnet18",  # or "efficientnet_lite0"
             frozen_blocks=0,  # encoder units on running BatchNorm statistics, no gradient
+            feature_stride=16,  # of the features the PFA correlates: 16 (paper) or 8
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
             correlation="dot",  # PFA correlation: "dot" (paper, / sqrt(C)) or "cosine"
             correlation_layout="positions",  # PFA channels: "positions" or "displacements"
+            # Largest (dy, dx) offset in cells of "displacements"; None: the whole map.
+            max_displacement=ml_collections.FieldReference(None, field_type=tuple),
             pfa_coordinates=False,  # PFA also reads each position's (y, x)
             pfa_flow=False,  # PFA also reads each position's soft-match displacement
             head_flow=False,  # rotation branch also reads the pooled soft-match flow

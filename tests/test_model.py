@@ -175,6 +175,24 @@ def test_displacement_volume_matches_a_loop_over_offsets():
     np.testing.assert_allclose(d.sum(-1), q.sum(-1), rtol=1e-5)
 
 
+def test_bounded_displacement_volume_matches_a_loop_over_offsets():
+    """`max_displacement=(1, 2)`: channel (dy, dx) for |dy| <= 1, |dx| <= 2 only, in the
+    same order; a bound beyond the map is clipped to it."""
+    rng = np.random.default_rng(3)
+    h, w = 4, 5
+    q = rng.normal(size=(2, h, w, h * w)).astype(np.float32)
+    d = np.asarray(model_lib.displacement_volume(jnp.asarray(q), (1, 2)))
+    assert d.shape == (2, h, w, 3 * 5)
+    for m, a, b, dy, dx in np.ndindex(2, h, w, 3, 5):
+        y, x = a + dy - 1, b + dx - 2
+        want = q[m, a, b, y * w + x] if 0 <= y < h and 0 <= x < w else 0.0
+        assert d[m, a, b, dy * 5 + dx] == want
+    np.testing.assert_array_equal(model_lib.displacement_volume(jnp.asarray(q), (9, 9)),
+                                  model_lib.displacement_volume(jnp.asarray(q)))
+    with pytest.raises(ValueError, match="max_displacement must be >= 0"):
+        model_lib.displacement_volume(jnp.asarray(q), (-1, 2))
+
+
 def test_displacement_layout_sees_a_shift_the_same_at_every_position():
     """Features of the second image = the first's moved one cell right: in the
     displacements layout every position peaks in the same channel (dy, dx) = (0, 1), in
@@ -189,12 +207,14 @@ def test_displacement_layout_sees_a_shift_the_same_at_every_position():
     assert len(np.unique(np.asarray(jnp.argmax(q, -1))[0, :, :-1])) == h * (w - 1)
 
 
-@pytest.mark.parametrize("layout, coordinates, flow, channels", [
-    ("positions", False, False, 12), ("displacements", False, False, 35),
-    ("displacements", True, False, 37), ("displacements", False, True, 40)])
-def test_correlation_layout_sets_the_pfa_input(layout, coordinates, flow, channels):
+@pytest.mark.parametrize("layout, coordinates, flow, window, channels", [
+    ("positions", False, False, None, 12), ("displacements", False, False, None, 35),
+    ("displacements", True, False, None, 37), ("displacements", False, True, None, 40),
+    ("displacements", False, False, (1, 1), 9), ("displacements", False, False, (5, 1), 15)])
+def test_correlation_layout_sets_the_pfa_input(layout, coordinates, flow, window, channels):
     cfg = tiny_config()
-    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow)
+    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow,
+               max_displacement=window)
     net = model_lib.build_model(cfg)
     variables = model_lib.init_variables(net, rbg_key(0), 3, (48, 64))
     assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == channels
@@ -384,12 +404,16 @@ def test_build_model_reads_encoder_and_ignores_input_keys():
             model_lib.build_model(tiny_config(encoder="vgg")), rbg_key(0), N, (SIZE, SIZE)))
 
 
-@pytest.mark.parametrize("encoder, channels", [("resnet18", 32), ("efficientnet_lite0", 112)])
-def test_features_are_ceil_of_size_over_16(encoder, channels):
+@pytest.mark.parametrize("encoder, stride, channels", [
+    ("resnet18", 16, 32), ("efficientnet_lite0", 16, 112),
+    ("resnet18", 8, 16), ("efficientnet_lite0", 8, 40)])
+def test_features_are_ceil_of_size_over_the_stride(encoder, stride, channels):
     """Any image size works: stride-2 steps give ceil(n / 2) (symmetric padding for the
-    ResNet, TF-SAME for Lite0), so 40 x 72 -> 3 x 5 features, and 120 x 160 -> 8 x 10."""
-    net = model_lib.build_model(tiny_config(encoder=encoder))
-    for size, feature_size in (((40, 72), (3, 5)), ((120, 160), (8, 10))):
+    ResNet, TF-SAME for Lite0), so 40 x 72 -> 3 x 5 features, and 120 x 160 -> 8 x 10, at
+    stride 16; 5 x 9 and 15 x 20 at stride 8 (layer2 of widths (8, 16, 32), blocks_4)."""
+    net = model_lib.build_model(tiny_config(encoder=encoder, feature_stride=stride))
+    sizes = {16: ((3, 5), (8, 10)), 8: ((5, 9), (15, 20))}[stride]
+    for size, feature_size in zip(((40, 72), (120, 160)), sizes, strict=True):
         variables = jax.eval_shape(lambda s=size: model_lib.init_variables(net, rbg_key(0), 2, s))
         assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == (
             feature_size[0] * feature_size[1])
@@ -399,6 +423,9 @@ def test_features_are_ceil_of_size_over_16(encoder, channels):
         out = jax.eval_shape(lambda v, x: net.apply(v, x, train=False), variables,
                              jnp.zeros((1, 2, *size, 3), jnp.uint8))
         assert out.rotations.shape == (1, 2, 3, 3)
+    with pytest.raises(ValueError, match="feature_stride must be one of"):
+        model_lib.init_variables(model_lib.build_model(tiny_config(feature_stride=4)),
+                                 rbg_key(0), 2, (40, 72))
 
 
 # Encoder modules with 3 frozen units, and their units in order: (name, parameter /

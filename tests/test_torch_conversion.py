@@ -129,6 +129,26 @@ def test_torch_pfa_input_options_match_jax(layout, coordinates, flow, head_flow)
     _assert_torch_matches_jax(cfg, variables, module, 5)
 
 
+def test_torch_stride_8_and_bounded_displacements_match_jax():
+    """`feature_stride=8` (the encoder stops at layer2: 4 x 4 features of 32 x 32 images)
+    with `max_displacement=(1, 2)` (3 x 5 offsets), converted and run on both sides."""
+    cfg = tiny_config()
+    cfg.update(feature_stride=8, correlation_layout="displacements", max_displacement=(1, 2))
+    cfg, variables, module = _converted(cfg)
+    assert "layer3_0" not in variables["params"]["encoder"]
+    assert torch_model.feature_positions(variables) == 3 * 5
+    _assert_torch_matches_jax(cfg, variables, module, 6)
+    # A whole ResNet's state_dict (layer3 included) imports into the shorter encoder.
+    _, full_variables, full_module = _converted(tiny_config())
+    resnet = {k: v for k, v in full_module.state_dict().items()
+              if k.split(".")[0] in ("conv1", "bn1", "layer1", "layer2", "layer3")}
+    imported = torch_model.torchvision_resnet18_to_encoder(resnet, variables)
+    for c in ("params", "batch_stats"):
+        jax.tree_util.tree_map(np.testing.assert_array_equal, imported[c]["encoder"],
+                               {k: full_variables[c]["encoder"][k]
+                                for k in variables[c]["encoder"]})
+
+
 @pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])
 def test_torch_decoding_matches_jax(circular, window):
     """Bin logits -> angles: the torch module's decoding against `geometry.expected_angle`,

@@ -5,7 +5,8 @@ encoder normalises them its own way (`normalization.normalize_images`). The
 encoder (submodule "encoder") is ResNet18's stem + layer1..3 (config
 `encoder="resnet18"`) or EfficientNet-Lite0's stem + blocks 0..10
 (`"efficientnet_lite0"`, `efficientnet.py`); both end at stride 16 with
-ceil(H/16) x ceil(W/16) features. ResNet parameter names mirror
+ceil(H/16) x ceil(W/16) features, or with `feature_stride=8` one stage earlier
+(layer2, blocks_4: ceil(H/8) x ceil(W/8)). ResNet parameter names mirror
 torchvision's (`conv1`, `bn1`, `layer2_0/downsample_conv`, ...) so that
 `torch_model` can map them one to one onto `conv1`, `bn1`,
 `layer2.0.downsample.0`, ...
@@ -13,7 +14,7 @@ torchvision's (`conv1`, `bn1`, `layer2_0/downsample_conv`, ...) so that
 Pieces for large scenes, applied on their own with `model.apply(variables,
 ..., method=...)`:
   `EARNet.encode`        images `[M, H, W, 3]` -> features `[M, h, w, C]`,
-                         h, w = ceil(H/16), ceil(W/16)
+                         h, w = ceil(H/s), ceil(W/s), s = feature_stride
   `EARNet.decode_pairs`  features `(F_i, F_j)` `[M, h, w, C]` x 2 -> logits,
                          relative rotations, confidences of the M pairs.
 """
@@ -48,6 +49,8 @@ _conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 _dense_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
 ENCODERS = ("resnet18", "efficientnet_lite0")
+# Feature stride -> ResNet18 layers / Lite0 blocks the encoder runs.
+FEATURE_STRIDES = {16: (3, efficientnet.ENCODER_BLOCKS), 8: (2, 5)}
 # Config keys that describe the model's input, not EARNet fields.
 INPUT_KEYS = ("image_size", "keep_aspect_ratio")
 # Config keys that change how the model runs, not its variables (a run may resume with
@@ -64,6 +67,13 @@ def default_model_config():
             # no gradient: ResNet18 has 7 (stem, layer1_0, ..., layer3_1), Lite0 12
             # (stem, blocks_0..blocks_10).
             frozen_blocks=0,
+            # Stride of the features the PFA correlates: 16 (the paper's: ResNet18's layer3,
+            # Lite0's blocks_10) or 8 (ResNet18's layer2, 128 channels; Lite0's blocks_4, 40
+            # channels): cells half as wide, four times as many (`FEATURE_STRIDES`). Matches
+            # of the frozen ImageNet stride-8 features give HoloLens validation pairs'
+            # rotations more closely than the trained stride-16 head
+            # (`benchmarks/match_fit.py`).
+            feature_stride=16,
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
@@ -74,6 +84,11 @@ def default_model_config():
             # paper's; or "displacements" (h2 - h1, w2 - w1) from the first image's
             # position (`displacement_volume`).
             correlation_layout="positions",
+            # With "displacements": the largest offset (dy, dx) in cells that the channels
+            # hold (`displacement_index`); None: every offset within the map. Bounds the
+            # PFA's input channels at stride 8 ((2 dy + 1)(2 dx + 1) instead of
+            # (2h - 1)(2w - 1)).
+            max_displacement=ml_collections.FieldReference(None, field_type=tuple),
             # Two more PFA input channels: each position's (y, x) in [-1, 1]
             # (`coordinate_grid`), so that the PFA can weigh a match by where it sits.
             pfa_coordinates=False,
@@ -184,10 +199,11 @@ class BasicBlock(nn.Module):
 
 
 class ResNetEncoder(nn.Module):
-    """ResNet18 stem + layer1..layer3 (two BasicBlocks each): stride 16.
+    """ResNet18 stem + layer1..layer3 (two BasicBlocks each): stride 16; with
+    `num_layers=2`, stem + layer1..layer2: stride 8.
 
-    frozen_blocks: the first k of the 7 units (stem, layer1_0, layer1_1, ...,
-        layer3_1) run their BatchNorms on running averages even in training,
+    frozen_blocks: the first k of the 1 + 2 num_layers units (stem, layer1_0, layer1_1,
+        ..., layer3_1) run their BatchNorms on running averages even in training,
         and no gradient flows back through them (output stop_gradient-ed).
     """
 
@@ -195,15 +211,17 @@ class ResNetEncoder(nn.Module):
     frozen_blocks: int = 0
     layers: str = "flax"
     dtype: Any = jnp.float32
+    num_layers: int = 3
 
     @nn.compact
     def __call__(self, images, train):
         """RGB images `[M, H, W, 3]` in [0, 255] -> features
         `[M, ceil(H/16), ceil(W/16), widths[-1]]` (stride-2 steps with symmetric
-        padding give ceil(n / 2) each)."""
-        if not 0 <= self.frozen_blocks <= 7:
-            raise ValueError(f"frozen_blocks must be in [0, 7] for resnet18, "
-                             f"got {self.frozen_blocks}")
+        padding give ceil(n / 2) each); stride 8 and widths[1] with two layers."""
+        units = 1 + 2 * self.num_layers
+        if not 0 <= self.frozen_blocks <= units:
+            raise ValueError(f"frozen_blocks must be in [0, {units}] for resnet18 with "
+                             f"{self.num_layers} layers, got {self.frozen_blocks}")
         x = normalize_images(images, "resnet18").astype(self.dtype)
         frozen = self.frozen_blocks > 0
         ls = layer_set(self.layers)
@@ -214,7 +232,8 @@ class ResNetEncoder(nn.Module):
         x = ls.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))  # pads with -inf
         x = jax.lax.stop_gradient(x) if frozen else x
         unit = 1
-        for layer, (width, stride) in enumerate(zip(self.widths, (1, 2, 2), strict=True), 1):
+        stages = zip(self.widths[:self.num_layers], (1, 2, 2)[:self.num_layers], strict=True)
+        for layer, (width, stride) in enumerate(stages, 1):
             for block in range(2):
                 frozen = unit < self.frozen_blocks
                 x = BasicBlock(width, stride if block == 0 else 1, self.layers, self.dtype,
@@ -260,17 +279,30 @@ def correlation_volume(f_i, f_j, kind="dot"):
     return q.reshape(m, h, w, h * w)
 
 
-@functools.cache
-def displacement_index(h, w):
-    """Gather table of `displacement_volume`: `[h, w, (2h-1)(2w-1)]` int32, read-only
-    (cached: the torch module reads it on every forward).
+def displacement_range(h, w, max_displacement=None):
+    """The largest offsets `(Dy, Dx)` that a displacement volume of an `h x w` map holds:
+    `max_displacement` clipped to the map, or `(h - 1, w - 1)` without it."""
+    if max_displacement is None:
+        return h - 1, w - 1
+    dy, dx = (int(d) for d in max_displacement)
+    if dy < 0 or dx < 0:
+        raise ValueError(f"max_displacement must be >= 0, got {tuple(max_displacement)}")
+    return min(dy, h - 1), min(dx, w - 1)
 
-    Entry `[a, b, (dy + h - 1) * (2w - 1) + dx + w - 1]` is the flat position
+
+@functools.cache
+def displacement_index(h, w, max_displacement=None):
+    """Gather table of `displacement_volume`: `[h, w, (2 Dy + 1)(2 Dx + 1)]` int32,
+    read-only (cached: the torch module reads it on every forward); `(Dy, Dx) =
+    displacement_range(h, w, max_displacement)`, `(h - 1, w - 1)` by default.
+
+    Entry `[a, b, (dy + Dy) * (2 Dx + 1) + dx + Dx]` is the flat position
     `(a + dy) * w + b + dx` of the second image, or `h * w` (a zero column) where that
     position lies outside the map.
     """
-    a, b, dy, dx = np.meshgrid(np.arange(h), np.arange(w), np.arange(1 - h, h),
-                               np.arange(1 - w, w), indexing="ij")
+    dy_max, dx_max = displacement_range(h, w, max_displacement)
+    a, b, dy, dx = np.meshgrid(np.arange(h), np.arange(w), np.arange(-dy_max, dy_max + 1),
+                               np.arange(-dx_max, dx_max + 1), indexing="ij")
     y, x = a + dy, b + dx
     inside = (y >= 0) & (y < h) & (x >= 0) & (x < w)
     index = np.where(inside, y * w + x, h * w).reshape(h, w, -1).astype(np.int32)
@@ -278,10 +310,10 @@ def displacement_index(h, w):
     return index
 
 
-def displacement_volume(q):
+def displacement_volume(q, max_displacement=None):
     """Re-index a correlation volume by displacement: `[M, h, w, h * w]` ->
-    `[M, h, w, (2h-1)(2w-1)]`, channel `(dy, dx)` = correlation of position (a, b)
-    with (a + dy, b + dx), 0 outside the map.
+    `[M, h, w, (2 Dy + 1)(2 Dx + 1)]` (`displacement_index`), channel `(dy, dx)` =
+    correlation of position (a, b) with (a + dy, b + dx), 0 outside the map.
 
     In the paper's layout a channel names an absolute position of the second image, and
     the PFA's convolutions, shared over the first image's positions, cannot tell which
@@ -292,7 +324,7 @@ def displacement_volume(q):
     """
     m, h, w, _ = q.shape
     padded = jnp.concatenate([q, jnp.zeros((m, h, w, 1), q.dtype)], axis=-1)
-    index = jnp.asarray(displacement_index(h, w))
+    index = jnp.asarray(displacement_index(h, w, max_displacement))
     return jnp.take_along_axis(padded, jnp.broadcast_to(index, (m, *index.shape)), axis=-1)
 
 
@@ -396,6 +428,7 @@ class PairHead(nn.Module):
     pfa_width: int = 512
     correlation: str = "dot"
     correlation_layout: str = "positions"
+    max_displacement: Sequence[int] | None = None
     pfa_coordinates: bool = False
     pfa_flow: bool = False
     head_flow: bool = False
@@ -418,7 +451,7 @@ class PairHead(nn.Module):
         if self.pfa_flow or self.head_flow:
             flow = MatchFlow(name="flow")(q).astype(q.dtype)
         if self.correlation_layout == "displacements":
-            q = displacement_volume(q)
+            q = displacement_volume(q, self.max_displacement)
         elif self.correlation_layout != "positions":
             raise ValueError(f"correlation_layout must be one of {CORRELATION_LAYOUTS}, "
                              f"got {self.correlation_layout!r}")
@@ -469,11 +502,13 @@ class EARNet(nn.Module):
 
     encoder_name: str = "resnet18"
     frozen_blocks: int = 0
+    feature_stride: int = 16
     num_bins: int = 360
     widths: Sequence[int] = (64, 128, 256)
     pfa_width: int = 512
     correlation: str = "dot"
     correlation_layout: str = "positions"
+    max_displacement: Sequence[int] | None = None
     pfa_coordinates: bool = False
     pfa_flow: bool = False
     head_flow: bool = False
@@ -492,11 +527,16 @@ class EARNet(nn.Module):
     dtype: Any = jnp.float32
 
     def setup(self):
+        if self.feature_stride not in FEATURE_STRIDES:
+            raise ValueError(f"feature_stride must be one of {tuple(FEATURE_STRIDES)}, "
+                             f"got {self.feature_stride}")
+        resnet_layers, lite0_blocks = FEATURE_STRIDES[self.feature_stride]
         if self.encoder_name == "resnet18":
             self.encoder = ResNetEncoder(tuple(self.widths), self.frozen_blocks, self.layers,
-                                         self.dtype)
+                                         self.dtype, num_layers=resnet_layers)
         elif self.encoder_name == "efficientnet_lite0":
-            self.encoder = efficientnet.EfficientNetLite0(frozen_blocks=self.frozen_blocks,
+            self.encoder = efficientnet.EfficientNetLite0(num_blocks=lite0_blocks,
+                                                          frozen_blocks=self.frozen_blocks,
                                                           layers=self.layers, dtype=self.dtype)
         else:
             raise ValueError(f"unknown encoder {self.encoder_name!r}; valid: {ENCODERS}")
@@ -505,6 +545,7 @@ class EARNet(nn.Module):
             pfa_width=self.pfa_width,
             correlation=self.correlation,
             correlation_layout=self.correlation_layout,
+            max_displacement=self.max_displacement,
             pfa_coordinates=self.pfa_coordinates,
             pfa_flow=self.pfa_flow,
             head_flow=self.head_flow,
@@ -524,8 +565,9 @@ class EARNet(nn.Module):
                            robust=self.robust, robust_alpha_deg=self.robust_alpha_deg)
 
     def encode(self, images, train=False):
-        """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/16), ceil(W/16), C]`,
-        C = widths[-1] (resnet18) or 112 (efficientnet_lite0)."""
+        """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/s), ceil(W/s), C]`,
+        s = feature_stride; C = widths[-1] (resnet18) or 112 (efficientnet_lite0) at
+        stride 16, widths[1] or 40 at stride 8."""
         return self.encoder(images, train)
 
     def decode_pairs(self, f_i, f_j, train=False):
@@ -552,7 +594,7 @@ class EARNet(nn.Module):
     def __call__(self, images, train, use_averaging=True):
         """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.
 
-        Any H, W: the features are ceil(H/16) x ceil(W/16), and the pair head's
+        Any H, W: the features are ceil(H/s) x ceil(W/s) (`encode`), and the pair head's
         parameters fit the size they were built for. The encoder sees each
         image once (as one `[B*N, ...]` batch); the P pairs of every set are
         gathered from the features and go through the pair head as one
@@ -589,6 +631,8 @@ def build_model(model_config, devices=None):
     kwargs["layers"] = layers.resolve(kwargs.get("layers", "auto"),
                                       jax.devices() if devices is None else list(devices))
     layer_set(kwargs["layers"])
+    if kwargs.get("max_displacement") is not None:
+        kwargs["max_displacement"] = tuple(kwargs["max_displacement"])
     kwargs.update(encoder_name=kwargs.pop("encoder"),
                   widths=tuple(kwargs["widths"]),
                   confidence_hidden=tuple(kwargs["confidence_hidden"]),
@@ -598,12 +642,14 @@ def build_model(model_config, devices=None):
 
 def pfa_input_channels(model_config, image_size):
     """The PFA's input channels for `(H, W)` images (what `init_variables` builds and
-    `torch.modules.feature_positions` reads back): h w ("positions") or (2h - 1)(2w - 1)
-    ("displacements"), 2 more with `pfa_coordinates`, `FLOW_CHANNELS` more with `pfa_flow`;
-    h, w = ceil(H/16), ceil(W/16)."""
-    h, w = (-(-size // 16) for size in image_size)
+    `torch.modules.feature_positions` reads back): h w ("positions") or (2 Dy + 1)(2 Dx + 1)
+    ("displacements", `displacement_range`), 2 more with `pfa_coordinates`, `FLOW_CHANNELS`
+    more with `pfa_flow`; h, w = ceil(H/s), ceil(W/s), s = `feature_stride`."""
+    stride = model_config.get("feature_stride", 16)
+    h, w = (-(-size // stride) for size in image_size)
     if model_config.correlation_layout == "displacements":
-        channels = (2 * h - 1) * (2 * w - 1)
+        dy, dx = displacement_range(h, w, model_config.get("max_displacement"))
+        channels = (2 * dy + 1) * (2 * dx + 1)
     else:
         channels = h * w
     return (channels + 2 * bool(model_config.pfa_coordinates)

@@ -57,22 +57,28 @@ class BasicBlock(nn.Module):
         return F.relu(shortcut + y)
 
 
-def _add_resnet18_encoder(module, widths):
-    """Adds torchvision's ResNet18 stem and layer1..layer3 to `module` (top-level names)."""
+def _add_resnet18_encoder(module, widths, num_layers):
+    """Adds torchvision's ResNet18 stem and layer1..layer`num_layers` to `module`
+    (top-level names)."""
     module.conv1 = nn.Conv2d(3, widths[0], 7, 2, 3, bias=False)
     module.bn1 = nn.BatchNorm2d(widths[0])
     module.maxpool = nn.MaxPool2d(3, 2, 1)
     in_channels = widths[0]
-    for layer, (width, stride) in enumerate(zip(widths, (1, 2, 2), strict=True), 1):
+    module.resnet_layers = []
+    for layer, (width, stride) in enumerate(zip(widths[:num_layers], (1, 2, 2)[:num_layers],
+                                                strict=True), 1):
         blocks = [BasicBlock(in_channels, width, stride), BasicBlock(width, width)]
         setattr(module, f"layer{layer}", nn.Sequential(*blocks))
+        module.resnet_layers.append(f"layer{layer}")
         in_channels = width
 
 
 def _resnet18_features(module, x):
-    """Normalised `[M, 3, H, W]` -> `[M, widths[-1], ceil(H/16), ceil(W/16)]`."""
+    """Normalised `[M, 3, H, W]` -> `[M, C, ceil(H/s), ceil(W/s)]` after the layers."""
     x = module.maxpool(F.relu(module.bn1(module.conv1(x))))
-    return module.layer3(module.layer2(module.layer1(x)))
+    for name in module.resnet_layers:
+        x = getattr(module, name)(x)
+    return x
 
 
 def _lite0_batch_norm(channels):
@@ -180,8 +186,11 @@ class TorchEARNet(nn.Module):
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
                  symmetric_pairs=False, encoder="resnet18", correlation="dot",
                  correlation_layout="positions", pfa_coordinates=False, pfa_flow=False,
-                 head_flow=False):
+                 head_flow=False, feature_stride=16, max_displacement=None):
         super().__init__()
+        if feature_stride not in model_lib.FEATURE_STRIDES:
+            raise ValueError(f"feature_stride must be one of {tuple(model_lib.FEATURE_STRIDES)}, "
+                             f"got {feature_stride}")
         if correlation not in model_lib.CORRELATIONS:
             raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
                              f"got {correlation!r}")
@@ -190,6 +199,7 @@ class TorchEARNet(nn.Module):
                              f"{model_lib.CORRELATION_LAYOUTS}, got {correlation_layout!r}")
         self.correlation = correlation
         self.correlation_layout = correlation_layout
+        self.max_displacement = None if max_displacement is None else tuple(max_displacement)
         self.pfa_coordinates = pfa_coordinates
         if pfa_flow or head_flow:  # `model.MatchFlow`
             self.flow = nn.Module()
@@ -202,10 +212,11 @@ class TorchEARNet(nn.Module):
         self.symmetric_pairs = symmetric_pairs
         self.logit_scale = 1.0 / confidence_scale if confidence_init == "scaled" else 1.0
         self.encoder_name = encoder
+        resnet_layers, lite0_blocks = model_lib.FEATURE_STRIDES[feature_stride]
         if encoder == "resnet18":
-            _add_resnet18_encoder(self, widths)
+            _add_resnet18_encoder(self, widths, resnet_layers)
         elif encoder == "efficientnet_lite0":
-            _add_lite0_encoder(self, efficientnet.ENCODER_BLOCKS)
+            _add_lite0_encoder(self, lite0_blocks)
         else:
             raise ValueError(f"unknown encoder {encoder!r}; valid: {model_lib.ENCODERS}")
         _register_normalization(self, encoder)
@@ -224,7 +235,8 @@ class TorchEARNet(nn.Module):
         self.register_buffer("bin_centers", centers, persistent=False)
 
     def encode(self, images):
-        """RGB images `[M, 3, H, W]` in [0, 255] -> features `[M, C, ceil(H/16), ceil(W/16)]`."""
+        """RGB images `[M, 3, H, W]` in [0, 255] -> features `[M, C, ceil(H/s), ceil(W/s)]`,
+        s = feature_stride."""
         x = _normalize(self, images)
         if self.encoder_name == "resnet18":
             return _resnet18_features(self, x)
@@ -254,7 +266,8 @@ class TorchEARNet(nn.Module):
         q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
         flow = self._match_flow(q) if self.pfa_flow or self.head_flow else None
         if self.correlation_layout == "displacements":  # `model.displacement_volume`
-            index = torch.tensor(model_lib.displacement_index(h, w), dtype=torch.long)
+            index = torch.tensor(model_lib.displacement_index(h, w, self.max_displacement),
+                                 dtype=torch.long)
             padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
             q = padded.gather(1, index.permute(2, 0, 1)[None].expand(m, -1, -1, -1))
         if self.pfa_coordinates:  # `model.coordinate_grid`
@@ -327,7 +340,9 @@ def build_torch_model(model_config, feature_positions):
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
         encoder=cfg.encoder, correlation=cfg.correlation,
         correlation_layout=cfg.correlation_layout, pfa_coordinates=cfg.pfa_coordinates,
-        pfa_flow=cfg.pfa_flow, head_flow=cfg.head_flow)
+        pfa_flow=cfg.pfa_flow, head_flow=cfg.head_flow,
+        feature_stride=cfg.get("feature_stride", 16),
+        max_displacement=cfg.get("max_displacement"))
 
 
 def feature_positions(variables):
@@ -420,8 +435,9 @@ def _abstract_encoder(widths):
 def torchvision_resnet18_to_encoder(state_dict, variables=None, widths=(64, 128, 256)):
     """Imports a torchvision ResNet18 state_dict (or a `.pth` path) into the encoder.
 
-    Keys of `layer4` and `fc` are ignored (the encoder stops at layer3), as
-    is `num_batches_tracked`. Any other key must match an encoder variable
+    Keys of `layer4` and `fc` are ignored (the encoder stops at layer3), as are those
+    of `layer3` for an encoder that stops at layer2 (`feature_stride=8`) and
+    `num_batches_tracked`. Any other key must match an encoder variable
     of the same shape: unknown keys, missing keys and shape mismatches raise
     a ValueError naming the key.
 
@@ -438,9 +454,10 @@ def torchvision_resnet18_to_encoder(state_dict, variables=None, widths=(64, 128,
     wanted = {(c, tuple(p.key for p in path)): leaf.shape
               for c in ("params", "batch_stats")
               for path, leaf in jax.tree_util.tree_flatten_with_path(expected[c])[0]}
+    skipped = {"layer4", "fc"} | ({"layer3"} if "layer3_0" not in expected["params"] else set())
     found = {}
     for key, value in state_dict.items():
-        if key.split(".")[0] in ("layer4", "fc"):
+        if key.split(".")[0] in skipped:
             continue
         location = _flax_location(key)
         if location is None:
