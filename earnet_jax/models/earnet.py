@@ -65,14 +65,15 @@ def default_model_config():
             encoder="resnet18",  # or "efficientnet_lite0" (fixed widths: 112 channels)
             # Units of the encoder whose BatchNorms use running averages and which get
             # no gradient: ResNet18 has 7 (stem, layer1_0, ..., layer3_1), Lite0 12
-            # (stem, blocks_0..blocks_10).
+            # (stem, blocks_0..blocks_10); 5 and 6 at feature_stride 8.
             frozen_blocks=0,
             # Stride of the features the PFA correlates: 16 (the paper's: ResNet18's layer3,
             # Lite0's blocks_10) or 8 (ResNet18's layer2, 128 channels; Lite0's blocks_4, 40
             # channels): cells half as wide, four times as many (`FEATURE_STRIDES`). Matches
             # of the frozen ImageNet stride-8 features give HoloLens validation pairs'
             # rotations more closely than the trained stride-16 head
-            # (`benchmarks/match_fit.py`).
+            # (`benchmarks/match_fit.py`); a PFA on them, 3 seeds of configs/real_cpu.py,
+            # was higher on validation (docs/experiments.md, "The PFA on stride-8 features").
             feature_stride=16,
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
