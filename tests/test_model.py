@@ -224,6 +224,9 @@ def test_correlation_layout_sets_the_pfa_input(layout, coordinates, flow, window
     cfg.correlation_layout = "offsets"
     with pytest.raises(ValueError, match="correlation_layout must be one of"):
         model_lib.init_variables(model_lib.build_model(cfg), rbg_key(0), 3, (48, 64))
+    cfg.update(correlation_layout="positions", max_displacement=(1, 1))
+    with pytest.raises(ValueError, match="max_displacement bounds the displacements layout"):
+        model_lib.init_variables(model_lib.build_model(cfg), rbg_key(0), 3, (48, 64))
 
 
 def test_coordinate_grid_is_the_cell_centres():

@@ -325,7 +325,8 @@ def displacement_volume(q, max_displacement=None):
     """
     m, h, w, _ = q.shape
     padded = jnp.concatenate([q, jnp.zeros((m, h, w, 1), q.dtype)], axis=-1)
-    index = jnp.asarray(displacement_index(h, w, max_displacement))
+    bound = None if max_displacement is None else tuple(max_displacement)  # cache key
+    index = jnp.asarray(displacement_index(h, w, bound))
     return jnp.take_along_axis(padded, jnp.broadcast_to(index, (m, *index.shape)), axis=-1)
 
 
@@ -456,6 +457,9 @@ class PairHead(nn.Module):
         elif self.correlation_layout != "positions":
             raise ValueError(f"correlation_layout must be one of {CORRELATION_LAYOUTS}, "
                              f"got {self.correlation_layout!r}")
+        elif self.max_displacement is not None:
+            raise ValueError("max_displacement bounds the displacements layout; "
+                             "correlation_layout is 'positions'")
         if self.pfa_coordinates:
             m, h, w, _ = q.shape
             grid = jnp.broadcast_to(jnp.asarray(coordinate_grid(h, w), q.dtype), (m, h, w, 2))

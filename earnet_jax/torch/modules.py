@@ -199,6 +199,9 @@ class TorchEARNet(nn.Module):
                              f"{model_lib.CORRELATION_LAYOUTS}, got {correlation_layout!r}")
         self.correlation = correlation
         self.correlation_layout = correlation_layout
+        if max_displacement is not None and correlation_layout != "displacements":
+            raise ValueError("max_displacement bounds the displacements layout; "
+                             f"correlation_layout is {correlation_layout!r}")
         self.max_displacement = None if max_displacement is None else tuple(max_displacement)
         self.pfa_coordinates = pfa_coordinates
         if pfa_flow or head_flow:  # `model.MatchFlow`
