@@ -280,6 +280,17 @@ def correlation_volume(f_i, f_j, kind="dot"):
     return q.reshape(m, h, w, h * w)
 
 
+def check_correlation_layout(layout, max_displacement=None):
+    """ValueError for an unknown `correlation_layout`, or a `max_displacement` given with
+    the positions layout (which it does not bound); the Flax and torch heads both call it."""
+    if layout not in CORRELATION_LAYOUTS:
+        raise ValueError(f"correlation_layout must be one of {CORRELATION_LAYOUTS}, "
+                         f"got {layout!r}")
+    if max_displacement is not None and layout != "displacements":
+        raise ValueError("max_displacement bounds the displacements layout; "
+                         f"correlation_layout is {layout!r}")
+
+
 def displacement_range(h, w, max_displacement=None):
     """The largest offsets `(Dy, Dx)` that a displacement volume of an `h x w` map holds:
     `max_displacement` clipped to the map, or `(h - 1, w - 1)` without it."""
@@ -452,14 +463,9 @@ class PairHead(nn.Module):
         flow = None
         if self.pfa_flow or self.head_flow:
             flow = MatchFlow(name="flow")(q).astype(q.dtype)
+        check_correlation_layout(self.correlation_layout, self.max_displacement)
         if self.correlation_layout == "displacements":
             q = displacement_volume(q, self.max_displacement)
-        elif self.correlation_layout != "positions":
-            raise ValueError(f"correlation_layout must be one of {CORRELATION_LAYOUTS}, "
-                             f"got {self.correlation_layout!r}")
-        elif self.max_displacement is not None:
-            raise ValueError("max_displacement bounds the displacements layout; "
-                             "correlation_layout is 'positions'")
         if self.pfa_coordinates:
             m, h, w, _ = q.shape
             grid = jnp.broadcast_to(jnp.asarray(coordinate_grid(h, w), q.dtype), (m, h, w, 2))

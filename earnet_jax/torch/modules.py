@@ -64,20 +64,19 @@ def _add_resnet18_encoder(module, widths, num_layers):
     module.bn1 = nn.BatchNorm2d(widths[0])
     module.maxpool = nn.MaxPool2d(3, 2, 1)
     in_channels = widths[0]
-    module.resnet_layers = []
     for layer, (width, stride) in enumerate(zip(widths[:num_layers], (1, 2, 2)[:num_layers],
                                                 strict=True), 1):
         blocks = [BasicBlock(in_channels, width, stride), BasicBlock(width, width)]
         setattr(module, f"layer{layer}", nn.Sequential(*blocks))
-        module.resnet_layers.append(f"layer{layer}")
         in_channels = width
 
 
 def _resnet18_features(module, x):
     """Normalised `[M, 3, H, W]` -> `[M, C, ceil(H/s), ceil(W/s)]` after the layers."""
     x = module.maxpool(F.relu(module.bn1(module.conv1(x))))
-    for name in module.resnet_layers:
-        x = getattr(module, name)(x)
+    for layer in ("layer1", "layer2", "layer3"):
+        if hasattr(module, layer):  # layer3 is absent at feature_stride 8
+            x = getattr(module, layer)(x)
     return x
 
 
@@ -194,14 +193,9 @@ class TorchEARNet(nn.Module):
         if correlation not in model_lib.CORRELATIONS:
             raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
                              f"got {correlation!r}")
-        if correlation_layout not in model_lib.CORRELATION_LAYOUTS:
-            raise ValueError(f"correlation_layout must be one of "
-                             f"{model_lib.CORRELATION_LAYOUTS}, got {correlation_layout!r}")
+        model_lib.check_correlation_layout(correlation_layout, max_displacement)
         self.correlation = correlation
         self.correlation_layout = correlation_layout
-        if max_displacement is not None and correlation_layout != "displacements":
-            raise ValueError("max_displacement bounds the displacements layout; "
-                             f"correlation_layout is {correlation_layout!r}")
         self.max_displacement = None if max_displacement is None else tuple(max_displacement)
         self.pfa_coordinates = pfa_coordinates
         if pfa_flow or head_flow:  # `model.MatchFlow`
