@@ -41,10 +41,11 @@ from earnet_jax import geometry, run_dir  # noqa: E402
 from earnet_jax.data import sources  # noqa: E402
 from earnet_jax.losses import relative_targets  # noqa: E402
 from earnet_jax.models import earnet as model_lib  # noqa: E402
+from earnet_jax.models import match_rotation  # noqa: E402
 from earnet_jax.view_pairs import pair_indices  # noqa: E402
 
 ESTIMATES = ("identity", "head", "refined", "essential")
-MIN_MATCHES = 8
+MIN_MATCHES = match_rotation.MIN_MATCHES
 
 
 def pair_correlations(model, variables, unit):
@@ -68,37 +69,16 @@ def pair_correlations(model, variables, unit):
     return run
 
 
-def _parabola_offset(before, peak, after, inside):
-    """Sub-cell offset of a peak from its two neighbours, in (-0.5, 0.5); 0 at a border."""
-    curvature = before - 2 * peak + after
-    flat = np.abs(curvature) <= 1e-9
-    offset = 0.5 * (before - after) / np.where(flat, np.inf, curvature)
-    return np.clip(offset, -0.5, 0.5) * inside
-
-
 def mutual_matches(q, image_hw):
     """Correlations `[M, h, w, h, w]` -> (first image's pixels `[h w, 2]`, matched pixels
     in the second `[M, h w, 2]`, mutual `[M, h w]` bool); pixels (x, y), centres at
-    integers (`data.intrinsics`)."""
+    integers (`data.intrinsics`). The matches are `match_rotation.mutual_matches`'."""
     m, h, w = q.shape[:3]
-    sy, sx = image_hw[0] / h, image_hw[1] / w
-    flat = q.reshape(m, h * w, h * w)
-    forward, backward = flat.argmax(-1), flat.argmax(-2)
-    mutual = np.take_along_axis(backward, forward, -1) == np.arange(h * w)[None]
-    py, px = np.divmod(forward, w)
-    volume = q.reshape(m, h * w, h, w)
-    rows, cols = np.arange(m)[:, None], np.arange(h * w)[None]
-
-    def at(y, x):
-        return volume[rows, cols, np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)]
-
-    peak = at(py, px)
-    oy = _parabola_offset(at(py - 1, px), peak, at(py + 1, px), (py > 0) & (py < h - 1))
-    ox = _parabola_offset(at(py, px - 1), peak, at(py, px + 1), (px > 0) & (px < w - 1))
-    yy, xx = np.divmod(np.arange(h * w), w)
-    first = np.stack([(xx + 0.5) * sx - 0.5, (yy + 0.5) * sy - 0.5], -1)
-    second = np.stack([(px + ox + 0.5) * sx - 0.5, (py + oy + 0.5) * sy - 0.5], -1)
-    return first, second, mutual
+    cells, mutual = match_rotation.mutual_matches(jnp.asarray(q.reshape(m, h * w, h * w)), w)
+    scale = np.array([image_hw[1] / w, image_hw[0] / h])  # pixels per cell, (x, y)
+    first = np.asarray(match_rotation.cell_grid(h, w))[:, ::-1] * scale - 0.5
+    second = np.asarray(cells, np.float64)[..., ::-1] * scale - 0.5
+    return first, second, np.asarray(mutual)
 
 
 def _bearings(k, pixels):
@@ -108,13 +88,6 @@ def _bearings(k, pixels):
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
 
-def _kabsch(x, y, weights):
-    """Rotations `[M, 3, 3]` minimising `sum_k w_k |y_k - R x_k|^2` (x, y `[M, K, 3]`)."""
-    u, _, vt = np.linalg.svd(np.einsum("mk,mki,mkj->mij", weights, y, x))
-    u[..., :, -1] *= np.sign(np.linalg.det(u @ vt))[:, None]
-    return u @ vt
-
-
 def refined_rotations(k, first, second, mutual, start, scale, iterations=8):
     """Rotation-only fit to the mutual matches by IRLS (Cauchy, `scale`) from `start`."""
     b1 = _bearings(k, np.broadcast_to(first, second.shape))
@@ -122,7 +95,8 @@ def refined_rotations(k, first, second, mutual, start, scale, iterations=8):
     rotations = start
     for _ in range(iterations):
         residual = np.linalg.norm(b2 - np.einsum("mab,mkb->mka", rotations, b1), axis=-1)
-        rotations = _kabsch(b1, b2, mutual / (1 + np.square(residual / scale)))
+        rotations = np.asarray(match_rotation.kabsch(
+            b1, b2, mutual / (1 + np.square(residual / scale))), np.float64)
     return rotations
 
 

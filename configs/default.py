@@ -60,6 +60,8 @@ def get_config():
             pfa_coordinates=False,  # PFA also reads each position's (y, x)
             pfa_flow=False,  # PFA also reads each position's soft-match displacement
             head_flow=False,  # rotation branch also reads the pooled soft-match flow
+            match_base=False,  # rotation bins: a residual on the features' matches' fit
+            match_focal=0.95,  # focal length in image widths that the fit assumes
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

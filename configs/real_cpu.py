@@ -23,15 +23,17 @@ and 400 sets of 7-Scenes instead of 126). At inference the model decodes every p
 both directions and averages them (`model.symmetric_pairs`), so that a set's estimates
 do not depend on its order at all; training steps are unchanged by it.
 
-The PFA reads its correlation volume by displacement (`model.correlation_layout`): each
-position's channels are offsets into the other image, so that a rotation moves the
-same channels in any room (3 seeds lower on validation than the positions layout, outside
-its spread: docs/experiments.md, "Correlation by displacement").
+The pair head starts from geometry (`model.match_base`): the rotation fitted to the
+mutual matches of the pair's frozen ImageNet features (a camera of 0.95 image widths'
+focal length, between the training cameras' 0.90-1.03), and its bins decode a residual
+on that fit. The PFA correlates those stride-8 features (`model.feature_stride=8`, 15x20
+maps) by displacement (`model.correlation_layout`, offsets up to 7 rows and 11 columns:
+`model.max_displacement`), so that a rotation moves the same channels in any room.
+3 seeds lower on validation than without the fit, outside its spread, in both stages
+(docs/experiments.md, "A pair head that starts from its features' matches").
 
-Images keep their aspect ratio (scaled and centre-cropped to 120x160, so the
-PFA correlates 8x10 feature maps); the ImageNet features of the stem and
-the first blocks (to stride 8) are frozen, the rest of the encoder learns
-at a tenth of the head's rate.
+Images keep their aspect ratio (scaled and centre-cropped to 120x160). The ImageNet
+encoder's units to stride 8 are all it runs, and all frozen (`frozen_blocks=6`).
 """
 
 from configs import default
@@ -51,7 +53,8 @@ def get_config():
     config.model.update(encoder="efficientnet_lite0", frozen_blocks=6, pfa_width=128,
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
                         confidence_init="zero", symmetric_pairs=True,
-                        correlation_layout="displacements")
+                        correlation_layout="displacements", feature_stride=8,
+                        max_displacement=(7, 11), match_base=True, match_focal=0.95)
     config.init_encoder = "imagenet"
     config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
                        random_image_order=True, val_reversed=True)

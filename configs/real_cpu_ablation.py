@@ -11,8 +11,9 @@ only: 300 steps, 20 synthetic rooms, no SIFT rows), each against the base with 3
 
 The argument after the path (`configs/real_cpu_ablation.py:LEVER`) picks the lever:
 
-  base    configs/real_cpu.py's data as it was before these levers (real sets sampled by
-          overlap, frame order, validation in index order), the shortened schedule.
+  base    configs/real_cpu.py as it was before these levers (real sets sampled by overlap,
+          frame order, validation in index order; the PFA on stride-16 features by
+          position, no match fit, pairs read one way), the shortened schedule.
   rotaug  exact rotation augmentation (`data.rotation_augment`): yaw +-3, pitch +-2,
           roll +-8 deg (zoom 1.36-1.40, docs/rotation_augment.md) on half of the sets.
   photos  synthetic rooms textured with photographs: scikit-image's samples and the
@@ -50,6 +51,8 @@ def get_config(lever="base"):
     for name, overlap in (("sevenscenes", None), ("hololens", real_cpu.HOLOLENS_OVERLAP)):
         train[name].update(sampling=None, angle_range=None, overlap_range=overlap)
     config.data.update(random_image_order=False, val_reversed=False)
+    config.model.update(correlation_layout="positions", feature_stride=16,  # and its model
+                        max_displacement=None, match_base=False, symmetric_pairs=False)
     if "rotaug" in levers:
         config.data.rotation_augment.update(yaw_deg=3.0, pitch_deg=2.0, roll_deg=8.0,
                                             probability=0.5)

@@ -140,6 +140,8 @@ def stage_loss(model, stage, params, batch_stats, batch, rng):
         use_averaging=stage == E2E, mutable=["batch_stats"], rngs={"dropout": rng})
     if stage == PRETRAIN:
         targets = losses.relative_targets(batch["rotations"])
+        if out.base_rotations is not None:  # the bins hold R_ij base^T (`model.match_base`)
+            targets = targets @ jnp.swapaxes(out.base_rotations, -1, -2)
         loss = jnp.mean(losses.euler_cross_entropy(out.euler_logits, targets))
     else:
         loss = losses.masked_mean(losses.alignment_loss(out.rotations, batch["rotations"]), out.ok)

@@ -27,7 +27,7 @@ def test_mutual_matches_find_a_sub_cell_shift_of_a_quadratic_peak():
     inside = inside.ravel()
     np.testing.assert_allclose(second[0, inside] - first[inside],
                                np.broadcast_to(shift[::-1] * stride, (inside.sum(), 2)),
-                               atol=1e-9)
+                               atol=1e-3)  # float32 matches
     assert mutual[0, inside].all()
 
 

@@ -149,6 +149,13 @@ def test_torch_stride_8_and_bounded_displacements_match_jax():
                                 for k in variables[c]["encoder"]})
 
 
+def test_torch_module_refuses_match_base():
+    cfg = tiny_config()
+    cfg.match_base = True
+    with pytest.raises(NotImplementedError, match="match_base"):
+        torch_model.build_torch_model(cfg, 16)
+
+
 @pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])
 def test_torch_decoding_matches_jax(circular, window):
     """Bin logits -> angles: the torch module's decoding against `geometry.expected_angle`,

@@ -34,7 +34,7 @@ import numpy as np
 from earnet_jax import geometry
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging.options import CaraOptions
-from earnet_jax.models import efficientnet, layers
+from earnet_jax.models import efficientnet, layers, match_rotation
 from earnet_jax.models.layers import layer_set
 from earnet_jax.models.normalization import normalize_images
 from earnet_jax.view_pairs import pair_indices
@@ -72,8 +72,9 @@ def default_model_config():
             # channels): cells half as wide, four times as many (`FEATURE_STRIDES`). Matches
             # of the frozen ImageNet stride-8 features give HoloLens validation pairs'
             # rotations more closely than the trained stride-16 head
-            # (`benchmarks/match_fit.py`); a PFA on them, 3 seeds of configs/real_cpu.py,
-            # was higher on validation (docs/experiments.md, "The PFA on stride-8 features").
+            # (`benchmarks/match_fit.py`). A PFA on them alone, 3 seeds of configs/real_cpu.py,
+            # was higher on validation (docs/experiments.md, "The PFA on stride-8 features");
+            # with `match_base` it is lower, and on in configs/real_cpu.py.
             feature_stride=16,
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
@@ -102,6 +103,15 @@ def default_model_config():
             # matches' mean motion reaches the angles without passing the PFA's block
             # (3 seeds of configs/real_cpu.py worse on validation: docs/experiments.md).
             head_flow=False,
+            # The rotation branch decodes a residual on the rotation fitted to the mutual
+            # matches of the pair's features (`match_rotation.fitted_rotations`, a camera
+            # of focal length `match_focal` image widths), and the head reads that fit's
+            # rotation vector and inlier share: the bins hold `R_ij R_fit^T`. The fit reads
+            # the encoder's last features, so it is meant for a frozen encoder at stride 8
+            # (3 seeds of configs/real_cpu.py lower on validation, outside the spread:
+            # docs/experiments.md, "A pair head that starts from its features' matches").
+            match_base=False,
+            match_focal=0.95,
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -146,6 +156,8 @@ class ModelOutput(NamedTuple):
     rotations: `[B, N, 3, 3]` float32 absolute rotations from CARA, or None
         when called with `use_averaging=False`.
     ok: `[B]` bool from CARA (view graph connected, finite), or None.
+    base_rotations: `[B, P, 3, 3]` float32 with `match_base`, the fit that the logits'
+        angles are a residual on (`relative_rotations = R(angles) base`), else None.
     """
 
     euler_logits: jax.Array
@@ -153,6 +165,7 @@ class ModelOutput(NamedTuple):
     confidences: jax.Array
     rotations: jax.Array | None
     ok: jax.Array | None
+    base_rotations: jax.Array | None = None
 
 
 def _batch_norm(layer_names, train, dtype, name):
@@ -445,6 +458,8 @@ class PairHead(nn.Module):
     pfa_coordinates: bool = False
     pfa_flow: bool = False
     head_flow: bool = False
+    match_base: bool = False
+    match_focal: float = 0.95
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -457,7 +472,11 @@ class PairHead(nn.Module):
     @nn.compact
     def __call__(self, f_i, f_j, train):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, num_bins]`,
-        relative_rotations `[M, 3, 3]`, confidences `[M]`), all float32."""
+        relative_rotations `[M, 3, 3]`, confidences `[M]`, base rotations `[M, 3, 3]` or
+        None: `ModelOutput.base_rotations`), all float32."""
+        base = None
+        if self.match_base:
+            base, inliers = match_rotation.fitted_rotations(f_i, f_j, self.match_focal)
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
                                self.correlation)
         flow = None
@@ -474,6 +493,10 @@ class PairHead(nn.Module):
             q = jnp.concatenate([q, flow], axis=-1)
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
+        if self.match_base:
+            fit = jnp.concatenate([geometry.log_so3(base), inliers[:, None]], -1)
+            fit = _batch_norm(self.layers, train, self.dtype, "match_bn")(fit.astype(x.dtype))
+            x = jnp.concatenate([x, fit], -1)  # [M, pfa_width + 4]
 
         dense = partial(nn.Dense, dtype=self.dtype, kernel_init=_dense_init)
         r = dense(self.rotation_hidden, name="rotation_fc1")(x)
@@ -486,6 +509,8 @@ class PairHead(nn.Module):
         angles = geometry.expected_angle(logits, self.circular_decoding,
                                         self.decoding_window)  # [M, 3]
         rel = geometry.euler_to_matrix(angles)
+        if self.match_base:
+            rel = rel @ base
 
         c = x
         for k, width in enumerate(self.confidence_hidden, 1):
@@ -500,7 +525,7 @@ class PairHead(nn.Module):
         else:
             raise ValueError(f"confidence_init must be 'zero' or 'scaled', "
                              f"got {self.confidence_init!r}")
-        return logits, rel, jax.nn.sigmoid(c_logits[:, 0])
+        return logits, rel, jax.nn.sigmoid(c_logits[:, 0]), base
 
 
 class EARNet(nn.Module):
@@ -523,6 +548,8 @@ class EARNet(nn.Module):
     pfa_coordinates: bool = False
     pfa_flow: bool = False
     head_flow: bool = False
+    match_base: bool = False
+    match_focal: float = 0.95
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -560,6 +587,8 @@ class EARNet(nn.Module):
             pfa_coordinates=self.pfa_coordinates,
             pfa_flow=self.pfa_flow,
             head_flow=self.head_flow,
+            match_base=self.match_base,
+            match_focal=self.match_focal,
             rotation_hidden=self.rotation_hidden,
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,
@@ -594,13 +623,17 @@ class EARNet(nn.Module):
         (`data.random_image_order` gives both orders): the option changes no training
         step, only what validation (and so model selection) and the predictor see.
         """
+        return self._decode_pairs(f_i, f_j, train)[:3]
+
+    def _decode_pairs(self, f_i, f_j, train):
+        """`decode_pairs` and the base rotations of the logits of (i, j) (`PairHead`)."""
         if not self.symmetric_pairs or train:
             return self.pair_head(f_i, f_j, train)
         m = f_i.shape[0]
-        logits, rel, conf = self.pair_head(jnp.concatenate([f_i, f_j]),
-                                           jnp.concatenate([f_j, f_i]), train)
+        logits, rel, conf, base = self.pair_head(jnp.concatenate([f_i, f_j]),
+                                                 jnp.concatenate([f_j, f_i]), train)
         rel = geometry.project_to_so3(rel[:m] + jnp.swapaxes(rel[m:], -1, -2))
-        return logits[:m], rel, 0.5 * (conf[:m] + conf[m:])
+        return logits[:m], rel, 0.5 * (conf[:m] + conf[m:]), None if base is None else base[:m]
 
     def __call__(self, images, train, use_averaging=True):
         """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.
@@ -619,14 +652,16 @@ class EARNet(nn.Module):
         p = len(i)
         f_i = feats[:, i].reshape(b * p, *feats.shape[2:])
         f_j = feats[:, j].reshape(b * p, *feats.shape[2:])
-        logits, rel, conf = self.decode_pairs(f_i, f_j, train)
+        logits, rel, conf, base = self._decode_pairs(f_i, f_j, train)
         logits = logits.reshape(b, p, 3, self.num_bins)
         rel = rel.reshape(b, p, 3, 3)
         conf = conf.reshape(b, p)
+        if base is not None:
+            base = base.reshape(b, p, 3, 3)
         if not use_averaging:
-            return ModelOutput(logits, rel, conf, None, None)
+            return ModelOutput(logits, rel, conf, None, None, base)
         result = averaging.cara(rel, conf, self.cara_options())
-        return ModelOutput(logits, rel, conf, result.rotations, result.ok)
+        return ModelOutput(logits, rel, conf, result.rotations, result.ok, base)
 
 
 def build_model(model_config, devices=None):

@@ -329,6 +329,8 @@ class TorchEARNet(nn.Module):
 def build_torch_model(model_config, feature_positions):
     """TorchEARNet with the settings of a model ConfigDict (`model.default_model_config()`)."""
     cfg = model_config
+    if cfg.get("match_base", False):
+        raise NotImplementedError("the torch module has no match fit (model.match_base)")
     return TorchEARNet(
         feature_positions, num_bins=cfg.num_bins, widths=tuple(cfg.widths),
         pfa_width=cfg.pfa_width, rotation_hidden=cfg.rotation_hidden,

@@ -1,0 +1,104 @@
+"""Relative rotations fitted to the mutual matches of two feature maps.
+
+`benchmarks/match_fit.py` found that the frozen ImageNet features of Lite0's stride-8
+unit, matched by mutual nearest neighbour, hold the HoloLens validation pairs'
+rotations better than the trained pair head (docs/experiments.md, "Rotations fitted to
+the encoder's own matches"). These functions are that fit in JAX, so that a pair head
+can start from it (`model.match_base`): nothing here is learned, and no gradient flows
+through it (argmax matches).
+
+Cells are (y, x) in units of feature cells, cell centres at index + 0.5. A camera of
+focal length `focal` (in image widths: focal length in pixels over image width in
+pixels) and square pixels, principal point at the image centre, sees cell (y, x) of a
+`h x w` map along `((x - w/2) / (focal w), (y - h/2) / (focal w), 1)` (x right, y down,
+z forward: `data.intrinsics`' convention).
+"""
+
+import jax
+import jax.numpy as jnp
+
+# A pair with fewer mutual matches than this keeps the identity: three points fix a
+# rotation, and a handful of matches on a blank wall fix nothing.
+MIN_MATCHES = 8
+
+
+def _parabola_offset(before, peak, after, inside):
+    """Sub-cell offset of a peak from its two neighbours, in [-0.5, 0.5]; 0 at a border."""
+    curvature = before - 2 * peak + after
+    flat = jnp.abs(curvature) <= 1e-9
+    offset = 0.5 * (before - after) / jnp.where(flat, 1.0, curvature)
+    return jnp.where(flat | ~inside, 0.0, jnp.clip(offset, -0.5, 0.5))
+
+
+def cell_grid(h, w):
+    """Cell centres `[h w, 2]` float32 (y, x) of an `h x w` map, row-major."""
+    y, x = jnp.meshgrid(jnp.arange(h) + 0.5, jnp.arange(w) + 0.5, indexing="ij")
+    return jnp.stack([y, x], -1).reshape(h * w, 2).astype(jnp.float32)
+
+
+def mutual_matches(q, w):
+    """Correlations `[M, K, K]` of the K = h w cells of two maps (row-major, `w` columns)
+    -> (each first-image cell's match in the second map `[M, K, 2]` (y, x), placed to
+    sub-cell precision by a parabola through its peak's neighbours; mutual `[M, K]`
+    bool: the second cell's best match is that first cell)."""
+    m, k, _ = q.shape
+    h = k // w
+    forward, backward = jnp.argmax(q, -1), jnp.argmax(q, -2)  # [M, K] each
+    mutual = jnp.take_along_axis(backward, forward, -1) == jnp.arange(k)
+    py, px = jnp.divmod(forward, w)
+
+    def at(y, x):
+        index = jnp.clip(y, 0, h - 1) * w + jnp.clip(x, 0, w - 1)
+        return jnp.take_along_axis(q, index[..., None], -1)[..., 0]
+
+    peak = at(py, px)
+    oy = _parabola_offset(at(py - 1, px), peak, at(py + 1, px), (py > 0) & (py < h - 1))
+    ox = _parabola_offset(at(py, px - 1), peak, at(py, px + 1), (px > 0) & (px < w - 1))
+    cells = jnp.stack([py + 0.5 + oy, px + 0.5 + ox], -1).astype(jnp.float32)
+    return cells, mutual
+
+
+def bearings(cells, h, w, focal):
+    """Unit rays `[..., 3]` of cells `[..., 2]` (y, x) of an `h x w` map."""
+    x = (cells[..., 1] - w / 2) / (focal * w)
+    y = (cells[..., 0] - h / 2) / (focal * w)
+    rays = jnp.stack([x, y, jnp.ones_like(x)], -1)
+    return rays / jnp.linalg.norm(rays, axis=-1, keepdims=True)
+
+
+def kabsch(x, y, weights):
+    """Rotations `[M, 3, 3]` minimising `sum_k w_k |y_k - R x_k|^2` (x, y `[M, K, 3]`,
+    weights `[M, K]`)."""
+    u, _, vt = jnp.linalg.svd(jnp.einsum("mk,mki,mkj->mij", weights, y, x))
+    d = jnp.sign(jnp.linalg.det(u @ vt))
+    u = u.at[..., :, -1].multiply(d[..., None])
+    return u @ vt
+
+
+def fitted_rotations(f_i, f_j, focal, scale=0.02, iterations=8):
+    """Feature maps `[M, h, w, C]` x 2 -> (rotations `[M, 3, 3]` float32 with
+    `b_j = R b_i` (`R_ij = R_j R_i^T`) for the bearings of their mutual matches, the
+    share of the cells that support it `[M]`: the last round's weights over h w).
+
+    The features are compared by cosine; the rotation-only fit (it ignores the camera's
+    translation) starts from the mutual matches' Kabsch fit and is reweighted by a
+    Cauchy loss of `scale` (radians on the unit sphere) for `iterations` rounds. Pairs
+    with fewer than `MIN_MATCHES` mutual matches, or a non-finite fit, get the identity.
+    """
+    m, h, w, c = f_i.shape
+    f_i, f_j = (jax.lax.stop_gradient(f.astype(jnp.float32)) for f in (f_i, f_j))
+    f_i, f_j = (f / jnp.maximum(jnp.linalg.norm(f, axis=-1, keepdims=True), 1e-6)
+                for f in (f_i, f_j))
+    q = jnp.einsum("mkc,mlc->mkl", f_i.reshape(m, h * w, c), f_j.reshape(m, h * w, c))
+    second, mutual = mutual_matches(q, w)
+    b_i = jnp.broadcast_to(bearings(cell_grid(h, w), h, w, focal), (m, h * w, 3))
+    b_j = bearings(second, h, w, focal)
+    weights = mutual.astype(jnp.float32)
+    rotations, support = kabsch(b_i, b_j, weights), weights
+    for _ in range(iterations):
+        residual = jnp.linalg.norm(b_j - jnp.einsum("mab,mkb->mka", rotations, b_i), axis=-1)
+        support = weights / (1 + jnp.square(residual / scale))
+        rotations = kabsch(b_i, b_j, support)
+    usable = (weights.sum(-1) >= MIN_MATCHES) & jnp.all(jnp.isfinite(rotations), (-2, -1))
+    rotations = jnp.where(usable[:, None, None], rotations, jnp.eye(3, dtype=jnp.float32))
+    return rotations, jnp.where(usable, support.mean(-1), 0.0)
