@@ -77,7 +77,7 @@ def test_fitted_rotation_without_matches_is_the_identity():
 
 def _tiny_match_base_config():
     config = model_lib.default_model_config()
-    config.update(encoder="efficientnet_lite0", feature_stride=8, pfa_width=16,
+    config.update(widths=(4, 8, 16), feature_stride=8, pfa_width=16,
                   rotation_hidden=16, confidence_hidden=(8,), num_bins=36,
                   correlation_layout="displacements", max_displacement=(2, 3),
                   match_base=True, layers="flax")
@@ -87,11 +87,25 @@ def _tiny_match_base_config():
 def test_match_base_rotations_and_pretraining_targets_are_residuals_on_the_fit():
     model = model_lib.build_model(_tiny_match_base_config())
     images = jax.random.uniform(jax.random.PRNGKey(1), (2, 2, 48, 64, 3)) * 255
+    rotations = jnp.asarray(Rotation.random(4, random_state=2).as_matrix().reshape(2, 2, 3, 3),
+                            jnp.float32)
     variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (48, 64))
-    out = model.apply(variables, images, train=False, use_averaging=False)
-    feats = model.apply(variables, images.reshape(4, 48, 64, 3), method=model_lib.EARNet.encode)
-    feats = feats.reshape(2, 2, *feats.shape[1:])
-    fit, _ = match_rotation.fitted_rotations(feats[:, 0], feats[:, 1], 0.95)
+
+    @jax.jit  # one compile for every output the test reads
+    def run(variables):
+        out = model.apply(variables, images, train=False, use_averaging=False)
+        feats = model.apply(variables, images.reshape(4, 48, 64, 3),
+                            method=model_lib.EARNet.encode).reshape(2, 2, 6, 8, -1)
+        fit, _ = match_rotation.fitted_rotations(feats[:, 0], feats[:, 1], 0.95)
+        loss, _ = training.stage_loss(model, training.PRETRAIN, variables["params"],
+                                      variables["batch_stats"],
+                                      dict(images=images, rotations=rotations),
+                                      jax.random.PRNGKey(3))
+        train_out, _ = model.apply(variables, images, train=True, use_averaging=False,
+                                   mutable=["batch_stats"])
+        return out, fit, loss, train_out
+
+    out, fit, loss, train_out = run(variables)
     np.testing.assert_allclose(np.asarray(out.base_rotations[:, 0]), np.asarray(fit),
                                atol=1e-5)
     angles = geometry.expected_angle(out.euler_logits)
@@ -99,14 +113,6 @@ def test_match_base_rotations_and_pretraining_targets_are_residuals_on_the_fit()
                                np.asarray(geometry.euler_to_matrix(angles) @ fit[:, None]),
                                atol=1e-5)
     # Pretraining's cross-entropy is on the Euler bins of R_ij base^T.
-    rotations = jnp.asarray(Rotation.random(4, random_state=2).as_matrix().reshape(2, 2, 3, 3),
-                            jnp.float32)
-    loss, _ = training.stage_loss(model, training.PRETRAIN, variables["params"],
-                                  variables["batch_stats"], dict(images=images,
-                                                                 rotations=rotations),
-                                  jax.random.PRNGKey(3))
-    train_out, _ = model.apply(variables, images, train=True, use_averaging=False,
-                               mutable=["batch_stats"])
     rel = np.einsum("bnij,bnkj->bnik", rotations[:, 1:], rotations[:, :1])  # R_j R_i^T
     residual = rel @ np.swapaxes(np.asarray(train_out.base_rotations), -1, -2)
     expected = losses.euler_cross_entropy(train_out.euler_logits, jnp.asarray(residual))
