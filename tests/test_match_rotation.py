@@ -59,8 +59,9 @@ def test_fitted_rotation_recovers_a_camera_that_only_rotates(angles):
     rays = np.asarray(match_rotation.bearings(match_rotation.cell_grid(h, w), h, w, focal))
     f_i = _sphere_features(rays, frequencies, phases).reshape(1, h, w, 64)
     f_j = _sphere_features(rays @ true, frequencies, phases).reshape(1, h, w, 64)  # R_j^T b
-    fitted, support = match_rotation.fitted_rotations(jnp.asarray(f_i, jnp.float32),
-                                                      jnp.asarray(f_j, jnp.float32), focal)
+    q = model_lib.correlation_volume(jnp.asarray(f_i, jnp.float32),
+                                     jnp.asarray(f_j, jnp.float32), "cosine")
+    fitted, support = match_rotation.fitted_rotations(q, w, focal)
     error = np.degrees(Rotation.from_matrix(np.asarray(fitted[0]) @ true.T).magnitude())
     assert error < 0.5, error
     assert np.degrees(Rotation.from_matrix(true).magnitude()) > 7
@@ -70,7 +71,8 @@ def test_fitted_rotation_recovers_a_camera_that_only_rotates(angles):
 def test_fitted_rotation_without_matches_is_the_identity():
     # Constant features: every cell's best match is the first cell, one mutual match.
     f = jnp.ones((2, 15, 20, 8), jnp.float32)
-    fitted, support = match_rotation.fitted_rotations(f, f, 0.95)
+    fitted, support = match_rotation.fitted_rotations(
+        model_lib.correlation_volume(f, f, "cosine"), 20, 0.95)
     np.testing.assert_array_equal(np.asarray(fitted), np.broadcast_to(np.eye(3), (2, 3, 3)))
     np.testing.assert_array_equal(np.asarray(support), 0.0)
 
@@ -96,7 +98,8 @@ def test_match_base_rotations_and_pretraining_targets_are_residuals_on_the_fit()
         out = model.apply(variables, images, train=False, use_averaging=False)
         feats = model.apply(variables, images.reshape(4, 48, 64, 3),
                             method=model_lib.EARNet.encode).reshape(2, 2, 6, 8, -1)
-        fit, _ = match_rotation.fitted_rotations(feats[:, 0], feats[:, 1], 0.95)
+        fit, _ = match_rotation.fitted_rotations(
+            model_lib.correlation_volume(feats[:, 0], feats[:, 1], "cosine"), 8, 0.95)
         loss, _ = training.stage_loss(model, training.PRETRAIN, variables["params"],
                                       variables["batch_stats"],
                                       dict(images=images, rotations=rotations),

@@ -476,7 +476,8 @@ class PairHead(nn.Module):
         None: `ModelOutput.base_rotations`), all float32."""
         base = None
         if self.match_base:
-            base, inliers = match_rotation.fitted_rotations(f_i, f_j, self.match_focal)
+            base, inliers = match_rotation.fitted_rotations(
+                correlation_volume(f_i, f_j, "cosine"), f_i.shape[2], self.match_focal)
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
                                self.correlation)
         flow = None

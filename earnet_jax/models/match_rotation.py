@@ -75,23 +75,21 @@ def kabsch(x, y, weights):
     return u @ vt
 
 
-def fitted_rotations(f_i, f_j, focal, scale=0.02, iterations=8):
-    """Feature maps `[M, h, w, C]` x 2 -> (rotations `[M, 3, 3]` float32 with
-    `b_j = R b_i` (`R_ij = R_j R_i^T`) for the bearings of their mutual matches, the
-    share of the cells that support it `[M]`: the last round's weights over h w).
+def fitted_rotations(q, w, focal, scale=0.02, iterations=8):
+    """Cosine correlations `[M, h, w, h w]` of two feature maps (`correlation_volume(f_i,
+    f_j, "cosine")`, `w` columns) -> (rotations `[M, 3, 3]` float32 with `b_j = R b_i`
+    (`R_ij = R_j R_i^T`) for the bearings of their mutual matches, the share of the
+    cells that support it `[M]`: the last round's weights over h w).
 
-    The features are compared by cosine; the rotation-only fit (it ignores the camera's
-    translation) starts from the mutual matches' Kabsch fit and is reweighted by a
-    Cauchy loss of `scale` (radians on the unit sphere) for `iterations` rounds. Pairs
-    with fewer than `MIN_MATCHES` mutual matches, or a non-finite fit, get the identity.
+    The rotation-only fit (it ignores the camera's translation) starts from the mutual
+    matches' Kabsch fit and is reweighted by a Cauchy loss of `scale` (radians on the
+    unit sphere) for `iterations` rounds. Pairs with fewer than `MIN_MATCHES` mutual
+    matches, or a non-finite fit, get the identity.
     """
-    m, h, w, c = f_i.shape
-    f_i, f_j = (jax.lax.stop_gradient(f.astype(jnp.float32)) for f in (f_i, f_j))
-    f_i, f_j = (f / jnp.maximum(jnp.linalg.norm(f, axis=-1, keepdims=True), 1e-6)
-                for f in (f_i, f_j))
-    q = jnp.einsum("mkc,mlc->mkl", f_i.reshape(m, h * w, c), f_j.reshape(m, h * w, c))
+    m, h, _, k = q.shape
+    q = jax.lax.stop_gradient(q.astype(jnp.float32)).reshape(m, k, k)
     second, mutual = mutual_matches(q, w)
-    b_i = jnp.broadcast_to(bearings(cell_grid(h, w), h, w, focal), (m, h * w, 3))
+    b_i = jnp.broadcast_to(bearings(cell_grid(h, w), h, w, focal), (m, k, 3))
     b_j = bearings(second, h, w, focal)
     weights = mutual.astype(jnp.float32)
     rotations, support = kabsch(b_i, b_j, weights), weights
