@@ -2,6 +2,7 @@
 features hold the relative rotations of new frames in a form that plain geometry reads?
 
     python benchmarks/match_fit.py --workdir runs/real [--stage pretrain] [--split val]
+        [--refine_unit blocks_0 --refine_radius 1]
 
 For every pair of every set of each source of the split, the features of one encoder
 unit (`--unit`, default `blocks_4`: Lite0's last unit at stride 8, frozen ImageNet
@@ -17,6 +18,9 @@ matches give three estimates of the pair's rotation `R_ij = R_j R_i^T`:
   essential  cv2.findEssentialMat (RANSAC, 1 px) and cv2.recoverPose on the matches:
              translation included; the head's estimate where it fails or where fewer
              than 8 matches are mutual.
+
+With `--refine_unit` (blocks_0: stride 2) each mutual match is refined on that unit's
+finer features (`match_rotation.refined_matches`) and both fits use the finer matches.
 
 Prints per source the number of pairs and the median and mean geodesic error of each
 (and of identity), in degrees, and writes JSON (`--json`). A diagnostic: nothing here
@@ -48,9 +52,11 @@ ESTIMATES = ("identity", "head", "refined", "essential")
 MIN_MATCHES = match_rotation.MIN_MATCHES
 
 
-def pair_correlations(model, variables, unit):
+def pair_correlations(model, variables, unit, refine_unit=None, radius=1):
     """Jitted `images [B, N, H, W, 3]` -> (cosine correlations of the unit's features
-    `[B P, h, w, h, w]`, the head's relative rotations `[B P, 3, 3]`)."""
+    `[B P, h, w, h, w]`, the head's relative rotations `[B P, 3, 3]`, and with a
+    `refine_unit` its features' refinement of the mutual matches:
+    `match_rotation.refined_matches` (first cells, matched cells, valid), else None)."""
 
     @jax.jit
     def run(images):
@@ -58,13 +64,21 @@ def pair_correlations(model, variables, unit):
         _, state = model.apply(variables, images.reshape(b * n, *images.shape[2:]),
                                method=model_lib.EARNet.encode, capture_intermediates=True,
                                mutable=["intermediates"])
-        f = state["intermediates"]["encoder"][unit]["__call__"][0]
-        f = f / jnp.linalg.norm(f, axis=-1, keepdims=True)
-        f = f.reshape(b, n, *f.shape[1:])
         i, j = pair_indices(n)
-        q = jnp.einsum("mabc,mdec->mabde", *(f[:, k].reshape(-1, *f.shape[2:]) for k in (i, j)))
+
+        def pairs(name):
+            f = state["intermediates"]["encoder"][name]["__call__"][0]
+            f = (f / jnp.linalg.norm(f, axis=-1, keepdims=True)).reshape(b, n, *f.shape[1:])
+            return [f[:, k].reshape(-1, *f.shape[2:]) for k in (i, j)]
+
+        q = jnp.einsum("mabc,mdec->mabde", *pairs(unit))
         out = model.apply(variables, images, train=False, use_averaging=False)
-        return q, out.relative_rotations.reshape(-1, 3, 3)
+        refined = None
+        if refine_unit:
+            m, h, w = q.shape[:3]
+            second, _ = match_rotation.mutual_matches(q.reshape(m, h * w, h * w), w)
+            refined = match_rotation.refined_matches(second, *pairs(refine_unit), radius)
+        return q, out.relative_rotations.reshape(-1, 3, 3), refined
 
     return run
 
@@ -120,6 +134,15 @@ def essential_rotations(k, first, second, mutual, fallback):
     return out
 
 
+def refined_pixels(refined, fine_hw, image_hw):
+    """`match_rotation.refined_matches`' output on an `fine_hw` map -> (first image's
+    pixels `[K, 2]`, matched pixels `[M, K, 2]`, valid `[M, K]`), as `mutual_matches`."""
+    first, second, valid = (np.asarray(a) for a in refined)
+    scale = np.array([image_hw[1] / fine_hw[1], image_hw[0] / fine_hw[0]])
+    return (first[:, ::-1] * scale - 0.5, second.astype(np.float64)[..., ::-1] * scale - 0.5,
+            valid)
+
+
 def source_errors(config, workdir, run, name, split, scale):
     """`{estimate: geodesic errors [pairs]}` in degrees for one source."""
     intrinsics = np.load(sources.prepared_index(config, workdir, split, name))["intrinsics"]
@@ -131,12 +154,18 @@ def source_errors(config, workdir, run, name, split, scale):
     for batch in dataset:
         images = np.asarray(batch["images"])
         b, n = images.shape[:2]
-        q, head = (np.asarray(a, np.float64) for a in run(jnp.asarray(images)))
+        q, head, refined = run(jnp.asarray(images))
+        q, head = np.asarray(q, np.float64), np.asarray(head, np.float64)
         true = np.asarray(relative_targets(np.asarray(batch["rotations"]))).reshape(-1, 3, 3)
         i, _ = pair_indices(n)
         k = intrinsics[seen:seen + b][:, i].reshape(-1, 3, 3)
         seen += b
         first, second, mutual = mutual_matches(q, images.shape[2:4])
+        if refined is not None:  # each coarse mutual match gives its r x r fine cells'
+            r = round((refined[0].shape[0] / mutual.shape[1]) ** 0.5)
+            first, second, valid = refined_pixels(refined, (q.shape[1] * r, q.shape[2] * r),
+                                                  images.shape[2:4])
+            mutual = np.repeat(mutual, r * r, 1) & valid
         estimates = dict(identity=np.broadcast_to(np.eye(3), head.shape), head=head,
                          refined=refined_rotations(k, first, second, mutual, head, scale),
                          essential=essential_rotations(k, first, second, mutual, head))
@@ -152,13 +181,17 @@ def main():
     parser.add_argument("--split", default="val")
     parser.add_argument("--unit", default="blocks_4", help="encoder unit whose output is matched")
     parser.add_argument("--scale", type=float, default=0.02, help="Cauchy scale of the refit")
+    parser.add_argument("--refine_unit", default=None,
+                        help="a finer unit (blocks_0: stride 2) that refines each match")
+    parser.add_argument("--refine_radius", type=int, default=1,
+                        help="search radius of the refinement, in fine cells")
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
     loaded = run_dir.load_model_and_config(run_dir.model_dir(args.workdir, args.stage))
     config = loaded.run_config
     run = pair_correlations(model_lib.build_model(loaded.model_config), loaded.variables,
-                            args.unit)
+                            args.unit, args.refine_unit, args.refine_radius)
     rows = []
     for name, _ in sources.data_sources(config, args.workdir, args.split):
         errors = source_errors(config, args.workdir, run, name, args.split, args.scale)
@@ -166,7 +199,9 @@ def main():
             rows.append(dict(source=name, estimate=e, pairs=len(errors[e]),
                              median_deg=float(np.median(errors[e])),
                              mean_deg=float(np.mean(errors[e]))))
-    print(f"{args.workdir} ({args.stage}), {args.split} pairs, matches of {args.unit}; "
+    refine = f", refined on {args.refine_unit} (radius {args.refine_radius})" * bool(
+        args.refine_unit)
+    print(f"{args.workdir} ({args.stage}), {args.split} pairs, matches of {args.unit}{refine}; "
           f"geodesic error, degrees")
     print("| source | pairs | " + " | ".join(f"{e} median / mean" for e in ESTIMATES) + " |")
     print("|---|---|" + "---|" * len(ESTIMATES))
@@ -176,7 +211,9 @@ def main():
             f"{cells[e]['median_deg']:.2f} / {cells[e]['mean_deg']:.2f}" for e in ESTIMATES)
               + " |")
     if args.json:
-        args.json.write_text(json.dumps(dict(unit=args.unit, scale=args.scale, rows=rows),
+        args.json.write_text(json.dumps(dict(unit=args.unit, refine_unit=args.refine_unit,
+                                             refine_radius=args.refine_radius,
+                                             scale=args.scale, rows=rows),
                                         indent=1))
 
 

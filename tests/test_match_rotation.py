@@ -68,6 +68,73 @@ def test_fitted_rotation_recovers_a_camera_that_only_rotates(angles):
     assert 0.3 < float(support[0]) <= 1.0
 
 
+def test_refined_matches_are_the_brute_force_window_peaks():
+    # Random features, coarse matches anywhere: each fine cell's match is the best cosine
+    # within one fine cell of where its coarse match puts it (numpy loops), parabola-placed.
+    rng = np.random.default_rng(0)
+    h, w, r, c = 3, 4, 2, 5
+    f = rng.normal(size=(2, 1, h * r, w * r, c))
+    f /= np.linalg.norm(f, axis=-1, keepdims=True)
+    second = rng.uniform(0, [h, w], (1, h * w, 2))
+    first, matched, valid = (np.asarray(a) for a in match_rotation.refined_matches(
+        jnp.asarray(second, jnp.float32), *(jnp.asarray(x, jnp.float32) for x in f),
+        radius=1))
+    coarse = np.asarray(match_rotation.cell_grid(h, w))
+    for k in range(h * w * r * r):
+        cell = coarse[k // (r * r)]
+        child = np.array(divmod(k % (r * r), r))
+        np.testing.assert_array_equal(first[k], np.floor(cell) * r + child + 0.5)
+        centre = np.floor(first[k] + (second[0, k // (r * r)] - cell) * r).astype(int)
+        q = np.full((3, 3), -2.0)
+        for dy in range(3):
+            for dx in range(3):
+                y, x = centre + (dy - 1, dx - 1)
+                if 0 <= y < h * r and 0 <= x < w * r:
+                    q[dy, dx] = f[0, 0, int(first[k, 0]), int(first[k, 1])] @ f[1, 0, y, x]
+        by, bx = np.unravel_index(np.argmax(q), q.shape)
+        offset = []
+        for before, after, inside in ((q[by - 1, bx] if by else 0, q[by + 1, bx] if by < 2 else 0,
+                                       0 < by < 2),
+                                      (q[by, bx - 1] if bx else 0, q[by, bx + 1] if bx < 2 else 0,
+                                       0 < bx < 2)):
+            curvature = before - 2 * q[by, bx] + after
+            offset.append(np.clip(0.5 * (before - after) / curvature, -0.5, 0.5)
+                          if inside and abs(curvature) > 1e-9 else 0.0)
+        np.testing.assert_allclose(matched[0, k], centre + (by - 1, bx - 1) + 0.5 +
+                                   np.array(offset), atol=1e-4)
+        assert valid[0, k] == (q[by, bx] > -2)
+
+
+def test_refined_matches_land_where_the_rotation_sends_each_fine_cell():
+    # Features of the world directions each cell looks along, at stride 8 and 2 of a
+    # camera that only rotates: each refined match must sit where R sends its fine cell
+    # (closed form), to a fraction of a fine cell. Radius 2: the coarse parabola's error
+    # reaches a fine cell here.
+    h, w, r, focal = 15, 20, 4, 0.95
+    rng = np.random.default_rng(1)
+    frequencies, phases = rng.normal(scale=6.0, size=(64, 3)), rng.uniform(0, 6.3, 64)
+    true = Rotation.from_euler("YXZ", (6.0, -3.0, 4.0), degrees=True).as_matrix()
+
+    def maps(rows, cols):
+        rays = np.asarray(match_rotation.bearings(match_rotation.cell_grid(rows, cols),
+                                                  rows, cols, focal))
+        return [jnp.asarray(_sphere_features(b, frequencies, phases).reshape(1, rows, cols, 64),
+                            jnp.float32) for b in (rays, rays @ true)]
+
+    q = model_lib.correlation_volume(*maps(h, w), "cosine").reshape(1, h * w, h * w)
+    second, mutual = match_rotation.mutual_matches(q, w)
+    fine = [x / jnp.linalg.norm(x, axis=-1, keepdims=True) for x in maps(h * r, w * r)]
+    first, matched, valid = (np.asarray(a) for a in
+                             match_rotation.refined_matches(second, *fine, radius=2))
+    rays = np.asarray(match_rotation.bearings(jnp.asarray(first), h * r, w * r, focal)) @ true.T
+    expected = focal * w * r * rays[:, 1::-1] / rays[:, 2:] + np.array([h, w]) * r / 2
+    keep = (np.repeat(np.asarray(mutual)[0], r * r) & valid[0]
+            & (expected > 1).all(-1) & (expected < np.array([h, w]) * r - 1).all(-1))
+    error = np.linalg.norm(matched[0] - expected, axis=-1)[keep]
+    assert keep.sum() > 0.5 * keep.size and np.quantile(error, 0.95) < 0.25, (
+        keep.sum(), np.quantile(error, 0.95))
+
+
 def test_fitted_rotation_without_matches_is_the_identity():
     # Constant features: every cell's best match is the first cell, one mutual match.
     f = jnp.ones((2, 15, 20, 8), jnp.float32)

@@ -58,6 +58,57 @@ def mutual_matches(q, w):
     return cells, mutual
 
 
+def refined_matches(second, f_i, f_j, radius=1):
+    """Coarse matches refined on finer feature maps, cell by cell.
+
+    `second [M, h w, 2]` are the matches (y, x, coarse cells) of the `h x w` cells of a
+    coarse map (`mutual_matches`); `f_i, f_j [M, r h, r w, C]` L2-normalised features of
+    the two images `r` times finer. Each coarse cell's r x r fine cells are matched in
+    the second map within `radius` fine cells of where the coarse match puts them
+    (argmax of the cosine, placed to sub-cell precision by a parabola) -> (first-map fine
+    cells `[h w r r, 2]`, their matches `[M, h w r r, 2]`, both (y, x) in fine cells,
+    child-major within each coarse cell; valid `[M, h w r r]` bool: the searched peak
+    lies inside the second map).
+
+    `benchmarks/match_fit.py --refine_unit` measures what the finer matches give the
+    fits. Memory: `M h w r^2 (2 radius + 1)^2 C` floats for the gathered windows.
+    """
+    m, hf, wf, c = f_i.shape
+    k = second.shape[1]
+    r = round((hf * wf / k) ** 0.5)
+    h, w = hf // r, wf // r
+    if h * w != k or h * r != hf or w * r != wf:
+        raise ValueError(f"fine maps {hf} x {wf} are not an integer multiple of the "
+                         f"coarse map's {k} cells")
+    child = jnp.stack(jnp.meshgrid(jnp.arange(r), jnp.arange(r), indexing="ij"), -1)
+    first_cells = (jnp.floor(cell_grid(h, w))[:, None] * r + child.reshape(-1, 2)).astype(
+        jnp.int32).reshape(-1, 2)  # [K r r, 2]
+    first = first_cells + 0.5
+    shift = jnp.repeat((second - cell_grid(h, w)) * r, r * r, axis=1)  # [M, K r r, 2]
+    centre = jnp.floor(first + shift).astype(jnp.int32)
+    side = 2 * radius + 1
+    window = jnp.stack(jnp.meshgrid(*(jnp.arange(side) - radius,) * 2, indexing="ij"), -1)
+    cells = centre[:, :, None] + window.reshape(-1, 2)  # [M, K r r, S, 2]
+    inside = ((cells >= 0) & (cells < jnp.array([hf, wf]))).all(-1)
+    index = jnp.clip(cells[..., 0], 0, hf - 1) * wf + jnp.clip(cells[..., 1], 0, wf - 1)
+    own = f_i.reshape(m, -1, c)[:, first_cells[:, 0] * wf + first_cells[:, 1]]
+    others = jax.vmap(lambda f, i: f[i])(f_j.reshape(m, -1, c), index)  # [M, K r r, S, C]
+    q = jnp.where(inside, jnp.einsum("mkc,mksc->mks", own, others), -2.0)
+    best = jnp.argmax(q, -1)
+    by, bx = jnp.divmod(best, side)
+
+    def at(y, x):
+        return jnp.take_along_axis(
+            q, (jnp.clip(y, 0, side - 1) * side + jnp.clip(x, 0, side - 1))[..., None], -1)[..., 0]
+
+    peak = at(by, bx)
+    oy = _parabola_offset(at(by - 1, bx), peak, at(by + 1, bx), (by > 0) & (by < side - 1))
+    ox = _parabola_offset(at(by, bx - 1), peak, at(by, bx + 1), (bx > 0) & (bx < side - 1))
+    matched = centre + jnp.stack([by, bx], -1) - radius + 0.5 + jnp.stack([oy, ox], -1)
+    valid = jnp.take_along_axis(inside, best[..., None], -1)[..., 0]
+    return first, matched.astype(jnp.float32), valid
+
+
 def bearings(cells, h, w, focal):
     """Unit rays `[..., 3]` of cells `[..., 2]` (y, x) of an `h x w` map."""
     x = (cells[..., 1] - w / 2) / (focal * w)
