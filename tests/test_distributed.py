@@ -59,7 +59,7 @@ def _launch(args, env, num_processes, devices_per_process):
     return outputs
 
 
-def _train_args(root, workdir, num_steps=3):
+def _train_args(root, workdir):
     # The layouts sum gradients in other orders, so they agree to rounding only, and Adam
     # turns a near-zero gradient's rounding into a step of up to the learning rate: a
     # small one keeps such steps far below the 1e-5 the parameters are compared at.
@@ -67,7 +67,7 @@ def _train_args(root, workdir, num_steps=3):
     # layout's rounding breaks its own way, a different subgradient (3e-4 in conv1's
     # gradient on an Intel Xeon). The shard test checks the jitter factors across processes.
     return ["train.py", "--config", TINY, f"--config.data.root={root}", "--config.stages=e2e",
-            "--config.e2e.batch_size=8", f"--config.e2e.num_steps={num_steps}",
+            "--config.e2e.batch_size=8", "--config.e2e.num_steps=3",
             "--config.e2e.learning_rate=1e-4", "--config.data.augment=False",
             "--config.eval_batch_size=8", "--config.checkpoint_every_steps=1",
             "--config.final_eval=False", "--workdir", workdir]
@@ -87,10 +87,14 @@ def test_two_processes_train_like_one_process_with_all_devices(tmp_path, tiny_da
     one = checkpointing.load_variables(tmp_path / "one" / "models" / "e2e")
     two = checkpointing.load_variables(tmp_path / "two" / "models" / "e2e")
     assert _max_diff(one, two) < 1e-5, _max_diff(one, two)
-    # 2 processes stop after step 2; 1 process with 2 devices resumes their checkpoint
-    # (state resharded, data position converted) and must end where the others did.
-    _launch(_train_args(tiny_dataset_root, tmp_path / "moved", 2), subprocess_env, 2, 4)
-    shutil.rmtree(tmp_path / "moved" / "models" / "e2e")  # as if it had crashed there
+    # The 2 processes' run as if it had crashed after its step-2 checkpoint (it keeps the
+    # newest 2: steps 2 and 3): 1 process with 2 devices resumes that checkpoint (state
+    # resharded, data position converted) and must end where the others did.
+    shutil.copytree(tmp_path / "two", tmp_path / "moved")
+    ckpt_dir = tmp_path / "moved" / "checkpoints" / "e2e"
+    assert {p.name for p in ckpt_dir.iterdir() if p.name.isdigit()} == {"2", "3"}
+    shutil.rmtree(ckpt_dir / "3")
+    shutil.rmtree(tmp_path / "moved" / "models" / "e2e")
     errs = _launch(_train_args(tiny_dataset_root, tmp_path / "moved"), subprocess_env, 1, 2)
     assert "written by another number of processes" in errs[0]
     assert "[e2e] resumed" in errs[0] and "at step 2" in errs[0]

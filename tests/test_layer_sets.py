@@ -5,6 +5,7 @@ gradients on the same variables for both encoders, and "auto" follows the device
 import subprocess
 import sys
 import textwrap
+from functools import partial
 
 import jax
 import jax.extend.core as jax_core
@@ -37,6 +38,24 @@ def _config(encoder, layer_set, size=SIZE):
 
 def _variables(net, size=SIZE):
     return model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (size, size))
+
+
+# XLA:CPU's cheapest backend (LLVM) optimisation, as the training tests' subprocesses use,
+# for the float32 pass of the agreement test (both sets alike): compiling dominates it.
+# Not for the float64 pass: its gradient is ill-conditioned enough that code generation
+# alone moves it (measured on efficientnet_lite0: the cpu set's gradient 5.7e-6 between
+# levels, and 4.3e-5 from the flax set's compiled by default), and the flax set's grouped
+# convolution runs ~10x slower unoptimised.
+CHEAP_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+def _variables_compiled_with(net, size, options):
+    """`model_lib.init_variables` (the same function of the same key), compiled with XLA
+    `options`."""
+    images = jnp.zeros((1, N, size, size, 3), jnp.float32)
+    init = jax.jit(partial(net.init, train=False, use_averaging=False),
+                   compiler_options=options)
+    return init(jax.random.key(0, impl="rbg"), images)
 
 
 def _loss_fn(net, train=True):
@@ -123,12 +142,14 @@ def test_cpu_and_flax_layer_sets_agree(encoder, x64):
             cfg = _config(encoder, name, size)
             cfg.dtype = dtype
             nets[name] = model_lib.build_model(cfg)
-        variables = _variables(nets["flax"], size)
+        options = CHEAP_COMPILE if dtype == "float32" else None
+        variables = _variables_compiled_with(nets["flax"], size, options)
         args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
                             (variables["params"], variables["batch_stats"], _images(size)))
         for name, net in nets.items():
             train = dtype == "float64"  # the inference forward in float32 (see above)
-            grad, (out, stats) = jax.jit(jax.grad(_loss_fn(net, train), has_aux=True))(*args)
+            grad, (out, stats) = jax.jit(jax.grad(_loss_fn(net, train), has_aux=True),
+                                         compiler_options=options)(*args)
             for k, value in enumerate(v for v in out if v is not None):
                 results[name, f"{dtype} output {k}"] = value
             results[name, f"{dtype} gradient"] = grad

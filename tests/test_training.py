@@ -275,16 +275,9 @@ def test_nonfinite_batches_are_skipped_counted_and_abort(tmp_path, tiny_dataset_
     run_here(nonfinite_check, tiny_dataset_root, tmp_path, env=subprocess_env)
 
 
-if __name__ == "__main__":
-    flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
-    globals()[sys.argv[1]](*sys.argv[2:])
-
-
-def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root):
-    """`e2e.weighting=gm` makes the model average with uniform weights and Geman-McClure
-    IRLS (the paper's EAR-Net-GM): its output equals `averaging.cara` run that way, differs
-    from plain uniform averaging, and trains with finite gradients; unknown names fail."""
-    config = tiny_config(tiny_dataset_root)
+def e2e_weighting_check(root):
+    """The check of `test_e2e_weighting_trains_the_ablation_it_names`."""
+    config = tiny_config(root)
     config.e2e.weighting = "gm"
     training.record_model_settings(config)
     assert (config.model.weighting, config.model.robust) == ("uniform", "gm")
@@ -308,6 +301,20 @@ def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root):
     config.e2e.weighting = "huber"
     with pytest.raises(ValueError, match="e2e.weighting must be one of"):
         training.record_model_settings(config)
+
+
+def test_e2e_weighting_trains_the_ablation_it_names(tiny_dataset_root, subprocess_env):
+    """`e2e.weighting=gm` makes the model average with uniform weights and Geman-McClure
+    IRLS (the paper's EAR-Net-GM): its output equals `averaging.cara` run that way, differs
+    from plain uniform averaging, and trains with finite gradients; unknown names fail."""
+    # In its own process, as the checks above: compiling the model and its training step
+    # dominates, and the subprocesses' cheap XLA flags make that several times faster.
+    run_here(e2e_weighting_check, tiny_dataset_root, env=subprocess_env)
+
+
+if __name__ == "__main__":
+    flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
+    globals()[sys.argv[1]](*sys.argv[2:])
 
 
 class _PairLogits(flax.linen.Module):
