@@ -52,11 +52,13 @@ ESTIMATES = ("identity", "head", "refined", "essential")
 MIN_MATCHES = match_rotation.MIN_MATCHES
 
 
-def pair_correlations(model, variables, unit, refine_unit=None, radius=1):
-    """Jitted `images [B, N, H, W, 3]` -> (cosine correlations of the unit's features
-    `[B P, h, w, h, w]`, the head's relative rotations `[B P, 3, 3]`, and with a
-    `refine_unit` its features' refinement of the mutual matches:
-    `match_rotation.refined_matches` (first cells, matched cells, valid), else None)."""
+def pair_matches(model, variables, unit, refine_unit=None, radius=1):
+    """Jitted `images [B, N, H, W, 3]` -> (the mutual matches of the unit's L2-normalised
+    features, `match_rotation.mutual_matches` (cells `[B P, h w, 2]`, mutual `[B P, h w]`),
+    or with a `refine_unit` their refinement on its features,
+    `match_rotation.refined_matches` (first cells `[h w r r, 2]`, cells `[B P, h w r r, 2]`,
+    mutual and valid `[B P, h w r r]`); the first cells, the map's (h, w); the head's
+    relative rotations `[B P, 3, 3]`)."""
 
     @jax.jit
     def run(images):
@@ -71,28 +73,28 @@ def pair_correlations(model, variables, unit, refine_unit=None, radius=1):
             f = (f / jnp.linalg.norm(f, axis=-1, keepdims=True)).reshape(b, n, *f.shape[1:])
             return [f[:, k].reshape(-1, *f.shape[2:]) for k in (i, j)]
 
-        q = jnp.einsum("mabc,mdec->mabde", *pairs(unit))
-        out = model.apply(variables, images, train=False, use_averaging=False)
-        refined = None
+        f_i, f_j = pairs(unit)
+        m, h, w, _ = f_i.shape
+        second, mutual = match_rotation.mutual_matches(
+            jnp.einsum("mabc,mdec->mabde", f_i, f_j).reshape(m, h * w, h * w), w)
+        first = match_rotation.cell_grid(h, w)
         if refine_unit:
-            m, h, w = q.shape[:3]
-            second, _ = match_rotation.mutual_matches(q.reshape(m, h * w, h * w), w)
-            refined = match_rotation.refined_matches(second, *pairs(refine_unit), radius)
-        return q, out.relative_rotations.reshape(-1, 3, 3), refined
+            fine_i, fine_j = pairs(refine_unit)
+            first, second, valid = match_rotation.refined_matches(second, fine_i, fine_j,
+                                                                  radius)
+            mutual = jnp.repeat(mutual, second.shape[1] // (h * w), 1) & valid
+            h, w = fine_i.shape[1:3]
+        out = model.apply(variables, images, train=False, use_averaging=False)
+        return first, second, mutual, (h, w), out.relative_rotations.reshape(-1, 3, 3)
 
     return run
 
 
-def mutual_matches(q, image_hw):
-    """Correlations `[M, h, w, h, w]` -> (first image's pixels `[h w, 2]`, matched pixels
-    in the second `[M, h w, 2]`, mutual `[M, h w]` bool); pixels (x, y), centres at
-    integers (`data.intrinsics`). The matches are `match_rotation.mutual_matches`'."""
-    m, h, w = q.shape[:3]
-    cells, mutual = match_rotation.mutual_matches(jnp.asarray(q.reshape(m, h * w, h * w)), w)
-    scale = np.array([image_hw[1] / w, image_hw[0] / h])  # pixels per cell, (x, y)
-    first = np.asarray(match_rotation.cell_grid(h, w))[:, ::-1] * scale - 0.5
-    second = np.asarray(cells, np.float64)[..., ::-1] * scale - 0.5
-    return first, second, np.asarray(mutual)
+def pixels(cells, map_hw, image_hw):
+    """Cells `[..., 2]` (y, x) of an `map_hw` map -> pixels `[..., 2]` float64 (x, y) of an
+    `image_hw` image, centres at integers (`data.intrinsics`)."""
+    scale = np.array([image_hw[1] / map_hw[1], image_hw[0] / map_hw[0]])  # per cell, (x, y)
+    return np.asarray(cells, np.float64)[..., ::-1] * scale - 0.5
 
 
 def _bearings(k, pixels):
@@ -134,15 +136,6 @@ def essential_rotations(k, first, second, mutual, fallback):
     return out
 
 
-def refined_pixels(refined, fine_hw, image_hw):
-    """`match_rotation.refined_matches`' output on an `fine_hw` map -> (first image's
-    pixels `[K, 2]`, matched pixels `[M, K, 2]`, valid `[M, K]`), as `mutual_matches`."""
-    first, second, valid = (np.asarray(a) for a in refined)
-    scale = np.array([image_hw[1] / fine_hw[1], image_hw[0] / fine_hw[0]])
-    return (first[:, ::-1] * scale - 0.5, second.astype(np.float64)[..., ::-1] * scale - 0.5,
-            valid)
-
-
 def source_errors(config, workdir, run, name, split, scale):
     """`{estimate: geodesic errors [pairs]}` in degrees for one source."""
     intrinsics = np.load(sources.prepared_index(config, workdir, split, name))["intrinsics"]
@@ -154,18 +147,13 @@ def source_errors(config, workdir, run, name, split, scale):
     for batch in dataset:
         images = np.asarray(batch["images"])
         b, n = images.shape[:2]
-        q, head, refined = run(jnp.asarray(images))
-        q, head = np.asarray(q, np.float64), np.asarray(head, np.float64)
+        first, second, mutual, map_hw, head = run(jnp.asarray(images))
+        first, second = (pixels(c, map_hw, images.shape[2:4]) for c in (first, second))
+        mutual, head = np.asarray(mutual), np.asarray(head, np.float64)
         true = np.asarray(relative_targets(np.asarray(batch["rotations"]))).reshape(-1, 3, 3)
         i, _ = pair_indices(n)
         k = intrinsics[seen:seen + b][:, i].reshape(-1, 3, 3)
         seen += b
-        first, second, mutual = mutual_matches(q, images.shape[2:4])
-        if refined is not None:  # each coarse mutual match gives its r x r fine cells'
-            r = round((refined[0].shape[0] / mutual.shape[1]) ** 0.5)
-            first, second, valid = refined_pixels(refined, (q.shape[1] * r, q.shape[2] * r),
-                                                  images.shape[2:4])
-            mutual = np.repeat(mutual, r * r, 1) & valid
         estimates = dict(identity=np.broadcast_to(np.eye(3), head.shape), head=head,
                          refined=refined_rotations(k, first, second, mutual, head, scale),
                          essential=essential_rotations(k, first, second, mutual, head))
@@ -190,7 +178,7 @@ def main():
     flags.FLAGS(sys.argv[:1], known_only=True)  # Grain reads absl flags
     loaded = run_dir.load_model_and_config(run_dir.model_dir(args.workdir, args.stage))
     config = loaded.run_config
-    run = pair_correlations(model_lib.build_model(loaded.model_config), loaded.variables,
+    run = pair_matches(model_lib.build_model(loaded.model_config), loaded.variables,
                             args.unit, args.refine_unit, args.refine_radius)
     rows = []
     for name, _ in sources.data_sources(config, args.workdir, args.split):

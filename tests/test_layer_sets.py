@@ -5,7 +5,6 @@ gradients on the same variables for both encoders, and "auto" follows the device
 import subprocess
 import sys
 import textwrap
-from functools import partial
 
 import jax
 import jax.extend.core as jax_core
@@ -36,8 +35,9 @@ def _config(encoder, layer_set, size=SIZE):
     return cfg
 
 
-def _variables(net, size=SIZE):
-    return model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (size, size))
+def _variables(net, size=SIZE, compiler_options=None):
+    return model_lib.init_variables(net, jax.random.key(0, impl="rbg"), N, (size, size),
+                                    compiler_options)
 
 
 # XLA:CPU's cheapest backend (LLVM) optimisation, as the training tests' subprocesses use,
@@ -47,15 +47,6 @@ def _variables(net, size=SIZE):
 # levels, and 4.3e-5 from the flax set's compiled by default), and the flax set's grouped
 # convolution runs ~10x slower unoptimised.
 CHEAP_COMPILE = {"xla_backend_optimization_level": 0}
-
-
-def _variables_compiled_with(net, size, options):
-    """`model_lib.init_variables` (the same function of the same key), compiled with XLA
-    `options`."""
-    images = jnp.zeros((1, N, size, size, 3), jnp.float32)
-    init = jax.jit(partial(net.init, train=False, use_averaging=False),
-                   compiler_options=options)
-    return init(jax.random.key(0, impl="rbg"), images)
 
 
 def _loss_fn(net, train=True):
@@ -143,7 +134,7 @@ def test_cpu_and_flax_layer_sets_agree(encoder, x64):
             cfg.dtype = dtype
             nets[name] = model_lib.build_model(cfg)
         options = CHEAP_COMPILE if dtype == "float32" else None
-        variables = _variables_compiled_with(nets["flax"], size, options)
+        variables = _variables(nets["flax"], size, options)
         args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
                             (variables["params"], variables["batch_stats"], _images(size)))
         for name, net in nets.items():

@@ -3,8 +3,11 @@
 import importlib.util
 import pathlib
 
+import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from earnet_jax.models import match_rotation
 
 _PATH = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "match_fit.py"
 _spec = importlib.util.spec_from_file_location("match_fit", _PATH)
@@ -20,7 +23,9 @@ def test_mutual_matches_find_a_sub_cell_shift_of_a_quadratic_peak():
     h, w, shift = 6, 8, np.array([0.3, -0.2])
     a, b, c, d = np.meshgrid(*(np.arange(n) for n in (h, w, h, w)), indexing="ij")
     q = -((c - a - shift[0]) ** 2 + (d - b - shift[1]) ** 2)[None].astype(np.float64)
-    first, second, mutual = match_fit.mutual_matches(q, (120, 160))
+    cells, mutual = match_rotation.mutual_matches(jnp.asarray(q.reshape(1, h * w, h * w)), w)
+    first = match_fit.pixels(match_rotation.cell_grid(h, w), (h, w), (120, 160))
+    second, mutual = match_fit.pixels(cells, (h, w), (120, 160)), np.asarray(mutual)
     stride = np.array([160 / w, 120 / h])  # pixels per cell, (x, y)
     inside = np.zeros((h, w), bool)
     inside[1:-1, 1:-1] = True  # the parabola needs a neighbour on both sides

@@ -703,12 +703,14 @@ def pfa_input_channels(model_config, image_size):
             + FLOW_CHANNELS * bool(model_config.pfa_flow))
 
 
-def init_variables(model, key, num_images, image_size):
+def init_variables(model, key, num_images, image_size, compiler_options=None):
     """Initial `{"params", "batch_stats"}` for `[1, num_images, H, W, 3]` inputs.
 
     `image_size` is `(H, W)`: the PFA's input channels (`pfa_input_channels`) depend on
     it, so the parameters fit one image size. Averaging is skipped (no parameters).
+    `compiler_options` go to `jax.jit` (XLA options, e.g. a test's cheaper compile).
     """
     images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)
-    return jax.jit(partial(model.init, train=False, use_averaging=False))(key, images)
+    return jax.jit(partial(model.init, train=False, use_averaging=False),
+                   compiler_options=compiler_options)(key, images)
 

@@ -30,6 +30,22 @@ def _parabola_offset(before, peak, after, inside):
     return jnp.where(flat | ~inside, 0.0, jnp.clip(offset, -0.5, 0.5))
 
 
+def _subcell_peak(q, h, w, best):
+    """Scores `[..., h w]` over a row-major `h x w` grid and their argmax `best [...]` ->
+    the peak's (y, x) `[..., 2]` float32 in cells (centres at index + 0.5), placed by a
+    parabola through its neighbours in each direction."""
+    py, px = jnp.divmod(best, w)
+
+    def at(y, x):
+        index = jnp.clip(y, 0, h - 1) * w + jnp.clip(x, 0, w - 1)
+        return jnp.take_along_axis(q, index[..., None], -1)[..., 0]
+
+    peak = at(py, px)
+    oy = _parabola_offset(at(py - 1, px), peak, at(py + 1, px), (py > 0) & (py < h - 1))
+    ox = _parabola_offset(at(py, px - 1), peak, at(py, px + 1), (px > 0) & (px < w - 1))
+    return jnp.stack([py + 0.5 + oy, px + 0.5 + ox], -1).astype(jnp.float32)
+
+
 def cell_grid(h, w):
     """Cell centres `[h w, 2]` float32 (y, x) of an `h x w` map, row-major."""
     y, x = jnp.meshgrid(jnp.arange(h) + 0.5, jnp.arange(w) + 0.5, indexing="ij")
@@ -41,21 +57,10 @@ def mutual_matches(q, w):
     -> (each first-image cell's match in the second map `[M, K, 2]` (y, x), placed to
     sub-cell precision by a parabola through its peak's neighbours; mutual `[M, K]`
     bool: the second cell's best match is that first cell)."""
-    m, k, _ = q.shape
-    h = k // w
+    k = q.shape[-1]
     forward, backward = jnp.argmax(q, -1), jnp.argmax(q, -2)  # [M, K] each
     mutual = jnp.take_along_axis(backward, forward, -1) == jnp.arange(k)
-    py, px = jnp.divmod(forward, w)
-
-    def at(y, x):
-        index = jnp.clip(y, 0, h - 1) * w + jnp.clip(x, 0, w - 1)
-        return jnp.take_along_axis(q, index[..., None], -1)[..., 0]
-
-    peak = at(py, px)
-    oy = _parabola_offset(at(py - 1, px), peak, at(py + 1, px), (py > 0) & (py < h - 1))
-    ox = _parabola_offset(at(py, px - 1), peak, at(py, px + 1), (px > 0) & (px < w - 1))
-    cells = jnp.stack([py + 0.5 + oy, px + 0.5 + ox], -1).astype(jnp.float32)
-    return cells, mutual
+    return _subcell_peak(q, k // w, w, forward), mutual
 
 
 def refined_matches(second, f_i, f_j, radius=1):
@@ -95,18 +100,9 @@ def refined_matches(second, f_i, f_j, radius=1):
     others = jax.vmap(lambda f, i: f[i])(f_j.reshape(m, -1, c), index)  # [M, K r r, S, C]
     q = jnp.where(inside, jnp.einsum("mkc,mksc->mks", own, others), -2.0)
     best = jnp.argmax(q, -1)
-    by, bx = jnp.divmod(best, side)
-
-    def at(y, x):
-        return jnp.take_along_axis(
-            q, (jnp.clip(y, 0, side - 1) * side + jnp.clip(x, 0, side - 1))[..., None], -1)[..., 0]
-
-    peak = at(by, bx)
-    oy = _parabola_offset(at(by - 1, bx), peak, at(by + 1, bx), (by > 0) & (by < side - 1))
-    ox = _parabola_offset(at(by, bx - 1), peak, at(by, bx + 1), (bx > 0) & (bx < side - 1))
-    matched = centre + jnp.stack([by, bx], -1) - radius + 0.5 + jnp.stack([oy, ox], -1)
+    matched = centre - radius + _subcell_peak(q, side, side, best)
     valid = jnp.take_along_axis(inside, best[..., None], -1)[..., 0]
-    return first, matched.astype(jnp.float32), valid
+    return first, matched, valid
 
 
 def bearings(cells, h, w, focal):
