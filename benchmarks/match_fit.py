@@ -18,6 +18,8 @@ matches give three estimates of the pair's rotation `R_ij = R_j R_i^T`:
   essential  cv2.findEssentialMat (RANSAC, 1 px) and cv2.recoverPose on the matches:
              translation included; the head's estimate where it fails or where fewer
              than 8 matches are mutual.
+  epipolar   `relative_pose.epipolar_rotation` (JAX, jitted) on the same matches, from
+             the refined estimate: a search over the translation's direction.
 
 With `--refine_unit` (blocks_0: stride 2) each mutual match is refined on that unit's
 finer features (`match_rotation.refined_matches`) and both fits use the finer matches.
@@ -45,10 +47,10 @@ from earnet_jax import geometry, run_dir  # noqa: E402
 from earnet_jax.data import sources  # noqa: E402
 from earnet_jax.losses import relative_targets  # noqa: E402
 from earnet_jax.models import earnet as model_lib  # noqa: E402
-from earnet_jax.models import match_rotation  # noqa: E402
+from earnet_jax.models import match_rotation, relative_pose  # noqa: E402
 from earnet_jax.view_pairs import pair_indices  # noqa: E402
 
-ESTIMATES = ("identity", "head", "refined", "essential")
+ESTIMATES = ("identity", "head", "refined", "essential", "epipolar")
 MIN_MATCHES = match_rotation.MIN_MATCHES
 
 
@@ -105,15 +107,12 @@ def _bearings(k, pixels):
 
 
 def refined_rotations(k, first, second, mutual, start, scale, iterations=8):
-    """Rotation-only fit to the mutual matches by IRLS (Cauchy, `scale`) from `start`."""
+    """Rotation-only fit to the mutual matches by IRLS (Cauchy, `scale`) from `start`
+    (`match_rotation.rotation_refit`)."""
     b1 = _bearings(k, np.broadcast_to(first, second.shape))
-    b2 = _bearings(k, second)
-    rotations = start
-    for _ in range(iterations):
-        residual = np.linalg.norm(b2 - np.einsum("mab,mkb->mka", rotations, b1), axis=-1)
-        rotations = np.asarray(match_rotation.kabsch(
-            b1, b2, mutual / (1 + np.square(residual / scale))), np.float64)
-    return rotations
+    rotations, _ = match_rotation.rotation_refit(b1, _bearings(k, second), mutual, start,
+                                                 scale, iterations)
+    return np.asarray(rotations, np.float64)
 
 
 def essential_rotations(k, first, second, mutual, fallback):
@@ -136,6 +135,22 @@ def essential_rotations(k, first, second, mutual, fallback):
     return out
 
 
+@jax.jit
+def _epipolar(*pairs):
+    """`relative_pose.epipolar_rotation` over the pairs, 4 at a time (memory: 4 T K 3)."""
+    return jax.lax.map(lambda a: relative_pose.epipolar_rotation(*a), pairs, batch_size=4)
+
+
+def epipolar_rotations(k, first, second, mutual, start):
+    """`relative_pose.epipolar_rotation` per pair from `start`; `start` where fewer than
+    `MIN_MATCHES` matches are mutual."""
+    b1 = _bearings(k, np.broadcast_to(first, second.shape))
+    rotations, _, _ = _epipolar(*(jnp.asarray(a, jnp.float32) for a in (
+        b1, _bearings(k, second), mutual, start, k[:, 0, 0])))
+    usable = (mutual.sum(-1) >= MIN_MATCHES)[:, None, None]
+    return np.where(usable, np.asarray(rotations, np.float64), start)
+
+
 def source_errors(config, workdir, run, name, split, scale):
     """`{estimate: geodesic errors [pairs]}` in degrees for one source."""
     intrinsics = np.load(sources.prepared_index(config, workdir, split, name))["intrinsics"]
@@ -154,9 +169,11 @@ def source_errors(config, workdir, run, name, split, scale):
         i, _ = pair_indices(n)
         k = intrinsics[seen:seen + b][:, i].reshape(-1, 3, 3)
         seen += b
+        refined = refined_rotations(k, first, second, mutual, head, scale)
         estimates = dict(identity=np.broadcast_to(np.eye(3), head.shape), head=head,
-                         refined=refined_rotations(k, first, second, mutual, head, scale),
-                         essential=essential_rotations(k, first, second, mutual, head))
+                         refined=refined,
+                         essential=essential_rotations(k, first, second, mutual, head),
+                         epipolar=epipolar_rotations(k, first, second, mutual, refined))
         for e, rotations in estimates.items():
             errors[e].append(np.asarray(geometry.geodesic_angle(rotations, true)))
     return {e: np.degrees(np.concatenate(v)) for e, v in errors.items()}

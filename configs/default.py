@@ -62,6 +62,9 @@ def get_config():
             head_flow=False,  # rotation branch also reads the pooled soft-match flow
             match_base=False,  # rotation bins: a residual on the features' matches' fit
             match_focal=0.95,  # focal length in image widths that the fit assumes
+            pair_fit=None,  # "epipolar": at inference, pair rotations refitted to matches
+            pair_fit_matches=1024,  # matches per pair that fit reads
+            pair_fit_directions=64,  # translation directions it searches
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

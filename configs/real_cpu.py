@@ -32,6 +32,13 @@ maps) by displacement (`model.correlation_layout`, offsets up to 7 rows and 11 c
 3 seeds lower on validation than without the fit, outside its spread, in both stages
 (docs/experiments.md, "A pair head that starts from its features' matches").
 
+At inference each pair's rotation is refitted with the camera's translation
+(`model.pair_fit="epipolar"`, `relative_pose.fitted_rotations`): the stride-8 mutual
+matches, refined on Lite0's stride-2 features, and a search over the translation's
+direction from the head's rotation; the confidences stay the head's. Training and its
+validation (so model selection) run without it; the test tables and the exported models'
+predictors use it (docs/experiments.md, "The epipolar fit at inference").
+
 Images keep their aspect ratio (scaled and centre-cropped to 120x160). The ImageNet
 encoder's units to stride 8 are all it runs, and all frozen (`frozen_blocks=6`).
 """
@@ -54,7 +61,8 @@ def get_config():
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
                         confidence_init="zero", symmetric_pairs=True,
                         correlation_layout="displacements", feature_stride=8,
-                        max_displacement=(7, 11), match_base=True, match_focal=0.95)
+                        max_displacement=(7, 11), match_base=True, match_focal=0.95,
+                        pair_fit="epipolar")
     config.init_encoder = "imagenet"
     config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
                        random_image_order=True, val_reversed=True)

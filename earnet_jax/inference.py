@@ -159,6 +159,11 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     Returns numpy `(rotations [K, 3, 3], relative_rotations [E, 3, 3],
     confidences [E], ok)`.
     """
+    if model_config.get("pair_fit"):
+        raise NotImplementedError(
+            f"predict_scene decodes edges without the pair fit (model.pair_fit="
+            f"{model_config.pair_fit!r}); set model_config.pair_fit = None to predict the "
+            f"network's own rotations")
     options = CaraOptions.from_model_config(model_config)
     encode, decode = _jitted_scene_parts(model_config.to_json(sort_keys=True))
     if callable(images):

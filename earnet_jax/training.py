@@ -526,6 +526,12 @@ def check_resumable(workdir, config):
                          f"or the old values to resume.")
 
 
+def _without_pair_fit(model_config):
+    model_config = model_config.copy_and_resolve_references()
+    model_config.pair_fit = None
+    return model_config
+
+
 def record_model_settings(config):
     """Writes into the model config, which exports carry, the data's input size (so that
     predictors resize camera images the way training saw them) and the averaging
@@ -569,15 +575,20 @@ def train_and_evaluate(config, workdir):
     eval_batch = sharding_lib.per_process_batch_size(config.eval_batch_size, mesh)
 
     predictor = evaluation.Predictor(model, mesh)  # compiled once, reused by every evaluation
+    # Validation ranks the trained network: without `model.pair_fit`, which changes no
+    # parameter (and would cost each validation the fit of every pair).
+    val_predictor = predictor if not config.model.get("pair_fit") else evaluation.Predictor(
+        model_lib.build_model(_without_pair_fit(config.model), mesh.devices.flat), mesh)
     methods = eval_methods(config.model)
 
     def run_eval(kind, variables, source=None, max_batches=None, split="test", reverse=False):
         """Summary of row kind `kind` (`eval_methods`) on a source of `split` (default: its
-        first), each set's images reversed with `reverse`."""
+        first), each set's images reversed with `reverse`; validation without the pair
+        fit."""
         if variables is not None:
             variables = sharding_lib.replicate(variables, mesh)
         accumulators, _ = evaluation.evaluate_sets(
-            predictor, variables,
+            val_predictor if split == "val" else predictor, variables,
             sources.eval_dataset(config, workdir, eval_batch, source, split, reverse),
             {kind: methods[kind]}, batch_size=eval_batch, max_batches=max_batches)
         return accumulators[kind].summary()

@@ -2,7 +2,6 @@
 
 import importlib.util
 import json
-import os
 import pathlib
 import subprocess
 import sys
@@ -45,17 +44,48 @@ def _tiny_config(data_root):
     return config
 
 
+# XLA:CPU's cheapest backend optimisation, as the training tests' subprocesses use (and
+# test_layer_sets.CHEAP_COMPILE): for the fixture's initialisation and training step only.
+CHEAP_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+def _compiled_cheaply(jitted):
+    """`jitted` (a `jax.jit` function, called with one signature), compiled with
+    CHEAP_COMPILE at its first call; its shardings and donation are the jit's own."""
+    compiled = []
+
+    def call(*args):
+        if not compiled:
+            compiled.append(jitted.lower(*args).compile(CHEAP_COMPILE))
+        return compiled[0](*args)
+
+    return call
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """A training workdir of a tiny model (configs/tiny_test.py, 2 end-to-end steps) on
-    10 synthetic scans (the last 2 are the test split)."""
+    10 synthetic scans (the last 2 are the test split).
+
+    Its random initialisation and its training step are compiled cheaply: compiling
+    dominates the fixture (the threefry initialisers alone take ~15 s at XLA's default
+    optimisation, ~1 s at the cheapest), and no test compares the trained values with
+    another run. Every evaluation, the training's validation and test tables included,
+    is compiled as in the tests that compare with them."""
     base = tmp_path_factory.mktemp("run")
     data = synthetic.generate_dataset(base / "data", num_scans=10, num_frames=30,
                                       size=(64, 48), num_workers=1)
     config = _tiny_config(data)
     assert tuple(np.broadcast_to(config.data.image_size, 2)) == (IMAGE_SIZE, IMAGE_SIZE)
     assert config.data.set_size == SET_SIZE
-    training.train_and_evaluate(config, base / "workdir")
+    init, make_step = model_lib.init_variables, training.make_train_step
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(model_lib, "init_variables",
+                      lambda *args, **kwargs: init(*args, **kwargs,
+                                                   compiler_options=CHEAP_COMPILE))
+        patch.setattr(training, "make_train_step",
+                      lambda *args, **kwargs: _compiled_cheaply(make_step(*args, **kwargs)))
+        training.train_and_evaluate(config, base / "workdir")
     return base / "workdir"
 
 
@@ -307,13 +337,14 @@ def _large_config(tmp_path, checkpoint, data_root, num_frames):
     return path
 
 
-def test_large_setup_memory_does_not_grow(checkpoint, tmp_path):
+def test_large_setup_memory_does_not_grow(checkpoint, tmp_path, subprocess_env):
     """The CLI's large setup on 40 and 160 frames of one scan: files, and peak memory."""
     data = synthetic.generate_dataset(tmp_path / "large", num_scans=1, num_frames=160,
                                       size=(64, 48), num_workers=1)
-    # Both runs share a compilation cache: the encoder and pair head compile once.
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    # Both runs share a compilation cache of their own (the encoder and pair head compile
+    # once, in the first) and XLA's cheapest backend optimisation (conftest's
+    # `subprocess_env`): the two runs compared here are compiled alike.
+    env = dict(subprocess_env, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"))
     peaks = {}
     for frames in (40, 160):
         out = tmp_path / f"eval_{frames}"

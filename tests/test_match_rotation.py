@@ -158,7 +158,10 @@ def test_match_base_rotations_and_pretraining_targets_are_residuals_on_the_fit()
     images = jax.random.uniform(jax.random.PRNGKey(1), (2, 2, 48, 64, 3)) * 255
     rotations = jnp.asarray(Rotation.random(4, random_state=2).as_matrix().reshape(2, 2, 3, 3),
                             jnp.float32)
-    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (48, 64))
+    # Initialising compiles threefry initialisers: XLA:CPU's cheapest backend
+    # optimisation compiles them in ~1 s instead of ~15 s (the values: last-ulp alike).
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (48, 64),
+                                         {"xla_backend_optimization_level": 0})
 
     @jax.jit  # one compile for every output the test reads
     def run(variables):

@@ -34,7 +34,7 @@ import numpy as np
 from earnet_jax import geometry
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging.options import CaraOptions
-from earnet_jax.models import efficientnet, layers, match_rotation
+from earnet_jax.models import efficientnet, layers, match_rotation, relative_pose
 from earnet_jax.models.layers import layer_set
 from earnet_jax.models.normalization import normalize_images
 from earnet_jax.view_pairs import pair_indices
@@ -55,7 +55,9 @@ FEATURE_STRIDES = {16: (3, efficientnet.ENCODER_BLOCKS), 8: (2, 5)}
 INPUT_KEYS = ("image_size", "keep_aspect_ratio")
 # Config keys that change how the model runs, not its variables (a run may resume with
 # another value).
-RUNTIME_KEYS = ("layers",)
+# Keys that change no parameter: a run resumes, or an export is evaluated, with others.
+RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions")
+PAIR_FITS = ("epipolar",)
 
 
 def default_model_config():
@@ -112,6 +114,16 @@ def default_model_config():
             # docs/experiments.md, "A pair head that starts from its features' matches").
             match_base=False,
             match_focal=0.95,
+            # At inference (not in training, nor in its validation), each pair's rotation
+            # is refitted with the camera's translation to its features' matches:
+            # "epipolar" (`relative_pose.fitted_rotations`, a camera of `match_focal`
+            # widths) on the mutual matches of the encoder's features, each refined on
+            # Lite0's stride-2 blocks_0 features (`match_rotation.refined_matches`), from
+            # the head's rotation; the confidences stay the head's. None: the head's
+            # rotations. `benchmarks/match_fit.py` measures the fit on validation pairs.
+            pair_fit=None,
+            pair_fit_matches=1024,  # matches per pair the fit reads (a fixed subset)
+            pair_fit_directions=64,  # translation directions it searches
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -551,6 +563,9 @@ class EARNet(nn.Module):
     head_flow: bool = False
     match_base: bool = False
     match_focal: float = 0.95
+    pair_fit: str | None = None
+    pair_fit_matches: int = 1024
+    pair_fit_directions: int = 64
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -570,12 +585,18 @@ class EARNet(nn.Module):
             raise ValueError(f"feature_stride must be one of {tuple(FEATURE_STRIDES)}, "
                              f"got {self.feature_stride}")
         resnet_layers, lite0_blocks = FEATURE_STRIDES[self.feature_stride]
+        if self.pair_fit is not None and (self.pair_fit not in PAIR_FITS
+                                          or self.encoder_name != "efficientnet_lite0"):
+            raise ValueError(f"pair_fit must be None or one of {PAIR_FITS}, with the "
+                             f"efficientnet_lite0 encoder (its stride-2 blocks_0); got "
+                             f"{self.pair_fit!r} with {self.encoder_name!r}")
         if self.encoder_name == "resnet18":
             self.encoder = ResNetEncoder(tuple(self.widths), self.frozen_blocks, self.layers,
                                          self.dtype, num_layers=resnet_layers)
         elif self.encoder_name == "efficientnet_lite0":
             self.encoder = efficientnet.EfficientNetLite0(num_blocks=lite0_blocks,
                                                           frozen_blocks=self.frozen_blocks,
+                                                          fine_block=0 if self.pair_fit else None,
                                                           layers=self.layers, dtype=self.dtype)
         else:
             raise ValueError(f"unknown encoder {self.encoder_name!r}; valid: {ENCODERS}")
@@ -609,7 +630,29 @@ class EARNet(nn.Module):
         """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/s), ceil(W/s), C]`,
         s = feature_stride; C = widths[-1] (resnet18) or 112 (efficientnet_lite0) at
         stride 16, widths[1] or 40 at stride 8."""
-        return self.encoder(images, train)
+        return self._encode(images, train)[0]
+
+    def _encode(self, images, train):
+        """(`encode`'s features, and with `pair_fit` Lite0's stride-2 blocks_0 features
+        `[M, ceil(H/2), ceil(W/2), 16]`, else None)."""
+        out = self.encoder(images, train)
+        return out if self.pair_fit else (out, None)
+
+    def _fitted_pairs(self, f_i, f_j, fine_i, fine_j, rel, width):
+        """`pair_fit`: the pairs' rotations `rel [M, 3, 3]` refitted to the mutual matches
+        of `f_i, f_j [M, h, w, C]` refined on `fine_i, fine_j [M, r h, r w, 16]`, for
+        images `width` pixels wide."""
+        m, h, w, _ = f_i.shape
+        q = jax.lax.stop_gradient(correlation_volume(f_i, f_j, "cosine").astype(jnp.float32))
+        second, mutual = match_rotation.mutual_matches(q.reshape(m, h * w, h * w), w)
+        fine_i, fine_j = (jax.lax.stop_gradient(f / jnp.linalg.norm(f, axis=-1, keepdims=True))
+                          .astype(jnp.float32) for f in (fine_i, fine_j))
+        first, matched, valid = match_rotation.refined_matches(second, fine_i, fine_j)
+        valid &= jnp.repeat(mutual, matched.shape[1] // (h * w), 1)
+        rotations, _ = relative_pose.fitted_rotations(
+            first, matched, valid, rel, fine_i.shape[1:3], self.match_focal, width,
+            self.pair_fit_matches, self.pair_fit_directions)
+        return rotations
 
     def decode_pairs(self, f_i, f_j, train=False):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
@@ -647,13 +690,18 @@ class EARNet(nn.Module):
         CARA: `rotations` and `ok` are None.
         """
         b, n, h, w, _ = images.shape
-        feats = self.encode(images.reshape(b * n, h, w, 3), train)
-        feats = feats.reshape(b, n, *feats.shape[1:])
+        feats, fine = self._encode(images.reshape(b * n, h, w, 3), train)
         i, j = pair_indices(n)
         p = len(i)
-        f_i = feats[:, i].reshape(b * p, *feats.shape[2:])
-        f_j = feats[:, j].reshape(b * p, *feats.shape[2:])
+
+        def pairs(x):
+            x = x.reshape(b, n, *x.shape[1:])
+            return x[:, i].reshape(b * p, *x.shape[2:]), x[:, j].reshape(b * p, *x.shape[2:])
+
+        f_i, f_j = pairs(feats)
         logits, rel, conf, base = self._decode_pairs(f_i, f_j, train)
+        if self.pair_fit and not train:
+            rel = self._fitted_pairs(f_i, f_j, *pairs(fine), rel, w)
         logits = logits.reshape(b, p, 3, self.num_bins)
         rel = rel.reshape(b, p, 3, 3)
         conf = conf.reshape(b, p)
@@ -711,6 +759,7 @@ def init_variables(model, key, num_images, image_size, compiler_options=None):
     `compiler_options` go to `jax.jit` (XLA options, e.g. a test's cheaper compile).
     """
     images = jnp.zeros((1, num_images, *image_size, 3), jnp.float32)
+    model = model.clone(pair_fit=None)  # it has no parameters, and tracing it costs
     return jax.jit(partial(model.init, train=False, use_averaging=False),
                    compiler_options=compiler_options)(key, images)
 

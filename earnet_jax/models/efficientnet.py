@@ -140,12 +140,15 @@ class EfficientNetLite0(nn.Module):
     frozen_blocks: the first k units (stem, blocks_0, blocks_1, ...) run their
         BatchNorms on running averages even in training, and no gradient flows
         back through them (their output is stop_gradient-ed).
+    fine_block: also return the output of `blocks_{fine_block}` (blocks_0: stride 2, 16
+        channels), which `EARNet`'s `pair_fit` matches at a finer scale.
     """
 
     num_blocks: int = ENCODER_BLOCKS
     include_head: bool = False
     num_classes: int = 1000
     frozen_blocks: int = 0
+    fine_block: int | None = None
     layers: str = "flax"
     dtype: Any = jnp.float32
 
@@ -153,7 +156,8 @@ class EfficientNetLite0(nn.Module):
     def __call__(self, images, train):
         """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/16), ceil(W/16), 112]`
         (the default 11 blocks; each stride-2 unit halves H, W rounding up) or float32
-        logits `[M, num_classes]` (with head)."""
+        logits `[M, num_classes]` (with head); with `fine_block`, (that, the block's
+        output)."""
         if not 0 <= self.num_blocks <= len(LITE0_BLOCKS):
             raise ValueError(f"num_blocks must be in [0, {len(LITE0_BLOCKS)}], "
                              f"got {self.num_blocks}")
@@ -162,8 +166,13 @@ class EfficientNetLite0(nn.Module):
         if not 0 <= self.frozen_blocks <= self.num_blocks + 1:
             raise ValueError(f"frozen_blocks must be in [0, {self.num_blocks + 1}] "
                              f"(stem + {self.num_blocks} blocks), got {self.frozen_blocks}")
+        if self.fine_block is not None and (self.include_head
+                                            or not 0 <= self.fine_block < self.num_blocks):
+            raise ValueError(f"fine_block must be one of the {self.num_blocks} blocks, without "
+                             f"the head; got {self.fine_block}")
         x = normalize_images(images, "efficientnet_lite0").astype(self.dtype)
         frozen = self.frozen_blocks > 0
+        fine = None
         x = _conv(x, STEM_WIDTH, 3, 2, layers=self.layers, dtype=self.dtype, name="conv_stem")
         x = nn.relu6(_batch_norm(x, train and not frozen, self.layers, self.dtype, "bn0"))
         x = jax.lax.stop_gradient(x) if frozen else x
@@ -172,8 +181,9 @@ class EfficientNetLite0(nn.Module):
             x = MBConvBlock(kernel, stride, expansion, width, self.layers, self.dtype,
                             name=f"blocks_{k}")(x, train and not frozen)
             x = jax.lax.stop_gradient(x) if frozen else x
+            fine = x if k == self.fine_block else fine
         if not self.include_head:
-            return x
+            return x if self.fine_block is None else (x, fine)
         x = _conv(x, HEAD_WIDTH, 1, layers=self.layers, dtype=self.dtype, name="conv_head")
         x = nn.relu6(_batch_norm(x, train, self.layers, self.dtype, "bn1"))
         x = jnp.mean(x, axis=(1, 2))

@@ -122,6 +122,19 @@ def kabsch(x, y, weights):
     return u @ vt
 
 
+def rotation_refit(b_i, b_j, weights, start, scale=0.02, iterations=8):
+    """Rotation-only fit `[M, 3, 3]` (`b_j = R b_i`) to matched unit rays `b_i, b_j [M, K,
+    3]` of `weights [M, K]`, reweighted from `start [M, 3, 3]` by a Cauchy loss of `scale`
+    (radians on the unit sphere) for `iterations` rounds -> (rotations, the last round's
+    weights `[M, K]`)."""
+    rotations, support = start, weights
+    for _ in range(iterations):
+        residual = jnp.linalg.norm(b_j - jnp.einsum("mab,mkb->mka", rotations, b_i), axis=-1)
+        support = weights / (1 + jnp.square(residual / scale))
+        rotations = kabsch(b_i, b_j, support)
+    return rotations, support
+
+
 def fitted_rotations(q, w, focal, scale=0.02, iterations=8):
     """Cosine correlations `[M, h, w, h w]` of two feature maps (`correlation_volume(f_i,
     f_j, "cosine")`, `w` columns) -> (rotations `[M, 3, 3]` float32 with `b_j = R b_i`
@@ -129,8 +142,7 @@ def fitted_rotations(q, w, focal, scale=0.02, iterations=8):
     cells that support it `[M]`: the last round's weights over h w).
 
     The rotation-only fit (it ignores the camera's translation) starts from the mutual
-    matches' Kabsch fit and is reweighted by a Cauchy loss of `scale` (radians on the
-    unit sphere) for `iterations` rounds. Pairs with fewer than `MIN_MATCHES` mutual
+    matches' Kabsch fit (`rotation_refit`). Pairs with fewer than `MIN_MATCHES` mutual
     matches, or a non-finite fit, get the identity.
     """
     m, h, _, k = q.shape
@@ -139,11 +151,8 @@ def fitted_rotations(q, w, focal, scale=0.02, iterations=8):
     b_i = jnp.broadcast_to(bearings(cell_grid(h, w), h, w, focal), (m, k, 3))
     b_j = bearings(second, h, w, focal)
     weights = mutual.astype(jnp.float32)
-    rotations, support = kabsch(b_i, b_j, weights), weights
-    for _ in range(iterations):
-        residual = jnp.linalg.norm(b_j - jnp.einsum("mab,mkb->mka", rotations, b_i), axis=-1)
-        support = weights / (1 + jnp.square(residual / scale))
-        rotations = kabsch(b_i, b_j, support)
+    rotations, support = rotation_refit(b_i, b_j, weights, kabsch(b_i, b_j, weights), scale,
+                                        iterations)
     usable = (weights.sum(-1) >= MIN_MATCHES) & jnp.all(jnp.isfinite(rotations), (-2, -1))
     rotations = jnp.where(usable[:, None, None], rotations, jnp.eye(3, dtype=jnp.float32))
     return rotations, jnp.where(usable, support.mean(-1), 0.0)

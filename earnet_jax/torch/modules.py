@@ -331,6 +331,9 @@ def build_torch_model(model_config, feature_positions):
     cfg = model_config
     if cfg.get("match_base", False):
         raise NotImplementedError("the torch module has no match fit (model.match_base)")
+    if cfg.get("pair_fit"):
+        raise NotImplementedError("the torch module has no pair fit (model.pair_fit: set it "
+                                  "to None to convert the network alone)")
     return TorchEARNet(
         feature_positions, num_bins=cfg.num_bins, widths=tuple(cfg.widths),
         pfa_width=cfg.pfa_width, rotation_hidden=cfg.rotation_hidden,
