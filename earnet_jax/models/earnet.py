@@ -641,18 +641,24 @@ class EARNet(nn.Module):
     def _fitted_pairs(self, f_i, f_j, fine_i, fine_j, rel, width):
         """`pair_fit`: the pairs' rotations `rel [M, 3, 3]` refitted to the mutual matches
         of `f_i, f_j [M, h, w, C]` refined on `fine_i, fine_j [M, r h, r w, 16]`, for
-        images `width` pixels wide."""
+        images `width` pixels wide. Each pair is fitted both ways, (i, j) and (j, i),
+        and the nearest rotation to `R_ij + R_ji^T` kept: the matches and their
+        refinement depend on which image is first, and so a set's estimates would
+        depend on its order (as `symmetric_pairs` averts for the head's)."""
         m, h, w, _ = f_i.shape
-        q = jax.lax.stop_gradient(correlation_volume(f_i, f_j, "cosine").astype(jnp.float32))
-        second, mutual = match_rotation.mutual_matches(q.reshape(m, h * w, h * w), w)
-        fine_i, fine_j = (jax.lax.stop_gradient(f / jnp.linalg.norm(f, axis=-1, keepdims=True))
-                          .astype(jnp.float32) for f in (fine_i, fine_j))
-        first, matched, valid = match_rotation.refined_matches(second, fine_i, fine_j)
+        f_a, f_b = jnp.concatenate([f_i, f_j]), jnp.concatenate([f_j, f_i])
+        q = jax.lax.stop_gradient(correlation_volume(f_a, f_b, "cosine").astype(jnp.float32))
+        second, mutual = match_rotation.mutual_matches(q.reshape(2 * m, h * w, h * w), w)
+        fine_a, fine_b = (jax.lax.stop_gradient(f / jnp.linalg.norm(f, axis=-1, keepdims=True))
+                          .astype(jnp.float32) for f in (jnp.concatenate([fine_i, fine_j]),
+                                                         jnp.concatenate([fine_j, fine_i])))
+        first, matched, valid = match_rotation.refined_matches(second, fine_a, fine_b)
         valid &= jnp.repeat(mutual, matched.shape[1] // (h * w), 1)
+        start = jnp.concatenate([rel, jnp.swapaxes(rel, -1, -2)])
         rotations, _ = relative_pose.fitted_rotations(
-            first, matched, valid, rel, fine_i.shape[1:3], self.match_focal, width,
+            first, matched, valid, start, fine_a.shape[1:3], self.match_focal, width,
             self.pair_fit_matches, self.pair_fit_directions)
-        return rotations
+        return geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
 
     def decode_pairs(self, f_i, f_j, train=False):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
