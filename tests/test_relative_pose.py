@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from earnet_jax import geometry
 from earnet_jax.models import relative_pose
 
 FOCAL = 150.0  # pixels, a 160 x 120 image
@@ -103,7 +104,7 @@ def test_sampson_distance_and_gradients():
     np.testing.assert_allclose(np.asarray(r), want, rtol=1e-3, atol=1e-4)
 
     def residual(w, tt):
-        g = jnp.einsum("ab,kb->ka", relative_pose._exp(w) @ jnp.asarray(rotation), b_i)
+        g = jnp.einsum("ab,kb->ka", geometry.exp_so3(w) @ jnp.asarray(rotation), b_i)
         return jnp.einsum("a,ka->k", tt, jnp.cross(g, b_j))
 
     with jax.enable_x64(True):

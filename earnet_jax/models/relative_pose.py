@@ -21,6 +21,7 @@ no gradient flows through it.
 import jax
 import jax.numpy as jnp
 
+from earnet_jax import geometry
 from earnet_jax.models import match_rotation
 
 # Cauchy scales (pixels) of the rotation fits at each direction: wide first, so that a
@@ -38,24 +39,6 @@ def hemisphere(count):
     return jnp.stack([rho * jnp.cos(phi), rho * jnp.sin(phi), z], -1)
 
 
-def _skew(v):
-    zero = jnp.zeros_like(v[..., 0])
-    return jnp.stack([jnp.stack([zero, -v[..., 2], v[..., 1]], -1),
-                      jnp.stack([v[..., 2], zero, -v[..., 0]], -1),
-                      jnp.stack([-v[..., 1], v[..., 0], zero], -1)], -2)
-
-
-def _exp(w):
-    """Rotation matrices `[..., 3, 3]` of axis-angle vectors `[..., 3]` (Rodrigues)."""
-    theta = jnp.linalg.norm(w, axis=-1)[..., None, None]
-    k = _skew(w)
-    small = theta < 1e-8
-    safe = jnp.where(small, 1.0, theta)
-    a = jnp.where(small, 1.0, jnp.sin(safe) / safe)
-    b = jnp.where(small, 0.5, (1 - jnp.cos(safe)) / safe**2)
-    return jnp.eye(3) + a * k + b * (k @ k)
-
-
 def sampson_pixels(rotation, t, b_i, b_j, focal):
     """Sampson distances `[..., K]` in pixels of matches `b_i, b_j [K, 3]` (unit rays, z
     > 0) to the pose `(rotation [..., 3, 3], t [..., 3])` of a camera of `focal` pixels,
@@ -67,7 +50,7 @@ def sampson_pixels(rotation, t, b_i, b_j, focal):
     grad_w = (jnp.einsum("...a,...ka->...k", t, g)[..., None] * b_j
               - jnp.einsum("...ka,ka->...k", g, b_j)[..., None] * t[..., None, :])
     # Sampson's first-order distance of the normalised image points x = b / b_z.
-    essential = _skew(t) @ rotation
+    essential = geometry.hat(t) @ rotation
     x_i, x_j = b_i / b_i[:, 2:], b_j / b_j[:, 2:]
     ex = jnp.einsum("...ab,kb->...ka", essential, x_i)
     etx = jnp.einsum("...ba,kb->...ka", essential, x_j)
@@ -94,7 +77,7 @@ def _fit_rotations(rotation, t, b_i, b_j, weights, focal):
         c = _cauchy(r, weights, scale)
         hess = jnp.einsum("tk,tka,tkb->tab", c, jw, jw) + 1e-6 * jnp.eye(3)
         step = -jnp.linalg.solve(hess, jnp.einsum("tk,tk,tka->ta", c, r, jw)[..., None])
-        rotation = _exp(step[..., 0]) @ rotation
+        rotation = geometry.exp_so3(step[..., 0]) @ rotation
     return rotation
 
 
@@ -116,7 +99,7 @@ def _refine(rotation, t, b_i, b_j, weights, focal, iterations):
         c = _geman_mcclure(r, weights, INLIER_PX)
         hess = jnp.einsum("tk,tka,tkb->tab", c, jac, jac) + 1e-6 * jnp.eye(5)
         step = -jnp.linalg.solve(hess, jnp.einsum("tk,tk,tka->ta", c, r, jac)[..., None])[..., 0]
-        rotation = _exp(step[..., :3]) @ rotation
+        rotation = geometry.exp_so3(step[..., :3]) @ rotation
         t = t + jnp.einsum("tc,tca->ta", step[..., 3:], basis)
         t = t / jnp.linalg.norm(t, axis=-1, keepdims=True)
     return rotation, t
