@@ -65,6 +65,9 @@ def get_config():
             pair_fit=None,  # "epipolar": at inference, pair rotations refitted to matches
             pair_fit_matches=1024,  # matches per pair that fit reads
             pair_fit_directions=64,  # translation directions it searches
+            pair_fit_confidence="head",  # fitted pairs' confidences: "head" | "inliers"
+            # CARA's robust loss over the fitted pairs (None: robust's)
+            pair_fit_robust=ml_collections.FieldReference(None, field_type=str),
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)

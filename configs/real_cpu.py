@@ -35,8 +35,12 @@ maps) by displacement (`model.correlation_layout`, offsets up to 7 rows and 11 c
 At inference each pair's rotation is refitted with the camera's translation
 (`model.pair_fit="epipolar"`, `relative_pose.fitted_rotations`): the stride-8 mutual
 matches, refined on Lite0's stride-2 features, and a search over the translation's
-direction from the head's rotation; the confidences stay the head's. Training and its
-validation (so model selection) run without it; the test tables and the exported models'
+direction from the head's rotation. The fitted pairs' confidences are the fit's inlier
+shares (`model.pair_fit_confidence`: the head learnt its confidences on its own rotations)
+and CARA averages them with the Geman-McClure loss (`model.pair_fit_robust`): 3 seeds
+lower on validation sets in both stages and both sources than the head's confidences
+without a robust loss (`benchmarks/fit_weighting.py`). Training and its validation (so
+model selection) run without the fit; the test tables and the exported models'
 predictors use it (docs/experiments.md, "The epipolar fit at inference").
 
 Images keep their aspect ratio (scaled and centre-cropped to 120x160). The ImageNet
@@ -62,7 +66,8 @@ def get_config():
                         confidence_init="zero", symmetric_pairs=True,
                         correlation_layout="displacements", feature_stride=8,
                         max_displacement=(7, 11), match_base=True, match_focal=0.95,
-                        pair_fit="epipolar")
+                        pair_fit="epipolar", pair_fit_confidence="inliers",
+                        pair_fit_robust="gm")
     config.init_encoder = "imagenet"
     config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
                        random_image_order=True, val_reversed=True)

@@ -7,6 +7,7 @@ workdir, an exported model dir (`workdir/models/<stage>`, or one written by
 
 import functools
 import json
+import pathlib
 from typing import NamedTuple
 
 import jax
@@ -112,6 +113,13 @@ def load_predictor(path):
     return make_predict_fn(variables, model_config)
 
 
+def _host_array(shape, dtype, file=None):
+    """An empty host array, or a memory-mapped `.npy` at `file`."""
+    if file is None:
+        return np.empty(shape, dtype)
+    return np.lib.format.open_memmap(file, "w+", dtype, shape)
+
+
 def _padded(x, size):
     """Pads axis 0 of a numpy array to `size` by repeating its first row."""
     if len(x) == size:
@@ -122,19 +130,27 @@ def _padded(x, size):
 @functools.lru_cache(maxsize=16)
 def _jitted_scene_parts(model_config_json):
     """`(encode, decode)` of `predict_scene`, jitted once per model config (and then
-    compiled once per batch shape)."""
+    compiled once per batch shape): images -> (features, fine features or None), and
+    feature pairs (fine ones too with `pair_fit`) -> (rel, conf), as the model's own
+    forward decodes them (`EARNet.__call__`)."""
     model_config = run_dir.model_config_from(json.loads(model_config_json))
     net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
+    width = model_input_size(model_config)[0][1]
 
     @jax.jit
     def encode(variables, images_uint8):
         return net.apply(variables, to_model_size(images_uint8, model_config),
-                         method=model_lib.EARNet.encode)
+                         method=model_lib.EARNet.encode_with_fine)
+
+    def decode_pairs(module, f_i, f_j, fine_i, fine_j):
+        _, rel, conf = module.decode_pairs(f_i, f_j)
+        if module.pair_fit:
+            rel, conf = module.fit_pairs(f_i, f_j, fine_i, fine_j, rel, conf, width)
+        return rel, conf
 
     @jax.jit
-    def decode(variables, f_i, f_j):
-        _, rel, conf = net.apply(variables, f_i, f_j, method=model_lib.EARNet.decode_pairs)
-        return rel, conf
+    def decode(variables, f_i, f_j, fine_i=None, fine_j=None):
+        return net.apply(variables, f_i, f_j, fine_i, fine_j, method=decode_pairs)
 
     return encode, decode
 
@@ -148,8 +164,10 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         any one size, resized inside as in `make_predict_fn`.
     edges: int `[E, 2]`, edge (i, j) predicts `R_ij = R_j R_i^T`.
     Features of all K images are computed in batches of `image_batch` and
-    kept on the host (numpy, or a memory-mapped `.npy` at `feature_file`);
-    the pair head runs over `edge_batch` edges at a time. Last batches are
+    kept on the host (numpy, or a memory-mapped `.npy` at `feature_file`; with
+    `model.pair_fit` also the stride-2 features its matches are refined on, at
+    `<feature_file stem>_fine.npy`, 60 x 80 x 16 float32 per 120 x 160 image); the pair
+    head (and the fit) runs over `edge_batch` edges at a time. Last batches are
     padded, so each part compiles once per model config and batch size, and
     device memory does not grow with K or E. The averaging is `sparse_cara`
     with the model's own CARA options (`CaraOptions.from_model_config`: T =
@@ -159,11 +177,6 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     Returns numpy `(rotations [K, 3, 3], relative_rotations [E, 3, 3],
     confidences [E], ok)`.
     """
-    if model_config.get("pair_fit"):
-        raise NotImplementedError(
-            f"predict_scene decodes edges without the pair fit (model.pair_fit="
-            f"{model_config.pair_fit!r}); set model_config.pair_fit = None to predict the "
-            f"network's own rotations")
     options = CaraOptions.from_model_config(model_config)
     encode, decode = _jitted_scene_parts(model_config.to_json(sort_keys=True))
     if callable(images):
@@ -175,22 +188,26 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     edges = np.asarray(edges, np.int32).reshape(-1, 2)
     variables = jax.device_put(variables)
 
-    features = None
+    files = (feature_file, None if feature_file is None else
+             pathlib.Path(feature_file).with_name(pathlib.Path(feature_file).stem + "_fine.npy"))
+    stores = None  # features, fine features (None without pair_fit)
     for start in range(0, k, image_batch):
         stop = min(start + image_batch, k)
         batch = np.stack([np.asarray(load(index), np.uint8) for index in range(start, stop)])
-        feats = np.asarray(encode(variables, _padded(batch, image_batch)))[:stop - start]
-        if features is None:
-            shape, dtype = (k, *feats.shape[1:]), feats.dtype
-            features = (np.empty(shape, dtype) if feature_file is None else
-                        np.lib.format.open_memmap(feature_file, "w+", dtype, shape))
-        features[start:stop] = feats
+        parts = jax.device_get(encode(variables, _padded(batch, image_batch)))
+        if stores is None:
+            stores = [None if x is None else _host_array((k, *x.shape[1:]), x.dtype, file)
+                      for x, file in zip(parts, files, strict=True)]
+        for store, x in zip(stores, parts, strict=True):
+            if store is not None:
+                store[start:stop] = x[:stop - start]
 
     rel = np.empty((len(edges), 3, 3), np.float32)
     conf = np.empty((len(edges),), np.float32)
     for start in range(0, len(edges), edge_batch):
         chunk = _padded(edges[start:start + edge_batch], edge_batch)
-        r, c = decode(variables, features[chunk[:, 0]], features[chunk[:, 1]])
+        r, c = decode(variables, *(x[chunk[:, side]] for x in stores if x is not None
+                                   for side in (0, 1)))
         stop = min(start + edge_batch, len(edges))
         rel[start:stop] = np.asarray(r)[:stop - start]
         conf[start:stop] = np.asarray(c)[:stop - start]

@@ -114,6 +114,26 @@ def test_options_from_model_config():
     assert hash(CaraOptions(2)) == hash(CaraOptions(2))  # a static jit argument
 
 
+def test_fitted_pairs_average_with_their_own_robust_loss():
+    """`pair_fit_robust` is the robust loss of the model's CARA where the pairs are fitted
+    (an inference config, and the module at inference), from the robust start; training's
+    averaging and the row name keep `robust`, the loss trained through."""
+    from earnet_jax.evaluation import engine
+
+    cfg = model_lib.default_model_config()
+    cfg.update(encoder="efficientnet_lite0", pair_fit_robust="gm")
+    assert CaraOptions.from_model_config(cfg).robust is None  # no fit: the trained loss
+    cfg.pair_fit = "epipolar"
+    # From the robust start on both solvers (the dense one's default is the paper's CAI).
+    fitted = CaraOptions(num_iterations=3, robust="gm", robust_start=True)
+    assert CaraOptions.from_model_config(cfg) == fitted
+    assert CaraOptions.from_model_config(cfg, robust="cauchy").robust == "cauchy"
+    assert engine.model_row_name(cfg) == "EAR-Net"
+    net = model_lib.build_model(cfg)
+    assert net.cara_options(train=False) == fitted
+    assert net.cara_options(train=True) == CaraOptions(num_iterations=3)
+
+
 def test_every_robust_loss_means_the_same_to_dense_and_sparse():
     """One option set: both solvers of a complete graph agree for each loss, weighting and
     start (the robust start's trees may differ; its L1 steps run to convergence)."""

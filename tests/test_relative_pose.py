@@ -81,6 +81,49 @@ def test_recovers_rotation_of_known_scenes(baseline):
         assert np.all(cosines > np.cos(np.radians(5))), cosines
 
 
+def test_fitted_rotations_inlier_shares_of_known_matches():
+    """`fitted_rotations` on stride-2 cell matches of known scenes (0.3 px noise, a known
+    share of random matches) gives each pair's share of true matches as its inlier share
+    (within 0.03: a random match lies within 1 px of its epipolar line about 1 % of the
+    time), the rotation within 0.5 deg; a pair with fewer than MIN_MATCHES valid matches
+    keeps its start with share 0."""
+    from earnet_jax.models import match_rotation
+
+    rng = np.random.default_rng(7)
+    h, w, width, focal = 60, 80, 160, 0.95  # a 120 x 160 image's stride-2 map
+    first = np.asarray(match_rotation.cell_grid(h, w))
+    px_i = (first[:, ::-1] - [w / 2, h / 2]) * (width / w)  # (x, y) pixels, centred
+    f_px = focal * width
+    seconds, valids, rotations, starts, shares = [], [], [], [], []
+    for outliers in (0.1, 0.3, 0.5, 0.3):
+        rotation = Rotation.from_rotvec(rng.normal(size=3) * np.radians(5)).as_matrix()
+        t = rng.normal(size=3)
+        points = np.concatenate([px_i / f_px, np.ones((h * w, 1))], -1) * rng.uniform(
+            1.5, 5, h * w)[:, None]
+        moved = points @ rotation.T + 0.3 * t / np.linalg.norm(t)
+        px_j = moved[:, :2] / moved[:, 2:] * f_px + rng.normal(size=(h * w, 2)) * 0.3
+        bad = rng.random(h * w) < outliers
+        px_j[bad] = rng.uniform([-80, -60], [80, 60], (bad.sum(), 2))
+        second = px_j[:, ::-1] / (width / w) + [h / 2, w / 2]
+        valid = np.all((second >= 0) & (second <= [h, w]), -1)
+        seconds.append(second)
+        valids.append(valid)
+        rotations.append(rotation)
+        starts.append(Rotation.from_rotvec(rng.normal(size=3) * 0.05).as_matrix() @ rotation)
+        shares.append(1 - bad[valid].mean())
+    valids[-1][:] = False
+    valids[-1][:match_rotation.MIN_MATCHES - 1] = True
+    fitted, got = relative_pose.fitted_rotations(
+        *(jnp.asarray(np.array(a), jnp.float32) for a in (first, seconds)),
+        jnp.asarray(np.array(valids)), jnp.asarray(np.array(starts), jnp.float32), (h, w),
+        focal, width, max_matches=h * w)
+    fitted, got = np.asarray(fitted), np.asarray(got)
+    np.testing.assert_allclose(got[:3], shares[:3], atol=0.03)
+    assert max(_angle_deg(a, b) for a, b in zip(fitted[:3], rotations, strict=False)) < 0.5
+    assert got[3] == 0
+    np.testing.assert_allclose(fitted[3], starts[3], atol=1e-6)
+
+
 def test_sampson_distance_and_gradients():
     """The Sampson distance against the textbook formula on the pixel coordinates of
     E's epipolar lines, and its gradients against autodiff of the residual."""
@@ -131,6 +174,7 @@ def test_model_pair_fit_recovers_a_turned_camera(seven_scenes_root):
     wide = cv2.resize(cv2.imread(str(seven_scenes_root / "seq-01" / "frame-000000.color.jpg")),
                       (320, 240), interpolation=cv2.INTER_AREA)[..., ::-1]
     config = real_cpu.get_config().model
+    config.pair_fit_confidence = "inliers"
     focal = config.match_focal * 160  # the model's camera, centred, in pixels
     k_wide = np.array([[focal, 0, 159.5], [0, focal, 119.5], [0, 0, 1]])
     d_rotation = rotation_augment.camera_rotation(*np.radians([6.0, -3.0, 4.0]))
@@ -142,22 +186,48 @@ def test_model_pair_fit_recovers_a_turned_camera(seven_scenes_root):
                                          {"xla_backend_optimization_level": 0})
     variables = torch_model.load_pretrained_encoder("imagenet", variables, config.encoder)
     run = jax.jit(lambda v, x: model.apply(v, x, train=False, use_averaging=False))
-    forward = np.asarray(run(variables, jnp.asarray(images, jnp.float32)).relative_rotations)
-    assert _angle_deg(forward[0, 0], d_rotation) < 0.5
+    out = run(variables, jnp.asarray(images, jnp.float32))
+    forward = np.asarray(out.relative_rotations[0, 0])
+    assert _angle_deg(forward, d_rotation) < 0.5
     # Both ways fitted: the reversed pair gives the transpose, to rounding.
-    backward = np.asarray(run(variables, jnp.asarray(images[:, ::-1], jnp.float32))
-                          .relative_rotations)
-    np.testing.assert_allclose(backward[0, 0], forward[0, 0].T, atol=1e-4)
+    backward = jax.device_get(run(variables, jnp.asarray(images[:, ::-1], jnp.float32)))
+    np.testing.assert_allclose(backward.relative_rotations[0, 0], forward.T, atol=1e-4)
+    # The confidence is the fit's inlier share, the same both ways: most of a turned
+    # camera's matches hold (an untrained head's confidence would be 0.5 exactly).
+    share = float(out.confidences[0, 0])
+    assert 0.5 < share <= 1.0  # 0.65 measured
+    np.testing.assert_allclose(backward.confidences[0, 0], share, atol=1e-6)
 
 
-def test_predict_scene_refuses_a_pair_fit():
-    """Whole scenes decode edges without the fit: a model config asking for it is refused
-    by name, not predicted silently without it."""
-    from earnet_jax import inference
+def test_predict_scene_with_the_fit_matches_the_set_predictor(seven_scenes_root, tmp_path):
+    """Whole scenes fit their edges as the model fits a set's pairs: on 7-Scenes frames
+    (a small Lite0 model with `pair_fit`, inlier-share confidences and the GM loss), the
+    edges' rotations and confidences equal the set predictor's pairs, the feature files
+    hold both feature maps, and the sparse averaging agrees with the dense one."""
+    import earnet_jax
     from earnet_jax.models import earnet as model_lib
 
     config = model_lib.default_model_config()
-    config.update(encoder="efficientnet_lite0", pair_fit="epipolar")
-    with pytest.raises(NotImplementedError, match="pair_fit"):
-        inference.predict_scene(None, config, np.zeros((2, 8, 8, 3), np.uint8),
-                                np.array([[0, 1]]))
+    config.update(encoder="efficientnet_lite0", frozen_blocks=6, feature_stride=8,
+                  pfa_width=16, rotation_hidden=16, confidence_hidden=(16, 8), num_bins=36,
+                  correlation="cosine", correlation_layout="displacements",
+                  max_displacement=(3, 3), image_size=(48, 64), keep_aspect_ratio=True,
+                  pair_fit="epipolar", pair_fit_confidence="inliers", pair_fit_robust="gm")
+    frames = [cv2.imread(str(seven_scenes_root / "seq-01" / f"frame-{k:06d}.color.jpg"))
+              for k in range(0, 40, 8)]
+    scene = np.stack([cv2.resize(f, (128, 96))[..., ::-1] for f in frames])  # [5, 96, 128, 3]
+    variables = model_lib.init_variables(model_lib.build_model(config), jax.random.PRNGKey(0),
+                                         5, (48, 64), {"xla_backend_optimization_level": 0})
+    i, j = np.triu_indices(5, 1)
+    rot, rel, conf, ok = earnet_jax.predict_scene(
+        variables, config, scene, np.stack([i, j], 1), edge_batch=8,
+        feature_file=tmp_path / "features.npy")
+    pred = earnet_jax.make_predict_fn(variables, config)(scene[None])
+    np.testing.assert_allclose(rel, np.asarray(pred.relative_rotations)[0, i, j], atol=1e-5)
+    np.testing.assert_allclose(conf, np.asarray(pred.confidences)[0, i, j], atol=1e-6)
+    assert 0.5 not in conf and np.all((conf > 0) & (conf <= 1))  # shares, not the head's
+    assert np.load(tmp_path / "features.npy").shape == (5, 6, 8, 40)
+    assert np.load(tmp_path / "features_fine.npy").shape == (5, 24, 32, 16)
+    dense = np.asarray(pred.rotations[0])
+    assert ok and bool(pred.ok[0])
+    np.testing.assert_allclose(rot @ (rot[0].T @ dense[0]), dense, atol=2e-3)

@@ -81,13 +81,25 @@ class CaraOptions:
 
     @classmethod
     def from_model_config(cls, model_config, **overrides):
-        """The model's own CARA: the fields present in `model_config` (a ConfigDict or
-        dict; `num_iterations` is T), then `overrides`."""
+        """The model's own CARA at inference: the fields present in `model_config` (a
+        ConfigDict or dict; `num_iterations` is T), then `overrides`. A model that refits
+        its pairs (`pair_fit`) with a `pair_fit_robust` loss averages them with that loss
+        from the robust start, on the dense solver too (`fitted_pairs_robust`)."""
         present = {k: model_config[k] for k in _FIELDS if k in model_config}
+        if model_config.get("pair_fit"):
+            present.update(fitted_pairs_robust(model_config.get("pair_fit_robust")))
         return resolve(cls(**present), **overrides)
 
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(CaraOptions))
+
+
+def fitted_pairs_robust(loss):
+    """The CARA fields of fitted pairs averaged with robust `loss` (None: no fields): the
+    loss, from the robust start (its cycle-consistent spanning tree and IRLS-L1 steps),
+    on either solver. `benchmarks/fit_weighting.py` measured the start's worth on
+    validation sets."""
+    return {} if loss is None else dict(robust=loss, robust_start=True)
 
 
 def resolve(options=None, **overrides):

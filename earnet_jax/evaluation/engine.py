@@ -96,7 +96,8 @@ def model_row_name(model_config):
     `e2e.weighting`): "EAR-Net" (confidences), "EAR-Net-uniform", "EAR-Net-l2",
     "EAR-Net-cauchy", "EAR-Net-gm"; confidences with a robust loss give
     "EAR-Net-confidence-<loss>"."""
-    options = CaraOptions.from_model_config(model_config)
+    options = CaraOptions.from_model_config(  # the averaging trained, not the fit's
+        model_config, robust=model_config.get("robust"))
     if options.robust is None:
         return "EAR-Net" if options.weighting == "confidence" else "EAR-Net-uniform"
     prefix = "EAR-Net-confidence" if options.weighting == "confidence" else "EAR-Net"

@@ -33,7 +33,7 @@ import numpy as np
 
 from earnet_jax import geometry
 from earnet_jax.averaging import dense as averaging
-from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.averaging.options import CaraOptions, check_robust, fitted_pairs_robust, resolve
 from earnet_jax.models import efficientnet, layers, match_rotation, relative_pose
 from earnet_jax.models.layers import layer_set
 from earnet_jax.models.normalization import normalize_images
@@ -56,8 +56,13 @@ INPUT_KEYS = ("image_size", "keep_aspect_ratio")
 # Config keys that change how the model runs, not its variables (a run may resume with
 # another value).
 # Keys that change no parameter: a run resumes, or an export is evaluated, with others.
-RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions")
+RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions",
+                "pair_fit_confidence", "pair_fit_robust")
 PAIR_FITS = ("epipolar",)
+PAIR_FIT_CONFIDENCES = ("head", "inliers")
+# "inliers": the confidence of a pair the fit could not read (too few matches), so that
+# its head rotation still joins the view graph, with next to no weight.
+MIN_FIT_CONFIDENCE = 1e-3
 
 
 def default_model_config():
@@ -119,11 +124,19 @@ def default_model_config():
             # "epipolar" (`relative_pose.fitted_rotations`, a camera of `match_focal`
             # widths) on the mutual matches of the encoder's features, each refined on
             # Lite0's stride-2 blocks_0 features (`match_rotation.refined_matches`), from
-            # the head's rotation; the confidences stay the head's. None: the head's
-            # rotations. `benchmarks/match_fit.py` measures the fit on validation pairs.
+            # the head's rotation. None: the head's rotations. `benchmarks/match_fit.py`
+            # measures the fit on validation pairs.
             pair_fit=None,
             pair_fit_matches=1024,  # matches per pair the fit reads (a fixed subset)
             pair_fit_directions=64,  # translation directions it searches
+            # The fitted pairs' confidences: "head" (the trained head's, which it learnt
+            # on its own rotations) or "inliers" (the share of its matches the fit holds
+            # within 1 px, both ways averaged; at least MIN_FIT_CONFIDENCE).
+            pair_fit_confidence="head",
+            # The robust loss of the model's CARA over the fitted pairs (None: `robust`).
+            # Training and its validation average the head's pairs with `robust`.
+            # `benchmarks/fit_weighting.py` compares both keys on validation sets.
+            pair_fit_robust=ml_collections.FieldReference(None, field_type=str),
             rotation_hidden=512,
             confidence_hidden=(512, 256),
             # "zero": zero-init last confidence layer (exactly 0.5, trains at
@@ -566,6 +579,8 @@ class EARNet(nn.Module):
     pair_fit: str | None = None
     pair_fit_matches: int = 1024
     pair_fit_directions: int = 64
+    pair_fit_confidence: str = "head"
+    pair_fit_robust: str | None = None
     rotation_hidden: int = 512
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
@@ -590,6 +605,10 @@ class EARNet(nn.Module):
             raise ValueError(f"pair_fit must be None or one of {PAIR_FITS}, with the "
                              f"efficientnet_lite0 encoder (its stride-2 blocks_0); got "
                              f"{self.pair_fit!r} with {self.encoder_name!r}")
+        if self.pair_fit_confidence not in PAIR_FIT_CONFIDENCES:
+            raise ValueError(f"pair_fit_confidence must be one of {PAIR_FIT_CONFIDENCES}, "
+                             f"got {self.pair_fit_confidence!r}")
+        check_robust(self.pair_fit_robust)
         if self.encoder_name == "resnet18":
             self.encoder = ResNetEncoder(tuple(self.widths), self.frozen_blocks, self.layers,
                                          self.dtype, num_layers=resnet_layers)
@@ -621,28 +640,38 @@ class EARNet(nn.Module):
             dtype=self.dtype,
         )
 
-    def cara_options(self):
-        """The model's own averaging settings (`CaraOptions`)."""
-        return CaraOptions(num_iterations=self.num_iterations, weighting=self.weighting,
-                           robust=self.robust, robust_alpha_deg=self.robust_alpha_deg)
+    def cara_options(self, train=False):
+        """The model's own averaging settings (`CaraOptions`): with `pair_fit` at
+        inference, `pair_fit_robust`'s (`fitted_pairs_robust`), else `robust`'s
+        (`CaraOptions.from_model_config` reads a config the same way)."""
+        options = CaraOptions(num_iterations=self.num_iterations, weighting=self.weighting,
+                              robust=self.robust, robust_alpha_deg=self.robust_alpha_deg)
+        if self.pair_fit and not train:
+            options = resolve(options, **fitted_pairs_robust(self.pair_fit_robust))
+        return options
 
     def encode(self, images, train=False):
         """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/s), ceil(W/s), C]`,
         s = feature_stride; C = widths[-1] (resnet18) or 112 (efficientnet_lite0) at
         stride 16, widths[1] or 40 at stride 8."""
-        return self._encode(images, train)[0]
+        return self.encode_with_fine(images, train)[0]
 
-    def _encode(self, images, train):
-        """(`encode`'s features, and with `pair_fit` Lite0's stride-2 blocks_0 features
-        `[M, ceil(H/2), ceil(W/2), 16]`, else None)."""
+    def encode_with_fine(self, images, train=False):
+        """`encode`'s features, and with `pair_fit` Lite0's stride-2 blocks_0 features
+        `[M, ceil(H/2), ceil(W/2), 16]` that `fit_pairs` refines its matches on (else
+        None)."""
         out = self.encoder(images, train)
         return out if self.pair_fit else (out, None)
 
-    def _fitted_pairs(self, f_i, f_j, fine_i, fine_j, rel, width):
-        """`pair_fit`: the pairs' rotations `rel [M, 3, 3]` refitted to the mutual matches
-        of `f_i, f_j [M, h, w, C]` refined on `fine_i, fine_j [M, r h, r w, 16]`, for
-        images `width` pixels wide. Each pair is fitted both ways, (i, j) and (j, i),
-        and the nearest rotation to `R_ij + R_ji^T` kept: the matches and their
+    def fit_pairs(self, f_i, f_j, fine_i, fine_j, rel, conf, width):
+        """`pair_fit` at inference: the pairs' rotations `rel [M, 3, 3]` refitted to the
+        mutual matches of `f_i, f_j [M, h, w, C]` refined on `fine_i, fine_j` (from
+        `encode_with_fine`), for images `width` pixels wide -> (rotations `[M, 3, 3]`,
+        confidences `[M]`: `conf`, or the fit's inlier shares with
+        `pair_fit_confidence="inliers"`, at least MIN_FIT_CONFIDENCE).
+
+        Each pair is fitted both ways, (i, j) and (j, i), the nearest rotation to
+        `R_ij + R_ji^T` kept and the two shares averaged: the matches and their
         refinement depend on which image is first, and so a set's estimates would
         depend on its order (as `symmetric_pairs` averts for the head's)."""
         m, h, w, _ = f_i.shape
@@ -655,10 +684,13 @@ class EARNet(nn.Module):
         first, matched, valid = match_rotation.refined_matches(second, fine_a, fine_b)
         valid &= jnp.repeat(mutual, matched.shape[1] // (h * w), 1)
         start = jnp.concatenate([rel, jnp.swapaxes(rel, -1, -2)])
-        rotations, _ = relative_pose.fitted_rotations(
+        rotations, shares = relative_pose.fitted_rotations(
             first, matched, valid, start, fine_a.shape[1:3], self.match_focal, width,
             self.pair_fit_matches, self.pair_fit_directions)
-        return geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
+        rel = geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
+        if self.pair_fit_confidence == "inliers":
+            conf = jnp.maximum(0.5 * (shares[:m] + shares[m:]), MIN_FIT_CONFIDENCE)
+        return rel, conf
 
     def decode_pairs(self, f_i, f_j, train=False):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
@@ -696,7 +728,7 @@ class EARNet(nn.Module):
         CARA: `rotations` and `ok` are None.
         """
         b, n, h, w, _ = images.shape
-        feats, fine = self._encode(images.reshape(b * n, h, w, 3), train)
+        feats, fine = self.encode_with_fine(images.reshape(b * n, h, w, 3), train)
         i, j = pair_indices(n)
         p = len(i)
 
@@ -707,7 +739,7 @@ class EARNet(nn.Module):
         f_i, f_j = pairs(feats)
         logits, rel, conf, base = self._decode_pairs(f_i, f_j, train)
         if self.pair_fit and not train:
-            rel = self._fitted_pairs(f_i, f_j, *pairs(fine), rel, w)
+            rel, conf = self.fit_pairs(f_i, f_j, *pairs(fine), rel, conf, w)
         logits = logits.reshape(b, p, 3, self.num_bins)
         rel = rel.reshape(b, p, 3, 3)
         conf = conf.reshape(b, p)
@@ -715,7 +747,7 @@ class EARNet(nn.Module):
             base = base.reshape(b, p, 3, 3)
         if not use_averaging:
             return ModelOutput(logits, rel, conf, None, None, base)
-        result = averaging.cara(rel, conf, self.cara_options())
+        result = averaging.cara(rel, conf, self.cara_options(train))
         return ModelOutput(logits, rel, conf, result.rotations, result.ok, base)
 
 

@@ -147,7 +147,8 @@ def fitted_rotations(first, second, valid, start, map_hw, focal, width, max_matc
     `map_hw = (h, w)` maps: first-map cells `[K, 2]` (y, x; `match_rotation.cell_grid`'s
     units), their matches `[M, K, 2]`, valid `[M, K]` bool, from `start [M, 3, 3]` (the pair
     head's rotations), for a camera of `focal` image widths, `width` pixels wide (the
-    Sampson distances are in its pixels) -> (rotations, inlier counts `[M]`).
+    Sampson distances are in its pixels) -> (rotations, inlier shares `[M]`: the share of
+    the matches read that the fit holds within 1 px, 0 where it keeps the start).
 
     The start is refitted to the matches rotation-only (`match_rotation.rotation_refit`),
     then `epipolar_rotation` runs on up to `max_matches` of them per pair with
@@ -169,8 +170,9 @@ def fitted_rotations(first, second, valid, start, map_hw, focal, width, max_matc
     def fit(pair):
         return epipolar_rotation(*pair, focal * width, directions=directions)[::2]
 
-    rotations, inliers = jax.lax.map(fit, (take(b_i), take(b_j), take(weights), refit),
-                                     batch_size=8)
+    read = take(weights)
+    rotations, inliers = jax.lax.map(fit, (take(b_i), take(b_j), read, refit), batch_size=8)
     usable = ((weights.sum(-1) >= match_rotation.MIN_MATCHES)
               & jnp.all(jnp.isfinite(rotations), (-2, -1)))
-    return jnp.where(usable[:, None, None], rotations, start), jnp.where(usable, inliers, 0)
+    share = inliers / jnp.maximum(read.sum(-1), 1.0)
+    return jnp.where(usable[:, None, None], rotations, start), jnp.where(usable, share, 0.0)
