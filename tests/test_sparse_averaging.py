@@ -109,6 +109,7 @@ def test_bad_edge_lists_raise():
     rel, conf = np.tile(np.eye(3), (3, 1, 1)), np.ones(3)
     cases = (((np.array([0, 1, 2]), np.array([1, 2, 4])), r"1 edges have an index outside \[0, 4"),
              ((np.array([0, 1, 2]), np.array([1, 1, 3])), "1 edges join a camera to itself"),
+             ((np.array([0, 1, 2]), np.array([1, 0, 3])), "1 edges repeat another's pair"),
              ((np.array([0, 1]), np.array([1, 2])), r"must be \[E\], \[E\], \[E, 3, 3\]"),
              ((np.array([0.0, 1, 2]), np.array([1, 2, 3])), "edge indices must be integers"))
     for (i, j), message in cases:

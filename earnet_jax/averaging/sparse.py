@@ -198,7 +198,8 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
 
 def _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images):
     """`(edge_i, edge_j)` as int32 numpy, or ValueError naming what is wrong: shapes
-    `[E]`, `[E, 3, 3]`, `[E]`, indices in [0, num_images), no self-loops."""
+    `[E]`, `[E, 3, 3]`, `[E]`, indices in [0, num_images), no self-loops, each pair of
+    cameras once (the spanning tree keys its edges by pair)."""
     edge_i, edge_j = np.asarray(edge_i), np.asarray(edge_j)
     num_edges = edge_i.shape[0] if edge_i.ndim == 1 else -1
     if (edge_j.shape != (num_edges,) or np.shape(rel_rotations) != (num_edges, 3, 3)
@@ -214,6 +215,10 @@ def _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images):
     loops = int(np.sum(edge_i == edge_j))
     if loops:
         raise ValueError(f"{loops} edges join a camera to itself")
+    pairs = np.unique(np.sort(np.stack([edge_i, edge_j], 1), 1), axis=0)
+    if len(pairs) < num_edges:
+        raise ValueError(f"{num_edges - len(pairs)} edges repeat another's pair of cameras "
+                         "(in either direction): give each pair once")
     return edge_i.astype(np.int32), edge_j.astype(np.int32)
 
 
