@@ -526,6 +526,12 @@ def check_resumable(workdir, config):
                          f"or the old values to resume.")
 
 
+def validation_methods(model_config):
+    """`eval_methods` of validation, which ranks the trained network: its pairs without
+    `model.pair_fit`, so averaged as trained (not with `pair_fit_robust`)."""
+    return eval_methods(_without_pair_fit(model_config))
+
+
 def _without_pair_fit(model_config):
     model_config = model_config.copy_and_resolve_references()
     model_config.pair_fit = None
@@ -579,7 +585,7 @@ def train_and_evaluate(config, workdir):
     # parameter (and would cost each validation the fit of every pair).
     val_predictor = predictor if not config.model.get("pair_fit") else evaluation.Predictor(
         model_lib.build_model(_without_pair_fit(config.model), mesh.devices.flat), mesh)
-    methods = eval_methods(config.model)
+    methods = {"test": eval_methods(config.model), "val": validation_methods(config.model)}
 
     def run_eval(kind, variables, source=None, max_batches=None, split="test", reverse=False):
         """Summary of row kind `kind` (`eval_methods`) on a source of `split` (default: its
@@ -590,7 +596,8 @@ def train_and_evaluate(config, workdir):
         accumulators, _ = evaluation.evaluate_sets(
             val_predictor if split == "val" else predictor, variables,
             sources.eval_dataset(config, workdir, eval_batch, source, split, reverse),
-            {kind: methods[kind]}, batch_size=eval_batch, max_batches=max_batches)
+            {kind: methods["val" if split == "val" else "test"][kind]}, batch_size=eval_batch,
+            max_batches=max_batches)
         return accumulators[kind].summary()
 
     val_names = [name for name, _ in sources.data_sources(config, workdir, "val")]

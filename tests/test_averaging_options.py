@@ -117,7 +117,7 @@ def test_options_from_model_config():
 def test_fitted_pairs_average_with_their_own_robust_loss():
     """`pair_fit_robust` is the robust loss of the model's CARA where the pairs are fitted
     (an inference config, and the module at inference), from the robust start; training's
-    averaging and the row name keep `robust`, the loss trained through."""
+    averaging, its validation and the row name keep `robust`, the loss trained through."""
     from earnet_jax.evaluation import engine
 
     cfg = model_lib.default_model_config()
@@ -132,6 +132,11 @@ def test_fitted_pairs_average_with_their_own_robust_loss():
     net = model_lib.build_model(cfg)
     assert net.cara_options(train=False) == fitted
     assert net.cara_options(train=True) == CaraOptions(num_iterations=3)
+    # Training's test rows average as the predictor does, its validation as trained.
+    from earnet_jax import training
+
+    assert training.eval_methods(cfg)["model"].options == fitted
+    assert training.validation_methods(cfg)["model"].options == CaraOptions(num_iterations=3)
 
 
 def test_every_robust_loss_means_the_same_to_dense_and_sparse():
