@@ -14,11 +14,14 @@ named by the averaging it was trained with (`evaluation.model_row_name`).
 --config: the data keys to evaluate on (default: the first checkpoint's own
 config.json) and the evaluation options `evals` (default: configs/default.py's,
 overridden with `--config.evals.<key>=...`; without --config only those keys
-may be overridden); the model keys always come from each checkpoint. Writes
+may be overridden); the model keys come from each checkpoint, except those that change
+no parameter, set with `--model_runtime KEY=VALUE` (e.g. `pair_fit=epipolar` for an
+export recorded before that key existed). Writes
 `OUT/<setup>/results.json` and `results.md` (also printed) plus figures; OUT
 defaults to `<first checkpoint>/eval`. See `earnet_jax/evaluation/setups.py`.
 """
 
+import ast
 import pathlib
 import sys
 
@@ -41,9 +44,25 @@ _CHECKPOINT = flags.DEFINE_multi_string(
     required=True)
 _SETUP = flags.DEFINE_enum("setup", "basic", list(evaluators.SETUPS), "Evaluation setup.")
 _OUT = flags.DEFINE_string("out", "", "Output directory (default: <first checkpoint>/eval).")
+_MODEL_RUNTIME = flags.DEFINE_multi_string(
+    "model_runtime", [], "KEY=VALUE: a model key that changes no parameter "
+    "(earnet_jax.models.earnet.RUNTIME_KEYS, e.g. pair_fit=epipolar), set for every "
+    "checkpoint (repeatable; VALUE a Python literal or a plain string).")
 _CPU_HOST_TUNING = flags.DEFINE_bool(
     "cpu_host_tuning", True, "On CPU hosts: XLA's own CPU kernels and huge pages "
     "(earnet_jax.cpu.process.tune_cpu_host); --nocpu_host_tuning leaves the process as is.")
+
+
+def _runtime_override(text):
+    """`KEY=VALUE` -> (key, value): VALUE as a Python literal (None, 1024, ...), else the
+    plain string."""
+    key, eq, value = text.partition("=")
+    if not eq or not key:
+        raise app.UsageError(f"--model_runtime {text!r} is not KEY=VALUE")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
 
 
 def main(argv):
@@ -66,7 +85,13 @@ def main(argv):
     if _SETUP.value == "pairs" and not (evals.pairs_file and evals.pairs_root):
         raise app.UsageError("--setup pairs needs --config.evals.pairs_file and "
                              "--config.evals.pairs_root")
-    models = trained.name_models([trained.load_checkpoint(c) for c in checkpoints])
+    runtime = dict(_runtime_override(text) for text in _MODEL_RUNTIME.value)
+    try:
+        models = [trained.with_runtime_keys(trained.load_checkpoint(c), runtime)
+                  for c in checkpoints]
+    except ValueError as e:
+        raise app.UsageError(str(e)) from e
+    models = trained.name_models(models)
     config = trained.eval_config(models[0].run_config, evals,
                                     _CONFIG.value if explicit else None)
     out = _OUT.value or str(run_dir.eval_dir(checkpoints[0]))

@@ -123,6 +123,17 @@ def test_locate_model(checkpoint):
         run_dir.locate_model(checkpoint / "data")
 
 
+def test_runtime_keys_are_set_for_a_trained_model(model):
+    """`trained.with_runtime_keys` (evaluate.py's --model_runtime) sets keys that change no
+    parameter on a copy of the model, and refuses any other model key by name."""
+    moved = trained.with_runtime_keys(model, {"pair_fit_matches": 512, "layers": "flax"})
+    assert (moved.config.pair_fit_matches, moved.config.layers) == (512, "flax")
+    assert moved.run_config.model.pair_fit_matches == 512
+    assert model.config.pair_fit_matches == 1024 and moved.variables is model.variables
+    with pytest.raises(ValueError, match=r"\['num_bins'\] change the model's parameters"):
+        trained.with_runtime_keys(model, {"num_bins": 12, "layers": "flax"})
+
+
 def test_training_exports_the_validation_selected_model(checkpoint, model):
     history = json.loads(run_dir.selection_file(checkpoint, "e2e").read_text())["history"]
     assert [h[0] for h in history] == [0, 2]  # the start and the last step

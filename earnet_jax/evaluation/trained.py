@@ -44,6 +44,22 @@ def load_checkpoint(path):
                         loaded.variables, run_config, loaded.location.workdir, str(path))
 
 
+def with_runtime_keys(model, overrides):
+    """`model` with model keys that change no parameter (`model_lib.RUNTIME_KEYS`, e.g.
+    `pair_fit`) set from `overrides` (key -> value), so that an export recorded before
+    a key existed, or with another value, is evaluated with it; any other key raises
+    ValueError (it would not fit the checkpoint's variables)."""
+    unknown = sorted(set(overrides) - set(model_lib.RUNTIME_KEYS))
+    if unknown:
+        raise ValueError(f"model keys {unknown} change the model's parameters; only "
+                         f"{model_lib.RUNTIME_KEYS} can be set for a trained model")
+    config = model.config.copy_and_resolve_references()
+    config.update(overrides)
+    run_config = model.run_config.copy_and_resolve_references()
+    run_config.model = config
+    return dataclasses.replace(model, config=config, run_config=run_config)
+
+
 def name_models(models):
     """`models` with duplicate row names made unique by their checkpoint path."""
     counts = {}
