@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from earnet_jax import run_dir  # noqa: E402
 from earnet_jax import sharding as sharding_lib  # noqa: E402
-from earnet_jax.averaging.options import CaraOptions  # noqa: E402
+from earnet_jax.averaging.options import CaraOptions, fitted_pairs_robust  # noqa: E402
 from earnet_jax.data import sources  # noqa: E402
 from earnet_jax.evaluation import engine as evaluation  # noqa: E402
 from earnet_jax.models import earnet as model_lib  # noqa: E402
@@ -69,7 +69,8 @@ def stage_medians(workdir, stage, split, robust, batch_size):
                     continue
                 methods[f"{column}{' ' + loss if loss else ''}"] = evaluation.Method(
                     CaraOptions.from_model_config(model_config, weighting=weighting,
-                                                  robust=loss, robust_start=loss is not None))
+                                                  **(fitted_pairs_robust(loss)
+                                                     or dict(robust=None))))
         for name in names:
             tables, _ = evaluation.evaluate_sets(
                 predictor, variables,

@@ -33,7 +33,7 @@ import numpy as np
 
 from earnet_jax import geometry
 from earnet_jax.averaging import dense as averaging
-from earnet_jax.averaging.options import CaraOptions, check_robust, fitted_pairs_robust, resolve
+from earnet_jax.averaging.options import CaraOptions, check_robust
 from earnet_jax.models import efficientnet, layers, match_rotation, relative_pose
 from earnet_jax.models.layers import layer_set
 from earnet_jax.models.normalization import normalize_images
@@ -641,14 +641,12 @@ class EARNet(nn.Module):
         )
 
     def cara_options(self, train=False):
-        """The model's own averaging settings (`CaraOptions`): with `pair_fit` at
-        inference, `pair_fit_robust`'s (`fitted_pairs_robust`), else `robust`'s
-        (`CaraOptions.from_model_config` reads a config the same way)."""
-        options = CaraOptions(num_iterations=self.num_iterations, weighting=self.weighting,
-                              robust=self.robust, robust_alpha_deg=self.robust_alpha_deg)
-        if self.pair_fit and not train:
-            options = resolve(options, **fitted_pairs_robust(self.pair_fit_robust))
-        return options
+        """The model's own averaging settings (`CaraOptions.from_model_config` of its
+        fields): with `pair_fit` at inference, `pair_fit_robust`'s, else `robust`'s."""
+        return CaraOptions.from_model_config(dict(
+            num_iterations=self.num_iterations, weighting=self.weighting, robust=self.robust,
+            robust_alpha_deg=self.robust_alpha_deg, pair_fit=self.pair_fit and not train,
+            pair_fit_robust=self.pair_fit_robust))
 
     def encode(self, images, train=False):
         """RGB images `[M, H, W, 3]` in [0, 255] -> features `[M, ceil(H/s), ceil(W/s), C]`,
