@@ -116,6 +116,15 @@ def get_config():
             # `probability` share of the sets; zoomed in just enough that no border shows
             # at the largest angles. 0 deg = off (then indexes without intrinsics work).
             rotation_augment=dict(yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, probability=1.0),
+            # Train sources of ScanNet layout prepared scan by scan into shards, split over
+            # the processes (earnet_jax.data.shards); each process runs shard_workers
+            # processes (0: its CPUs). Validation and test sources are prepared whole.
+            # shards_dir: "" = under the workdir; else a folder (one subfolder per train
+            # source) that `python -m earnet_jax.data.shards` fills or has filled: a
+            # manifest there made with other settings is refused.
+            shards=False,
+            shard_workers=0,
+            shards_dir="",
             num_workers=0,  # Grain worker processes (0 = in the main process)
             read_threads=2,  # threads per process reading batches (0 = in the consumer)
             prefetch_batches=4,  # batches read ahead per process (0 = none)

@@ -357,9 +357,8 @@ def stage_steps(config, workdir, stage):
     stage_config = config[stage]
     if stage_config.num_epochs <= 0:
         return stage_config.num_steps
-    num_sets = sum(
-        len(make_sets.load_index(sources.prepared_index(config, workdir, "train", name))["scan"])
-        for name, _ in sources.data_sources(config, workdir, "train"))
+    num_sets = sum(sources.num_sets(config, workdir, "train", name)
+                   for name, _ in sources.data_sources(config, workdir, "train"))
     return math.ceil(stage_config.num_epochs * num_sets / stage_config.batch_size)
 
 

@@ -75,55 +75,36 @@ def _scan_seed(seed, scan_id):
     return np.random.default_rng([seed, zlib.crc32(scan_id.encode())])
 
 
-def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap_range=(0.4, 0.8),
-                seed=0, frame_range=None, frame_step=1, num_outliers=0, outlier_source=None,
-                grid_width=40, rel_tol=0.1, sampling=None, angle_range=DEFAULT_ANGLE_RANGE):
-    """Samples `sets_per_scan` sets per scan and writes the index. Returns `out`.
+def scan_sets(scan, *, sets_per_scan, set_size, overlap_range, seed, grid_width, rel_tol,
+              sampling, angle_range):
+    """The sets of one scan (`build_index` arguments; `sampling` resolved):
+    `[(rows [set_size], overlaps [set_size, set_size], angles [set_size, set_size])]`.
+    Drawn from the scan's own seed (`_scan_seed`), so a scan's sets do not depend on
+    which other scans are indexed with it (`data.shards` prepares scans one by one)."""
+    if len(scan.frames) < set_size:
+        log.warning("%s: only %d frames, no sets", scan.scan_id, len(scan.frames))
+        return []
+    clouds = overlap_lib.frame_clouds(scan, grid_width)
+    matrix = overlap_lib.overlap_matrix(clouds, rel_tol)
+    rotations = np.stack([f.rotation for f in scan.frames])
+    angles = sampling_lib.relative_angles(rotations)
+    rng = _scan_seed(seed, scan.scan_id)
+    if sampling == "overlap":
+        chosen = sampling_lib.sample_sets(matrix, sets_per_scan, set_size, overlap_range, rng)
+    else:
+        allowed = (sampling_lib.pairs_in_range(matrix, overlap_range)
+                   if clouds.has_depth.all() else None)
+        chosen = sampling_lib.sample_sets_by_angle(rotations, sets_per_scan, set_size,
+                                                   angle_range, rng, allowed=allowed)
+    if len(chosen) < sets_per_scan:
+        log.warning("%s: only %d of %d sets found", scan.scan_id, len(chosen), sets_per_scan)
+    return [(row, matrix[np.ix_(row, row)], angles[np.ix_(row, row)]) for row in chosen]
 
-    sampling: "overlap", "angle" or None (by depth; module docstring);
-    angle_range: `(lo, hi)` degrees of the "angle" sampling.
 
-    frame_range: `(a, b)`, frame numbers a <= k < b; frame_step: keep every
-    k-th readable frame (ScanNet at 30 fps is very redundant: 10 is typical).
-    num_outliers: images appended from other scans (corrupted sets, 0..10).
-    outlier_source: optional `(dataset, root, split)` whose scans are added to
-        the outlier pool (needed when the dataset itself has a single scan,
-        like the 7-Scenes sample), except scans with the id of one of ours;
-        sets are still drawn from `root` only.
-    Deterministic from `seed`.
-    """
-    start = time.perf_counter()
-    scans, missing = read_split(dataset, root, split, frame_range)
-    for s in scans:
-        s.frames = s.frames[::frame_step]
-    sampling = resolve_sampling(sampling, scans)
-    per_scan, sets = {}, []
-    for scan_idx, scan in enumerate(scans):
-        if len(scan.frames) < set_size:
-            per_scan[scan.scan_id] = 0
-            log.warning("%s: only %d frames, no sets", scan.scan_id, len(scan.frames))
-            continue
-        clouds = overlap_lib.frame_clouds(scan, grid_width)
-        matrix = overlap_lib.overlap_matrix(clouds, rel_tol)
-        rotations = np.stack([f.rotation for f in scan.frames])
-        angles = sampling_lib.relative_angles(rotations)
-        rng = _scan_seed(seed, scan.scan_id)
-        if sampling == "overlap":
-            chosen = sampling_lib.sample_sets(matrix, sets_per_scan, set_size, overlap_range, rng)
-        else:
-            allowed = (sampling_lib.pairs_in_range(matrix, overlap_range)
-                       if clouds.has_depth.all() else None)
-            chosen = sampling_lib.sample_sets_by_angle(rotations, sets_per_scan, set_size,
-                                                       angle_range, rng, allowed=allowed)
-        per_scan[scan.scan_id] = len(chosen)
-        if len(chosen) < sets_per_scan:
-            log.warning("%s: only %d of %d sets found", scan.scan_id, len(chosen), sets_per_scan)
-        for row in chosen:
-            sets.append((scan_idx, row, matrix[np.ix_(row, row)], angles[np.ix_(row, row)]))
-    pool = list(scans)
-    if outlier_source is not None:
-        own = {scan.scan_id for scan in scans}
-        pool += [scan for scan in read_split(*outlier_source)[0] if scan.scan_id not in own]
+def set_arrays(sets, scans, pool, *, set_size, num_outliers, seed):
+    """The index arrays (module docstring, all but `meta`) of `sets`:
+    `[(scan_idx, rows, overlaps, angles)]` of `scans`; outliers come from `pool`
+    (`scans` first)."""
     sizes = [len(s.frames) for s in pool]
     n = set_size + num_outliers
     num = len(sets)
@@ -152,6 +133,46 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
             intrinsics[k, m] = image_k[s][r]
         overlaps[k] = ov
         angle_col[k] = ang
+    return dict(scan=scan_col, frame_ids=frame_ids, image_paths=paths.astype(str).reshape(num, n),
+                rotations=rotations, intrinsics=intrinsics, outlier=outlier, overlaps=overlaps,
+                angles=angle_col)
+
+
+def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap_range=(0.4, 0.8),
+                seed=0, frame_range=None, frame_step=1, num_outliers=0, outlier_source=None,
+                grid_width=40, rel_tol=0.1, sampling=None, angle_range=DEFAULT_ANGLE_RANGE):
+    """Samples `sets_per_scan` sets per scan and writes the index. Returns `out`.
+
+    sampling: "overlap", "angle" or None (by depth; module docstring);
+    angle_range: `(lo, hi)` degrees of the "angle" sampling.
+
+    frame_range: `(a, b)`, frame numbers a <= k < b; frame_step: keep every
+    k-th readable frame (ScanNet at 30 fps is very redundant: 10 is typical).
+    num_outliers: images appended from other scans (corrupted sets, 0..10).
+    outlier_source: optional `(dataset, root, split)` whose scans are added to
+        the outlier pool (needed when the dataset itself has a single scan,
+        like the 7-Scenes sample), except scans with the id of one of ours;
+        sets are still drawn from `root` only.
+    Deterministic from `seed`.
+    """
+    start = time.perf_counter()
+    scans, missing = read_split(dataset, root, split, frame_range)
+    for s in scans:
+        s.frames = s.frames[::frame_step]
+    sampling = resolve_sampling(sampling, scans)
+    per_scan, sets = {}, []
+    for scan_idx, scan in enumerate(scans):
+        chosen = scan_sets(scan, sets_per_scan=sets_per_scan, set_size=set_size,
+                           overlap_range=overlap_range, seed=seed, grid_width=grid_width,
+                           rel_tol=rel_tol, sampling=sampling, angle_range=angle_range)
+        per_scan[scan.scan_id] = len(chosen)
+        sets += [(scan_idx, *row) for row in chosen]
+    pool = list(scans)
+    if outlier_source is not None:
+        own = {scan.scan_id for scan in scans}
+        pool += [scan for scan in read_split(*outlier_source)[0] if scan.scan_id not in own]
+    arrays = set_arrays(sets, scans, pool, set_size=set_size, num_outliers=num_outliers,
+                        seed=seed)
     meta = {
         "dataset": dataset, "root": str(root), "split": split, "set_size": set_size,
         "num_outliers": num_outliers,
@@ -166,11 +187,8 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "wb") as f:
-        np.savez(f, scan=scan_col, frame_ids=frame_ids,
-                 image_paths=paths.astype(str).reshape(num, n), rotations=rotations,
-                 intrinsics=intrinsics, outlier=outlier, overlaps=overlaps, angles=angle_col,
-                 meta=np.array(json.dumps(meta)))
-    log.info("%s: %d sets from %d scans in %.1f s", out, num, len(scans),
+        np.savez(f, **arrays, meta=np.array(json.dumps(meta)))
+    log.info("%s: %d sets from %d scans in %.1f s", out, len(sets), len(scans),
              time.perf_counter() - start)
     return out
 

@@ -49,6 +49,7 @@ from earnet_jax.data import augment as augment_lib
 from earnet_jax.data import intrinsics as intrinsics_lib
 from earnet_jax.data import mirror as mirror_lib
 from earnet_jax.data import rotation_augment as rotation_lib
+from earnet_jax.data import shards
 from earnet_jax.data.make_sets import load_index
 from earnet_jax.data.prepare import decode_image, image_hw, resize_image
 
@@ -93,6 +94,7 @@ class SetSource(grain.sources.RandomAccessDataSource):
                 f"existed): make and prepare it again (make_sets, prepare; in a train.py "
                 f"workdir, delete {stamp} and train.py does), or set the angles of "
                 f"data.rotation_augment to 0")
+        self.has_outliers = bool(self._outlier.any())
         self._images_file = None
         self._images = None
         if self._image_idx is not None:
@@ -184,7 +186,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                  mirror_probability: float = 0.0):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
-    index_files: one index path, or several for a training mixture.
+    index_files: one index path, or several for a training mixture; a `.json` path is
+        the manifest of a sharded preparation (`shards.ShardedSetSource`).
     image_size: int S (S x S) or `(H, W)`; prepared indexes must match it.
     weights: mixture weights, one per index (default: equal); train only.
     images_per_example: None = whole sets; k = k random images of a set (2:
@@ -223,8 +226,9 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         raise ValueError("a mixture of indexes is for training; evaluate each index on its own")
     rotation_ranges = rotation_lib.RotationRanges.from_config(rotation_augment)
     rotation_ranges = rotation_ranges if train and rotation_ranges.active else None
-    sources = [SetSource(f, image_size, keep_aspect_ratio, rotation_ranges) for f in index_files]
-    keep_outlier = any(bool(s._outlier.any()) for s in sources)
+    sources = [(shards.ShardedSetSource if pathlib.Path(f).suffix == ".json" else SetSource)(
+        f, image_size, keep_aspect_ratio, rotation_ranges) for f in index_files]
+    keep_outlier = any(s.has_outliers for s in sources)
     parts = [grain.MapDataset.source(s).seed(seed + k) for k, s in enumerate(sources)]
     if train:
         parts = [p.shuffle().repeat() for p in parts]

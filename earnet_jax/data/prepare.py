@@ -68,16 +68,29 @@ def load_image(path, image_size, keep_aspect_ratio=False):
 
 def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_threads=None):
     """Writes `images_<tag>.npy` and `prepared_<tag>.npz` (`size_tag`) into out_dir.
-    Returns the prepared index path. cv2 releases the GIL, so decoding uses threads."""
+    Returns the prepared index path."""
     index = load_index(index_file)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    unique, inverse = np.unique(index["image_paths"], return_inverse=True)
     tag = size_tag(image_size, keep_aspect_ratio)
     images_file = out_dir / f"images_{tag}.npy"
+    arrays = decode_images(index, images_file, image_size, keep_aspect_ratio, num_threads)
+    meta = dict(index["meta"], image_size=list(image_hw(image_size)),
+                keep_aspect_ratio=bool(keep_aspect_ratio), images_file=images_file.name)
+    prepared = out_dir / f"prepared_{tag}.npz"
+    with open(prepared, "wb") as f:
+        np.savez(f, **arrays, meta=np.array(json.dumps(meta)))
+    return prepared
+
+
+def decode_images(index, images_file, image_size, keep_aspect_ratio=False, num_threads=None):
+    """Decodes every distinct image of `index` (a `load_index` dict) once into the uint8
+    `.npy` array `images_file` `[U, H, W, 3]`; returns the index's arrays (not `meta`)
+    plus `image_idx` `[S, N]`, with `intrinsics` moved to the resized grid. cv2
+    releases the GIL, so decoding uses threads."""
+    unique, inverse = np.unique(index["image_paths"], return_inverse=True)
     images = np.lib.format.open_memmap(images_file, mode="w+", dtype=np.uint8,
                                        shape=(len(unique), *image_hw(image_size), 3))
-
     source_hw = np.zeros((len(unique), 2), np.int64)
 
     def work(n):
@@ -88,8 +101,6 @@ def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_thread
     with concurrent.futures.ThreadPoolExecutor(num_threads or os.cpu_count()) as pool:
         list(pool.map(work, range(len(unique))))
     images.flush()
-    meta = dict(index["meta"], image_size=list(image_hw(image_size)),
-                keep_aspect_ratio=bool(keep_aspect_ratio), images_file=images_file.name)
     arrays = {k: v for k, v in index.items() if k != "meta"}
     if "intrinsics" in index:  # indexes made before intrinsics existed have none
         hw = source_hw[inverse].reshape(*index["image_paths"].shape, 2)
@@ -98,11 +109,8 @@ def prepare(index_file, out_dir, image_size, keep_aspect_ratio=False, num_thread
             at = np.all(hw == size, -1)
             k[at] = intrinsics.resized_intrinsics(k[at], size, image_hw(image_size),
                                                   keep_aspect_ratio)
-    prepared = out_dir / f"prepared_{tag}.npz"
-    with open(prepared, "wb") as f:
-        np.savez(f, **arrays, image_idx=inverse.reshape(index["image_paths"].shape),
-                 meta=np.array(json.dumps(meta)))
-    return prepared
+    arrays["image_idx"] = inverse.reshape(index["image_paths"].shape)
+    return arrays
 
 
 def main(argv):

@@ -11,6 +11,7 @@ training size (`prepare`) once per data config, under the run directory.
 
 import json
 import math
+import os
 import pathlib
 import sys
 import time
@@ -19,7 +20,7 @@ import jax
 from jax.experimental import multihost_utils
 
 from earnet_jax import run_dir
-from earnet_jax.data import make_sets, pipeline, prepare, synthetic, textures
+from earnet_jax.data import make_sets, pipeline, prepare, shards, synthetic, textures
 
 # Splits a config may give sources for; the index seed of split k is data.index_seed + k.
 SPLITS = ("train", "test", "val")
@@ -113,11 +114,49 @@ def check_disjoint(config, workdir):
                             f"disjoint frame_range values")
 
 
+def is_sharded(config, split, source):
+    """Whether a source is prepared scan by scan into shards (`data.shards`): train
+    sources of ScanNet layout."""
+    return (split == "train" and config.data.get("shards", False)
+            and source["dataset"] in shards.DATASETS)
+
+
+def shard_settings(config, split, source):
+    """`shards.settings` of a sharded source: what its shards must have been made with."""
+    data = config.data
+    return shards.settings(
+        source["dataset"], source["root"], source["split"], image_size=data.image_size,
+        keep_aspect_ratio=data.keep_aspect_ratio, sets_per_scan=source["sets_per_scan"],
+        set_size=data.set_size, overlap_range=source["overlap_range"],
+        seed=data.index_seed + SPLITS.index(split), frame_range=source["frame_range"],
+        frame_step=source["frame_step"], sampling=source["sampling"],
+        angle_range=source["angle_range"])
+
+
+def _shards_dir(config, workdir, split, name):
+    if config.data.get("shards_dir", ""):
+        return pathlib.Path(config.data.shards_dir) / name
+    tag = prepare.size_tag(config.data.image_size, config.data.keep_aspect_ratio)
+    return run_dir.index_dir(workdir, split, name) / f"shards_{tag}"
+
+
 def prepared_index(config, workdir, split, name=None):
-    """Prepared index of source `name` of a split (default: its first source)."""
-    name = name or data_sources(config, workdir, split)[0][0]
+    """Prepared index of source `name` of a split (default: its first source): the
+    `.npz` of `prepare.prepare`, or a sharded source's manifest."""
+    sources = dict(data_sources(config, workdir, split))
+    name = name or next(iter(sources))
+    if is_sharded(config, split, sources[name]):
+        return _shards_dir(config, workdir, split, name) / shards.MANIFEST
     return run_dir.prepared_index_file(workdir, split, name, config.data.image_size,
                                        config.data.keep_aspect_ratio)
+
+
+def num_sets(config, workdir, split, name):
+    """Number of sets of a prepared source."""
+    index = prepared_index(config, workdir, split, name)
+    if index.suffix == ".json":
+        return shards.load_manifest(index)["num_sets"]
+    return len(make_sets.load_index(index)["scan"])
 
 
 def _render_synthetic(config, workdir, root):
@@ -167,43 +206,82 @@ def _check_rendered(config, root):
 
 
 def prepare_data(config, workdir):
-    """Makes the prepared index of every train and test source (once; rebuilt when its
-    data config changes): renders synthetic data if a source asks for it and it is
-    absent, samples image sets (make_sets) and decodes them at training size (prepare)."""
-    data = config.data
+    """Makes the prepared index of every source (once; rebuilt when its data config
+    changes): renders synthetic data if a source asks for it and it is absent, samples
+    image sets (make_sets) and decodes them at training size (prepare), on process 0;
+    sharded sources (`is_sharded`) are prepared by every process, each its share."""
     check_disjoint(config, workdir)
+    every = [(split, name, source) for split in SPLITS
+             for name, source in data_sources(config, workdir, split)]
     if jax.process_index() == 0:
-        for split in SPLITS:
-            for name, source in data_sources(config, workdir, split):
-                root = pathlib.Path(source["root"])
-                if source["dataset"] == "synthetic":
-                    if not (root / "scannetv2_test.txt").is_file():
-                        _render_synthetic(config, workdir, root)
-                    elif root == run_dir.synthetic_data_dir(workdir):
-                        _check_rendered(config, root)
-                out = run_dir.index_dir(workdir, split, name)
-                shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
-                                               "index_seed")}
-                wanted = json.dumps(dict(source, **shared), sort_keys=True, default=list)
-                stamp = run_dir.data_stamp_file(workdir, split, name)
-                if prepared_index(config, workdir, split, name).is_file() and \
-                        stamp.is_file() and stamp.read_text() == wanted:
-                    continue
-                start = time.perf_counter()
-                index = make_sets.build_index(
-                    source["dataset"], root, source["split"],
-                    run_dir.sets_file(workdir, split, name),
-                    sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
-                    overlap_range=source["overlap_range"], sampling=source["sampling"],
-                    angle_range=source["angle_range"], seed=data.index_seed + SPLITS.index(split),
-                    frame_range=source["frame_range"], frame_step=source["frame_step"])
-                prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
-                stamp.write_text(wanted)
-                num_sets = len(make_sets.load_index(index)["scan"])
-                log(f"{split} source '{name}' ({source['dataset']} {source['split']}): "
-                     f"{num_sets} sets of {data.set_size} images "
-                     f"({time.perf_counter() - start:.0f} s)")
+        for _, _, source in every:
+            root = pathlib.Path(source["root"])
+            if source["dataset"] == "synthetic":
+                if not (root / "scannetv2_test.txt").is_file():
+                    _render_synthetic(config, workdir, root)
+                elif root == run_dir.synthetic_data_dir(workdir):
+                    _check_rendered(config, root)
+    sharded = [(split, name, s) for split, name, s in every if is_sharded(config, split, s)]
+    if sharded:
+        multihost_utils.sync_global_devices("render_data")
+    for split, name, source in sharded:
+        _prepare_sharded(config, workdir, split, name, source)
+    if jax.process_index() == 0:
+        for split, name, source in every:
+            if not is_sharded(config, split, source):
+                _prepare_whole(config, workdir, split, name, source)
     multihost_utils.sync_global_devices("prepare_data")
+    for split, name, source in sharded:  # every process reads them: every process checks
+        shards.load_manifest(prepared_index(config, workdir, split, name),
+                             shard_settings(config, split, source))
+
+
+def _prepare_whole(config, workdir, split, name, source):
+    data = config.data
+    out = run_dir.index_dir(workdir, split, name)
+    shared = {k: data[k] for k in ("image_size", "keep_aspect_ratio", "set_size",
+                                   "index_seed")}
+    wanted = json.dumps(dict(source, **shared), sort_keys=True, default=list)
+    stamp = run_dir.data_stamp_file(workdir, split, name)
+    if prepared_index(config, workdir, split, name).is_file() and \
+            stamp.is_file() and stamp.read_text() == wanted:
+        return
+    start = time.perf_counter()
+    index = make_sets.build_index(
+        source["dataset"], source["root"], source["split"],
+        run_dir.sets_file(workdir, split, name),
+        sets_per_scan=source["sets_per_scan"], set_size=data.set_size,
+        overlap_range=source["overlap_range"], sampling=source["sampling"],
+        angle_range=source["angle_range"], seed=data.index_seed + SPLITS.index(split),
+        frame_range=source["frame_range"], frame_step=source["frame_step"])
+    prepare.prepare(index, out, data.image_size, data.keep_aspect_ratio)
+    stamp.write_text(wanted)
+    log(f"{split} source '{name}' ({source['dataset']} {source['split']}): "
+        f"{len(make_sets.load_index(index)['scan'])} sets of {data.set_size} images "
+        f"({time.perf_counter() - start:.0f} s)")
+
+
+def _prepare_sharded(config, workdir, split, name, source):
+    """This process's share of a sharded source's scans (`shards.prepare_shards`). A
+    manifest of other settings is prepared again under the workdir and refused in
+    `data.shards_dir` (made outside training, perhaps by another config)."""
+    expected = shard_settings(config, split, source)
+    manifest = prepared_index(config, workdir, split, name)
+    if manifest.is_file():
+        try:
+            shards.load_manifest(manifest, expected)
+            return
+        except ValueError:
+            if config.data.get("shards_dir", ""):
+                raise
+    start = time.perf_counter()
+    result = shards.prepare_shards(
+        manifest.parent, expected, shard=jax.process_index(), num_shards=jax.process_count(),
+        num_workers=config.data.get("shard_workers", 0) or os.cpu_count())
+    log(f"{split} source '{name}' ({source['dataset']} {source['split']}), shard "
+        f"{jax.process_index()} of {jax.process_count()}: {len(result['redone'])} scans "
+        f"prepared, {len(result['done'])} already done, {len(result['skipped'])} skipped "
+        f"({time.perf_counter() - start:.0f} s)")
 
 
 def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None):

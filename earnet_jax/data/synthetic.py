@@ -312,11 +312,15 @@ def with_photo_textures(room, bank, seed):
             [source for _, source in drawn])
 
 
-def generate_scan(scan_dir, *, num_frames, size, seed, bank=None):
+def generate_scan(scan_dir, *, num_frames, size, seed, bank=None, depth_size=None):
     """Renders one scan into `scan_dir` (ScanNet layout). Returns the `Room`.
 
     seed: int or list of ints (a `np.random.default_rng` seed, kept in scene.json).
     bank: a `textures.PhotoBank` for photo textures, None for procedural ones.
+    depth_size: `(W, H)` of the depth maps when they differ from the colour images'
+        `size` (ScanNet: 640x480 depth beside 1296x968 colour), upsampled from the
+        rendered depth: a small colour size with a full-size depth is the cheap mode for
+        scale tests of the data preparation (the depth is as coarse as the colour).
     """
     rng = np.random.default_rng(seed)
     width, height = size
@@ -329,15 +333,21 @@ def generate_scan(scan_dir, *, num_frames, size, seed, bank=None):
     if bank is not None:
         room, scene["texture_sources"] = with_photo_textures(room, bank, seed)
     k = default_intrinsics(width, height)
+    depth_size = tuple(depth_size or size)
+    k_depth = default_intrinsics(*depth_size)
     scan_dir = pathlib.Path(scan_dir)
     for sub in ("color", "depth", "pose", "intrinsic"):
         (scan_dir / sub).mkdir(parents=True, exist_ok=True)
-    k4 = np.eye(4)
-    k4[:3, :3] = k
-    _write_matrix(scan_dir / "intrinsic" / "intrinsic_color.txt", k4)
-    _write_matrix(scan_dir / "intrinsic" / "intrinsic_depth.txt", k4)
+    for name, kk in (("color", k), ("depth", k_depth)):
+        k4 = np.eye(4)
+        k4[:3, :3] = kk
+        _write_matrix(scan_dir / "intrinsic" / f"intrinsic_{name}.txt", k4)
     for n, pose in enumerate(poses):
         colour, depth, _ = render(room, pose, k, width, height, rng)
+        if depth_size != (width, height):
+            # Nearest upsampling: each depth pixel inside a rendered pixel takes its depth,
+            # consistent with k_depth (`intrinsics.resized_intrinsics`), if blocky.
+            depth = cv2.resize(depth, depth_size, interpolation=cv2.INTER_NEAREST)
         cv2.imwrite(str(scan_dir / "color" / f"{n}.jpg"), colour[..., ::-1],
                     [cv2.IMWRITE_JPEG_QUALITY, 92])
         depth_mm = np.clip(np.rint(depth * 1000), 0, 65535).astype(np.uint16)
@@ -348,8 +358,9 @@ def generate_scan(scan_dir, *, num_frames, size, seed, bank=None):
 
 
 def _generate_one(args):
-    scan_dir, num_frames, size, seed, bank = args
-    generate_scan(scan_dir, num_frames=num_frames, size=size, seed=seed, bank=bank)
+    scan_dir, num_frames, size, seed, bank, depth_size = args
+    generate_scan(scan_dir, num_frames=num_frames, size=size, seed=seed, bank=bank,
+                  depth_size=depth_size)
     return scan_dir
 
 
@@ -358,7 +369,8 @@ def scan_name(k):
 
 
 def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), seed=0,
-                     num_workers=None, textures="procedural", texture_frames=()):
+                     num_workers=None, textures="procedural", texture_frames=(),
+                     depth_size=None):
     """Writes `num_scans` synthetic scans plus split files. Returns `out_dir`.
 
     Deterministic from `seed` (scan k uses seed sequence `[seed, k]`).
@@ -368,6 +380,7 @@ def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), see
     ...)` 7-Scenes-layout frame ranges whose colour images join the bundled
     photos in "photos" mode. They are used as given: the caller passes training
     frames only (`sources._render_synthetic` checks a config's ranges).
+    depth_size: `(W, H)` of the depth maps, None: `size` (`generate_scan`).
     """
     if textures not in TEXTURE_MODES:
         raise ValueError(f"textures must be one of {TEXTURE_MODES}, got {textures!r}")
@@ -381,7 +394,7 @@ def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), see
     names = [scan_name(k) for k in range(num_scans)]
     num_test = max(1, num_scans // 5) if num_scans > 1 else 0
     jobs = [(str(out_dir / "scans" / n), num_frames, tuple(size),
-             [seed, k], bank) for k, n in enumerate(names)]
+             [seed, k], bank, depth_size) for k, n in enumerate(names)]
     workers = min(num_workers or os.cpu_count() or 1, num_scans)
     if workers > 1:
         # spawn: the parent may have imported (multithreaded) JAX.
@@ -397,10 +410,15 @@ def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), see
     return out_dir
 
 
+def _parse_size(text):
+    width, height = (int(v) for v in text.lower().split("x"))
+    return width, height
+
+
 def main(argv):
     del argv
     cfg = flags.FLAGS
-    width, height = (int(v) for v in cfg.size.lower().split("x"))
+    width, height = _parse_size(cfg.size)
     start = time.perf_counter()
     texture_frames = []
     for entry in cfg.texture_frames:
@@ -411,7 +429,8 @@ def main(argv):
             raise app.UsageError(f"--texture_frames: ROOT:FIRST:LAST, got {entry!r}") from None
     out = generate_dataset(cfg.out, num_scans=cfg.scans, num_frames=cfg.frames,
                            size=(width, height), seed=cfg.seed, num_workers=cfg.workers or None,
-                           textures=cfg.textures, texture_frames=texture_frames)
+                           textures=cfg.textures, texture_frames=texture_frames,
+                           depth_size=_parse_size(cfg.depth_size) if cfg.depth_size else None)
     print(f"wrote {cfg.scans} scans x {cfg.frames} frames ({width}x{height}) to {out} "
           f"in {time.perf_counter() - start:.1f} s")
 
@@ -422,6 +441,8 @@ def _define_flags():
     flags.DEFINE_integer("scans", 20, "Number of scans.")
     flags.DEFINE_integer("frames", 100, "Frames per scan.")
     flags.DEFINE_string("size", "160x120", "Image size WxH.")
+    flags.DEFINE_string("depth_size", "", "Depth map size WxH (default: --size); a small "
+                        "--size with 640x480 depth is the cheap mode for scale tests.")
     flags.DEFINE_integer("seed", 0, "Random seed.")
     flags.DEFINE_integer("workers", 0, "Processes (0 = number of CPUs).")
     flags.DEFINE_enum("textures", "procedural", TEXTURE_MODES, "Texture source.")
