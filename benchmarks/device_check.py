@@ -17,6 +17,8 @@ measurement in its own subprocess so that its peak device memory is its own:
              of 256x256 images (pairs/s),
              end to end (CARA + alignment loss) on 8 sets of 7 (sets/s); float32,
              then bfloat16.
+Each dtype of --dtypes (inference) and --train_dtypes (training), both float32 and
+bfloat16 by default, gets its own row of the table.
 
 Layer sets: the timed rows build the model with `layers="auto"`
 (`models.layers`), resolved from the device, as train.py and the predictor do:
@@ -107,6 +109,11 @@ flags.DEFINE_enum("worker", None, ["infer", "train", "layers"], "Internal: run o
 flags.DEFINE_integer("batch", 1, "Internal: batch of an inference worker.")
 flags.DEFINE_string("dtype", "float32", "Internal: compute dtype of a worker.")
 flags.DEFINE_string("stage", "pretrain", "Internal: stage of a training worker.")
+# The model's compute dtypes (`model_config.dtype`): each listed one gets its own rows.
+DTYPES = ("float32", "bfloat16")
+for _name in ("dtypes", "train_dtypes"):
+    flags.register_validator(_name, lambda values: set(values) <= set(DTYPES),
+                             f"--{_name}: each of {', '.join(DTYPES)}")
 
 # Flags every worker gets from the main process.
 _WORKER_FLAGS = ("image_size", "num_images", "width_scale", "pretrain_pairs", "e2e_sets",
