@@ -112,8 +112,14 @@ def _flat(tree):
 
 
 @pytest.mark.cpu_only
-@pytest.mark.parametrize("encoder", model_lib.ENCODERS)
-def test_cpu_and_flax_layer_sets_agree(encoder, x64):
+@pytest.mark.parametrize("encoder, dtype", [
+    *((encoder, dtype) for encoder in model_lib.ENCODERS for dtype in ("float32", "float64")
+      if (encoder, dtype) != ("efficientnet_lite0", "float64")),
+    # The flax set's float64 depthwise convolution takes minutes on XLA:CPU; the CPU
+    # depthwise kernel's float64 values and gradients are checked on their own in
+    # tests/test_layers.py.
+    pytest.param("efficientnet_lite0", "float64", marks=pytest.mark.slow)])
+def test_cpu_and_flax_layer_sets_agree(encoder, dtype, x64):
     """Same variables, same images, the flax set as the reference, each to 1e-5 relative:
     in float32, the outputs and the gradient of all parameters through the inference
     forward (running statistics), which covers the direct and Winograd convolutions and
@@ -127,25 +133,25 @@ def test_cpu_and_flax_layer_sets_agree(encoder, x64):
     float32 cpu set 5.8e-4 from a float64 reference and the flax set 7e-7 (on another CPU
     or seed the flip can fall in either set)."""
     results = {}
-    for dtype, size in (("float32", SIZE), ("float64", SIZE_F64)):
-        nets = {}
-        for name in ("flax", "cpu"):
-            cfg = _config(encoder, name, size)
-            cfg.dtype = dtype
-            nets[name] = model_lib.build_model(cfg)
-        options = CHEAP_COMPILE if dtype == "float32" else None
-        variables = _variables(nets["flax"], size, options)
-        args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
-                            (variables["params"], variables["batch_stats"], _images(size)))
-        for name, net in nets.items():
-            train = dtype == "float64"  # the inference forward in float32 (see above)
-            grad, (out, stats) = jax.jit(jax.grad(_loss_fn(net, train), has_aux=True),
-                                         compiler_options=options)(*args)
-            for k, value in enumerate(v for v in out if v is not None):
-                results[name, f"{dtype} output {k}"] = value
-            results[name, f"{dtype} gradient"] = grad
-            if train:
-                results[name, "batch statistics"] = stats
+    size = SIZE if dtype == "float32" else SIZE_F64
+    nets = {}
+    for name in ("flax", "cpu"):
+        cfg = _config(encoder, name, size)
+        cfg.dtype = dtype
+        nets[name] = model_lib.build_model(cfg)
+    options = CHEAP_COMPILE if dtype == "float32" else None
+    variables = _variables(nets["flax"], size, options)
+    args = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype),
+                        (variables["params"], variables["batch_stats"], _images(size)))
+    for name, net in nets.items():
+        train = dtype == "float64"  # the inference forward in float32 (see above)
+        grad, (out, stats) = jax.jit(jax.grad(_loss_fn(net, train), has_aux=True),
+                                     compiler_options=options)(*args)
+        for k, value in enumerate(v for v in out if v is not None):
+            results[name, f"{dtype} output {k}"] = value
+        results[name, f"{dtype} gradient"] = grad
+        if train:
+            results[name, "batch statistics"] = stats
     for key in {k for _, k in results}:
         assert jax.tree.structure(results["cpu", key]) == jax.tree.structure(results["flax", key])
         error = _relative_error(_flat(results["cpu", key]), _flat(results["flax", key]))

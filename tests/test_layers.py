@@ -1,6 +1,7 @@
 """The model's CPU-speed layers against independent references: max pooling (NumPy loops,
 PyTorch), BatchNorm (flax.linen.BatchNorm, float64 NumPy), strided convolutions (lax's
-own gradients), the fusion barrier (identity, no collective)."""
+own gradients), the depthwise convolution (lax's grouped one), the fusion barrier
+(identity, no collective)."""
 
 import flax.linen as nn
 import jax
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from earnet_jax.cpu import batch_norm, convolution, pooling
+from earnet_jax.cpu import batch_norm, convolution, depthwise, pooling
 from earnet_jax.cpu.barrier import MIN_ELEMENTS, barrier
 
 pytestmark = pytest.mark.cpu_only  # the CPU layer set's kernels
@@ -174,3 +175,27 @@ def test_convolution_matches_lax_values_and_gradients(shape, kernel, stride, pad
     np.testing.assert_array_equal(y, r_y)
     for a, b in zip(vjp(g), r_vjp(g), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape, kernel, stride, padding", [
+    ((2, 9, 9, 4), 3, 2, ((0, 1), (0, 1))), ((1, 8, 7, 3), 5, 1, ((2, 2), (2, 2))),
+    ((2, 10, 10, 2), 5, 2, ((1, 2), (1, 2))), ((1, 6, 6, 3), 3, 1, ((1, 1), (1, 1)))])
+def test_depthwise_convolution_matches_grouped_lax_convolution(shape, kernel, stride, padding,
+                                                              x64):
+    """Float64 values and gradients of both inputs against lax's grouped convolution
+    (`feature_group_count` = channels), EfficientNet-Lite0's strides and paddings."""
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=shape))
+    w = jnp.asarray(rng.normal(size=(kernel, kernel, 1, shape[-1])))
+
+    def reference(x, w):
+        return jax.lax.conv_general_dilated(
+            x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"),
+            feature_group_count=shape[-1])
+
+    y, vjp = jax.vjp(lambda x, w: depthwise.depthwise_conv(x, w, stride, padding), x, w)
+    r_y, r_vjp = jax.vjp(reference, x, w)
+    g = jnp.asarray(rng.normal(size=y.shape))
+    np.testing.assert_allclose(y, r_y, rtol=1e-12, atol=1e-12)
+    for a, b in zip(vjp(g), r_vjp(g), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
