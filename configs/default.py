@@ -53,13 +53,9 @@ def get_config():
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
-            correlation="dot",  # PFA correlation: "dot" (paper, / sqrt(C)) or "cosine"
             correlation_layout="positions",  # PFA channels: "positions" or "displacements"
             # Largest (dy, dx) offset in cells of "displacements"; None: the whole map.
             max_displacement=ml_collections.FieldReference(None, field_type=tuple),
-            pfa_coordinates=False,  # PFA also reads each position's (y, x)
-            pfa_flow=False,  # PFA also reads each position's soft-match displacement
-            head_flow=False,  # rotation branch also reads the pooled soft-match flow
             match_base=False,  # rotation bins: a residual on the features' matches' fit
             match_focal=0.95,  # focal length in image widths that the fit assumes
             pair_fit=None,  # "epipolar": at inference, pair rotations refitted to matches

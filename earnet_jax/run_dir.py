@@ -180,10 +180,14 @@ def model_config_from(config):
     Keys an older config lacks get their `model.default_model_config()`
     values, JSON lists become tuples again, and a run config whose model has
     no `image_size` (written before models recorded it) takes
-    `data.image_size` as `(H, W)`.
+    `data.image_size` as `(H, W)`. A retired key (`model.RETIRED_KEYS`, recorded before
+    its retirement) is dropped when it is off, and refused when it is on
+    (`model.drop_retired_keys`).
     """
     data = config.to_dict() if isinstance(config, ml_collections.ConfigDict) else dict(config)
-    model = data.get("model", data)
+    # Runs recorded before an option's retirement hold it, mostly at its off value: that
+    # is today's model, so the key goes; a model trained with it on does not load.
+    model = model_lib.drop_retired_keys(data.get("model", data))
     cfg = model_lib.default_model_config()
     for key, value in model.items():
         cfg[key] = tuple(value) if isinstance(value, list) else value

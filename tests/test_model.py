@@ -207,14 +207,12 @@ def test_displacement_layout_sees_a_shift_the_same_at_every_position():
     assert len(np.unique(np.asarray(jnp.argmax(q, -1))[0, :, :-1])) == h * (w - 1)
 
 
-@pytest.mark.parametrize("layout, coordinates, flow, window, channels", [
-    ("positions", False, False, None, 12), ("displacements", False, False, None, 35),
-    ("displacements", True, False, None, 37), ("displacements", False, True, None, 40),
-    ("displacements", False, False, (1, 1), 9), ("displacements", False, False, (5, 1), 15)])
-def test_correlation_layout_sets_the_pfa_input(layout, coordinates, flow, window, channels):
+@pytest.mark.parametrize("layout, window, channels", [
+    ("positions", None, 12), ("displacements", None, 35), ("displacements", (1, 1), 9),
+    ("displacements", (5, 1), 15)])
+def test_correlation_layout_sets_the_pfa_input(layout, window, channels):
     cfg = tiny_config()
-    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow,
-               max_displacement=window)
+    cfg.update(correlation_layout=layout, max_displacement=window)
     net = model_lib.build_model(cfg)
     variables = model_lib.init_variables(net, rbg_key(0), 3, (48, 64))
     assert variables["params"]["pair_head"]["pfa"]["conv1"]["kernel"].shape[2] == channels
@@ -227,127 +225,6 @@ def test_correlation_layout_sets_the_pfa_input(layout, coordinates, flow, window
     cfg.update(correlation_layout="positions", max_displacement=(1, 1))
     with pytest.raises(ValueError, match="max_displacement bounds the displacements layout"):
         model_lib.init_variables(model_lib.build_model(cfg), rbg_key(0), 3, (48, 64))
-
-
-def test_coordinate_grid_is_the_cell_centres():
-    """(y, x) of each cell's centre on a map spanning [-1, 1]: (k + 1/2) 2 / n - 1."""
-    grid = model_lib.coordinate_grid(2, 4)
-    assert grid.shape == (2, 4, 2) and grid.dtype == np.float32
-    np.testing.assert_allclose(grid[:, 0, 0], [-0.5, 0.5])
-    np.testing.assert_allclose(grid[0, :, 1], [-0.75, -0.25, 0.25, 0.75])
-    np.testing.assert_array_equal(grid[:, :, 0], grid[:, :1, 0].repeat(4, 1))
-    with pytest.raises(ValueError):
-        grid[0, 0, 0] = 1.0  # read-only: shared by every caller
-
-
-def test_pfa_coordinates_make_the_head_see_where_a_match_sits():
-    """One matching cell, placed at two cells two or more from every border of a 6 x 7
-    map. Without coordinates the PFA is a convolution shared over positions followed by
-    a mean, so its pooled output is the same for both places; with them it differs."""
-    h, w, c = 6, 7, 16
-    def pfa_mean(head, variables, a, b):
-        f = np.zeros((1, h, w, c), np.float32)
-        f[0, a, b, 0] = 4.0  # its correlation with itself: 4 at displacement (0, 0)
-        _, state = head.apply(variables, f, f, False, capture_intermediates=True,
-                              mutable=["intermediates"])
-        return np.asarray(state["intermediates"]["pfa"]["__call__"][0]).mean((1, 2))
-
-    pooled = {}
-    for coordinates in (False, True):
-        head = model_lib.PairHead(num_bins=12, pfa_width=8, rotation_hidden=8,
-                                  confidence_hidden=(8,), correlation_layout="displacements",
-                                  pfa_coordinates=coordinates)
-        zero = jnp.zeros((1, h, w, c))
-        variables = head.init(rbg_key(1), zero, zero, False)
-        pooled[coordinates] = (pfa_mean(head, variables, 2, 2),
-                               pfa_mean(head, variables, 3, 4))
-    assert np.abs(pooled[False][0]).max() > 1e-2  # the match is seen
-    np.testing.assert_allclose(*pooled[False], atol=1e-6)
-    assert np.abs(pooled[True][0] - pooled[True][1]).max() > 1e-3
-
-
-def test_match_flow_against_a_loop_over_positions():
-    """Softmax-weighted displacements, peak, curl and divergence, by a plain loop with the
-    grid written out: cell k sits at (k + 1/2 - n/2) / (max(h, w) / 2); the softmax reads
-    each position's correlations standardised, so scaling the volume changes nothing."""
-    rng = np.random.default_rng(3)
-    m, h, w = 2, 3, 4
-    q = rng.normal(size=(m, h, w, h * w)).astype(np.float32)
-    out = np.asarray(model_lib.match_flow(jnp.asarray(q), 0.4))
-    np.testing.assert_allclose(model_lib.match_flow(jnp.asarray(50 * q + 3), 0.4), out,
-                               atol=1e-5)
-    s = max(h, w) / 2
-    ys, xs = np.meshgrid((np.arange(h) + 0.5 - h / 2) / s, (np.arange(w) + 0.5 - w / 2) / s,
-                         indexing="ij")
-    for k in range(m):
-        for a in range(h):
-            for b in range(w):
-                z = (q[k, a, b] - q[k, a, b].mean()) / q[k, a, b].std()
-                e = np.exp(np.exp(0.4) * z.astype(np.float64))
-                prob = e / e.sum()
-                dy = prob @ ys.ravel() - ys[a, b]
-                dx = prob @ xs.ravel() - xs[a, b]
-                y, x = ys[a, b], xs[a, b]
-                np.testing.assert_allclose(
-                    out[k, a, b], [dy, dx, prob.max(), x * dy - y * dx, x * dx + y * dy],
-                    atol=1e-5)
-
-
-def test_match_flow_reads_a_one_cell_shift():
-    """The second image is the first moved one cell right: where the match lies inside
-    the map, the flow is one cell in x (2 / max(h, w)), none in y, with a sharp peak."""
-    rng = np.random.default_rng(4)
-    h, w, c = 4, 6, 64
-    f_i = rng.normal(size=(1, h, w, c)).astype(np.float32)
-    f_j = np.roll(f_i, 1, axis=2)
-    q = model_lib.correlation_volume(jnp.asarray(f_i), jnp.asarray(f_j))
-    out = np.asarray(model_lib.match_flow(q, np.log(3.0)))[0, :, :-1]  # last column: no match
-    np.testing.assert_allclose(out[..., 1], 2 / max(h, w), atol=1e-3)
-    np.testing.assert_allclose(out[..., 0], 0.0, atol=1e-3)
-    assert (out[..., 2] > 0.99).all()
-
-
-def test_pooled_flow_against_numpy_means():
-    """Plain means over positions, then means weighted by each position's peak."""
-    flow = np.random.default_rng(5).uniform(0.1, 1.0, size=(2, 3, 4, 5)).astype(np.float32)
-    out = np.asarray(model_lib.pooled_flow(jnp.asarray(flow)))
-    assert out.shape == (2, model_lib.POOLED_FLOW_FEATURES)
-    for k in range(2):
-        cells = flow[k].reshape(-1, 5).astype(np.float64)
-        weighted = np.average(cells, axis=0, weights=cells[:, 2])
-        np.testing.assert_allclose(out[k], np.r_[cells.mean(0), weighted], rtol=1e-5)
-
-
-def test_head_flow_adds_a_path_from_the_pooled_flow_to_the_angles():
-    """`head_flow` leaves the PFA's input as it is and adds `flow_bn` and a bias-free
-    `rotation_flow_fc` into the rotation branch's hidden layer: with that layer's kernel
-    zero the head gives the logits of the same head without it; with any other kernel
-    the logits change."""
-    h, w, c = 3, 4, 16
-    rng = np.random.default_rng(6)
-    f_i, f_j = (jnp.asarray(rng.normal(size=(2, h, w, c)), jnp.float32) for _ in range(2))
-    fields = dict(num_bins=12, pfa_width=8, rotation_hidden=8, confidence_hidden=(8,),
-                  correlation_layout="displacements")
-    plain = model_lib.PairHead(**fields)
-    with_flow = model_lib.PairHead(**fields, head_flow=True)
-    variables = with_flow.init(rbg_key(1), f_i, f_j, False)
-    params = variables["params"]
-    assert params["pfa"]["conv1"]["kernel"].shape[2] == (2 * h - 1) * (2 * w - 1)
-    assert params["rotation_flow_fc"]["kernel"].shape == (model_lib.POOLED_FLOW_FEATURES, 8)
-    assert "bias" not in params["rotation_flow_fc"]
-    assert "flow_bn" in variables["batch_stats"]
-    zeroed = {**params, "rotation_flow_fc": {"kernel": jnp.zeros_like(
-        params["rotation_flow_fc"]["kernel"])}}
-    base = {"params": {k: v for k, v in params.items()
-                       if k not in ("flow", "flow_bn", "rotation_flow_fc")},
-            "batch_stats": {k: v for k, v in variables["batch_stats"].items()
-                            if k != "flow_bn"}}
-    reference = plain.apply(base, f_i, f_j, False)[0]
-    np.testing.assert_allclose(
-        with_flow.apply({**variables, "params": zeroed}, f_i, f_j, False)[0], reference,
-        atol=1e-6)
-    changed = with_flow.apply(variables, f_i, f_j, False)[0]
-    assert np.abs(np.asarray(changed) - np.asarray(reference)).max() > 1e-4
 
 
 def test_gradients_reach_every_parameter(tiny):

@@ -132,6 +132,21 @@ def test_model_config_from_old_and_bare_configs():
     assert bare.to_dict() == run_dir.model_config_from(json.loads(bare.to_json())).to_dict()
 
 
+def test_model_config_from_drops_retired_keys_when_off_and_refuses_them_on():
+    """A run recorded before options were retired holds them at their off values: it
+    loads as today's model. One that trained with an option on names it and says why."""
+    recorded = json.loads(tiny_run_config().to_json())
+    recorded["model"].update(model_lib.RETIRED_KEYS)
+    cfg = run_dir.model_config_from(recorded)
+    assert cfg.to_dict() == run_dir.model_config_from(tiny_run_config()).to_dict()
+    model_lib.build_model(cfg)
+    for key, on in (("head_flow", True), ("pfa_flow", True), ("correlation", "cosine")):
+        recorded["model"][key] = on
+        with pytest.raises(ValueError, match=f"retired option.*{key}={on!r}.*Retired options"):
+            run_dir.model_config_from(recorded)
+        recorded["model"][key] = model_lib.RETIRED_KEYS[key]
+
+
 @pytest.mark.parametrize("which", ["workdir", "export", "checkpoint"])
 def test_load_checkpoint_reads_the_config_once(workdir, monkeypatch, which):
     """evaluation.trained.load_checkpoint locates the model and reads its config.json once,

@@ -96,8 +96,7 @@ def test_torch_module_reproduces_jax_outputs(converted):
     np.testing.assert_allclose(torch_rot, out.rotations, atol=1e-4)
 
 
-@pytest.mark.parametrize("key, value, seed", [("symmetric_pairs", True, 3),
-                                             ("correlation", "cosine", 4)])
+@pytest.mark.parametrize("key, value, seed", [("symmetric_pairs", True, 3)])
 def test_torch_model_options_match_jax(converted, key, value, seed):
     """A model option set on both sides (the torch module's attribute of the same name)."""
     cfg, variables, module = converted
@@ -111,21 +110,14 @@ def test_torch_model_options_match_jax(converted, key, value, seed):
         setattr(module, key, default)
 
 
-@pytest.mark.parametrize("layout, coordinates, flow, head_flow", [
-    ("displacements", False, False, False), ("displacements", True, False, False),
-    ("positions", True, False, False), ("displacements", False, True, False),
-    ("displacements", False, False, True)])
-def test_torch_pfa_input_options_match_jax(layout, coordinates, flow, head_flow):
-    """A model built with another PFA input (`correlation_layout`, `pfa_coordinates`,
-    `pfa_flow`: its own PFA shape) or with `head_flow` (the pooled flow's BatchNorm and
-    dense layer), converted and run on both sides."""
+def test_torch_displacement_layout_matches_jax():
+    """A model built with the PFA's other input (`correlation_layout="displacements"`: its
+    own PFA shape), converted and run on both sides."""
     cfg = tiny_config()
-    cfg.update(correlation_layout=layout, pfa_coordinates=coordinates, pfa_flow=flow,
-               head_flow=head_flow)
+    cfg.correlation_layout = "displacements"
     cfg, variables, module = _converted(cfg)
     h = -(-SIZE // 16)
-    positions = (2 * h - 1) ** 2 if layout == "displacements" else h * h
-    assert torch_model.feature_positions(variables) == positions + 2 * coordinates + 5 * flow
+    assert torch_model.feature_positions(variables) == (2 * h - 1) ** 2
     _assert_torch_matches_jax(cfg, variables, module, 5)
 
 

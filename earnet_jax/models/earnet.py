@@ -58,11 +58,32 @@ INPUT_KEYS = ("image_size", "keep_aspect_ratio")
 # Keys that change no parameter: a run resumes, or an export is evaluated, with others.
 RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions",
                 "pair_fit_confidence", "pair_fit_robust")
+# Model keys retired (no shipped config turned them on, and they lost on validation:
+# docs/experiments.md, "Retired options") -> the value that meant "off". A recorded
+# config that holds one at that value describes today's model, and `drop_retired_keys`
+# drops it; one that holds it turned on describes a model this code no longer builds.
+RETIRED_KEYS = {"correlation": "dot", "pfa_coordinates": False, "pfa_flow": False,
+                "head_flow": False}
 PAIR_FITS = ("epipolar",)
 PAIR_FIT_CONFIDENCES = ("head", "inliers")
 # "inliers": the confidence of a pair the fit could not read (too few matches), so that
 # its head rotation still joins the view graph, with next to no weight.
 MIN_FIT_CONFIDENCE = 1e-3
+
+
+def drop_retired_keys(model_config):
+    """`model_config` (a mapping of model keys, e.g. a recorded run's) without the
+    `RETIRED_KEYS` it holds at their off value; ValueError naming a retired key that it
+    holds turned on (its variables would not fit, or its outputs differ)."""
+    on = {k: v for k, v in model_config.items() if k in RETIRED_KEYS and v != RETIRED_KEYS[k]}
+    if on:
+        raise ValueError(
+            "the model config sets retired option(s) "
+            + ", ".join(f"{k}={v!r}" for k, v in sorted(on.items()))
+            + ": they were removed from the model after losing on validation "
+              "(docs/experiments.md, \"Retired options\"); a model trained with them "
+              "needs the code of a commit before their retirement")
+    return {k: v for k, v in model_config.items() if k not in RETIRED_KEYS}
 
 
 def default_model_config():
@@ -86,9 +107,6 @@ def default_model_config():
             num_bins=360,
             widths=(64, 128, 256),  # ResNet18 stem/layer1, layer2, layer3
             pfa_width=512,
-            # The PFA's correlation: "dot" (the paper's, divided by sqrt(C)) or "cosine"
-            # (features L2-normalised at each position first; `correlation_volume`).
-            correlation="dot",
             # How the PFA's channels index the second image: "positions" (h2, w2), the
             # paper's; or "displacements" (h2 - h1, w2 - w1) from the first image's
             # position (`displacement_volume`).
@@ -98,18 +116,6 @@ def default_model_config():
             # PFA's input channels at stride 8 ((2 dy + 1)(2 dx + 1) instead of
             # (2h - 1)(2w - 1)).
             max_displacement=ml_collections.FieldReference(None, field_type=tuple),
-            # Two more PFA input channels: each position's (y, x) in [-1, 1]
-            # (`coordinate_grid`), so that the PFA can weigh a match by where it sits.
-            pfa_coordinates=False,
-            # Five more PFA input channels from a soft match of each position (`match_flow`):
-            # its expected displacement (dy, dx), the match's peak probability, and the
-            # displacement's curl and divergence about the image centre.
-            pfa_flow=False,
-            # The rotation branch also reads the pair's pooled match flow (`pooled_flow`,
-            # batch-normalised) through its own dense layer into its hidden layer: the
-            # matches' mean motion reaches the angles without passing the PFA's block
-            # (3 seeds of configs/real_cpu.py worse on validation: docs/experiments.md).
-            head_flow=False,
             # The rotation branch decodes a residual on the rotation fitted to the mutual
             # matches of the pair's features (`match_rotation.fitted_rotations`, a camera
             # of focal length `match_focal` image widths), and the head reads that fit's
@@ -290,7 +296,8 @@ COSINE_EPSILON = 1e-6
 
 
 def correlation_volume(f_i, f_j, kind="dot"):
-    """PFA 4D correlation, channels = positions of the second image.
+    """4D correlation, channels = positions of the second image: the PFA's ("dot"), and
+    the match fits' ("cosine": `match_base`, `pair_fit`).
 
     `[M, h, w, C]` x 2 -> `[M, h, w, h * w]` with
     `Q[m, h1, w1, h2 * w + w2] = <F_i[m, h1, w1], F_j[m, h2, w2]> / sqrt(C)` ("dot").
@@ -300,10 +307,9 @@ def correlation_volume(f_i, f_j, kind="dot"):
     bfloat16 in range.
 
     "cosine" correlates unit feature vectors (`Q` in [-1, 1]): the volume then says how
-    alike two positions are, not how strong their features are, which was meant to let
-    a model trained on few scenes depend less on their contrast and texture. On
-    `configs/real_cpu.py` it trailed "dot" on validation (docs/experiments.md, "Mirror
-    augmentation and cosine correlation").
+    alike two positions are, not how strong their features are. As the PFA's input it
+    trailed "dot" on validation, and the option was retired (docs/experiments.md,
+    "Retired options").
     """
     if kind == "cosine":
         f_i, f_j = (f * jax.lax.rsqrt(jnp.sum(jnp.square(f), -1, keepdims=True)
@@ -379,110 +385,13 @@ def displacement_volume(q, max_displacement=None):
     return jnp.take_along_axis(padded, jnp.broadcast_to(index, (m, *index.shape)), axis=-1)
 
 
-@functools.cache
-def coordinate_grid(h, w):
-    """Cell centres of an `h x w` feature map, `[h, w, 2]` float32 (y, x) in (-1, 1),
-    read-only (cached: the torch module reads it on every forward).
-
-    The PFA's convolutions are shared over positions and its pool is a mean, so without
-    these channels it cannot weigh a displacement by where it occurs. That is what tells
-    a roll (the field turns about the centre: +theta and -theta give the same offsets, at
-    mirrored positions) and a forward step (the field spreads out) from each other and
-    from their opposites.
-    """
-    y, x = np.meshgrid((np.arange(h) + 0.5) * 2 / h - 1, (np.arange(w) + 0.5) * 2 / w - 1,
-                       indexing="ij")
-    grid = np.stack([y, x], -1).astype(np.float32)
-    grid.flags.writeable = False
-    return grid
-
-
-FLOW_CHANNELS = 5
-# Added to the variance of a position's correlations before `match_flow`'s rsqrt: a
-# position that matches everywhere alike (a zero feature) gets uniform probabilities.
-FLOW_EPSILON = 1e-6
-
-
-@functools.cache
-def isotropic_grid(h, w):
-    """Cell centres of an `h x w` map about its centre, `[h, w, 2]` float32 (y, x) in
-    cells divided by max(h, w) / 2: one unit for both axes, so that a turn of the image
-    about its centre moves every cell along (-x, y) times the angle. Read-only."""
-    s = max(h, w) / 2
-    y, x = np.meshgrid((np.arange(h) + 0.5 - h / 2) / s, (np.arange(w) + 0.5 - w / 2) / s,
-                       indexing="ij")
-    grid = np.stack([y, x], -1).astype(np.float32)
-    grid.flags.writeable = False
-    return grid
-
-
-def match_flow(q, log_scale):
-    """Soft matches of a correlation volume: `[M, h, w, h * w]` (positions layout) ->
-    `[M, h, w, 5]` float32 (dy, dx, peak, curl, div).
-
-    Each position of the first image matches the second image's positions with
-    probabilities `softmax(z exp(log_scale))`, z its correlations standardised over the
-    second image's positions (zero mean, unit variance: the raw dot volume of a trained
-    encoder spreads by ~50 between positions, `benchmarks/flow_probe.py` prints it, which
-    makes the softmax a hard argmax, a flow in whole cells with no gradient to its scale).
-    (dy, dx) is the expected displacement and peak the largest probability, both in the
-    units of `isotropic_grid`. About the centre (y, x): curl = x dy - y dx and div = x dx + y dy.
-    For a camera that only rotates by small angles the displacement field is to first
-    order a shift (pan, tilt) plus a turn about the centre (roll), so the PFA's mean pool
-    over these channels holds the shift and the roll's angle times the mean of
-    x^2 + y^2, whatever the scene shows, with sub-cell resolution (a cell of an 8 x 10
-    map spans ~6 deg).
-    """
-    m, h, w, _ = q.shape
-    grid = jnp.asarray(isotropic_grid(h, w))
-    q = q.astype(jnp.float32)
-    centred = q - jnp.mean(q, -1, keepdims=True)
-    z = centred * jax.lax.rsqrt(jnp.mean(jnp.square(centred), -1, keepdims=True)
-                                + FLOW_EPSILON)
-    p = jax.nn.softmax(z * jnp.exp(log_scale), axis=-1)
-    flow = p @ grid.reshape(h * w, 2) - grid  # [M, h, w, 2]
-    y, x = grid[..., 0], grid[..., 1]
-    dy, dx = flow[..., 0], flow[..., 1]
-    return jnp.stack([dy, dx, jnp.max(p, -1), x * dy - y * dx, x * dx + y * dy], -1)
-
-
-POOLED_FLOW_FEATURES = 2 * FLOW_CHANNELS
-
-
-def pooled_flow(flow):
-    """`match_flow` channels `[M, h, w, 5]` -> their means over positions `[M, 10]`: plain,
-    then weighted by each position's peak probability (a position whose match is sure,
-    not spread over a blank wall or off the map, counts more).
-
-    A linear read of these means from a pretrained encoder beat the trained head on the
-    HoloLens validation frames' `Rz` and pan (`benchmarks/flow_probe.py`)."""
-    peak = flow[..., 2:3]
-    return jnp.concatenate([flow.mean((1, 2)), (flow * peak).sum((1, 2)) / peak.sum((1, 2))],
-                           -1)
-
-
-class MatchFlow(nn.Module):
-    """`match_flow` with its softmax scale learned (`log_scale`, 1 at init: on the
-    features of a trained encoder the peak probability is then ~0.6, against ~0.2 at 0,
-    where the flat tail pulls every expected match toward the map's centre;
-    `benchmarks/flow_probe.py` reads these channels)."""
-
-    @nn.compact
-    def __call__(self, q):
-        return match_flow(q, self.param("log_scale", nn.initializers.ones, ()))
-
-
 class PairHead(nn.Module):
     """PFA (correlation + residual block + average pool) and the dual-branch decoder."""
 
     num_bins: int = 360
     pfa_width: int = 512
-    correlation: str = "dot"
     correlation_layout: str = "positions"
     max_displacement: Sequence[int] | None = None
-    pfa_coordinates: bool = False
-    pfa_flow: bool = False
-    head_flow: bool = False
     match_base: bool = False
     match_focal: float = 0.95
     rotation_hidden: int = 512
@@ -503,20 +412,10 @@ class PairHead(nn.Module):
         if self.match_base:
             base, inliers = match_rotation.fitted_rotations(
                 correlation_volume(f_i, f_j, "cosine"), f_i.shape[2], self.match_focal)
-        q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype),
-                               self.correlation)
-        flow = None
-        if self.pfa_flow or self.head_flow:
-            flow = MatchFlow(name="flow")(q).astype(q.dtype)
+        q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype))
         check_correlation_layout(self.correlation_layout, self.max_displacement)
         if self.correlation_layout == "displacements":
             q = displacement_volume(q, self.max_displacement)
-        if self.pfa_coordinates:
-            m, h, w, _ = q.shape
-            grid = jnp.broadcast_to(jnp.asarray(coordinate_grid(h, w), q.dtype), (m, h, w, 2))
-            q = jnp.concatenate([q, grid], axis=-1)
-        if self.pfa_flow:
-            q = jnp.concatenate([q, flow], axis=-1)
         x = BasicBlock(self.pfa_width, 1, self.layers, self.dtype, name="pfa")(q, train)
         x = jnp.mean(x, axis=(1, 2))  # [M, pfa_width]
         if self.match_base:
@@ -525,11 +424,7 @@ class PairHead(nn.Module):
             x = jnp.concatenate([x, fit], -1)  # [M, pfa_width + 4]
 
         dense = partial(nn.Dense, dtype=self.dtype, kernel_init=_dense_init)
-        r = dense(self.rotation_hidden, name="rotation_fc1")(x)
-        if self.head_flow:
-            pooled = _batch_norm(self.layers, train, self.dtype, "flow_bn")(pooled_flow(flow))
-            r = r + dense(self.rotation_hidden, use_bias=False, name="rotation_flow_fc")(pooled)
-        r = nn.relu(r)
+        r = nn.relu(dense(self.rotation_hidden, name="rotation_fc1")(x))
         logits = dense(3 * self.num_bins, name="rotation_fc2")(r)
         logits = logits.astype(jnp.float32).reshape(-1, 3, self.num_bins)
         angles = geometry.expected_angle(logits, self.circular_decoding,
@@ -568,12 +463,8 @@ class EARNet(nn.Module):
     num_bins: int = 360
     widths: Sequence[int] = (64, 128, 256)
     pfa_width: int = 512
-    correlation: str = "dot"
     correlation_layout: str = "positions"
     max_displacement: Sequence[int] | None = None
-    pfa_coordinates: bool = False
-    pfa_flow: bool = False
-    head_flow: bool = False
     match_base: bool = False
     match_focal: float = 0.95
     pair_fit: str | None = None
@@ -622,12 +513,8 @@ class EARNet(nn.Module):
         self.pair_head = PairHead(
             num_bins=self.num_bins,
             pfa_width=self.pfa_width,
-            correlation=self.correlation,
             correlation_layout=self.correlation_layout,
             max_displacement=self.max_displacement,
-            pfa_coordinates=self.pfa_coordinates,
-            pfa_flow=self.pfa_flow,
-            head_flow=self.head_flow,
             match_base=self.match_base,
             match_focal=self.match_focal,
             rotation_hidden=self.rotation_hidden,
@@ -774,17 +661,13 @@ def build_model(model_config, devices=None):
 def pfa_input_channels(model_config, image_size):
     """The PFA's input channels for `(H, W)` images (what `init_variables` builds and
     `torch.modules.feature_positions` reads back): h w ("positions") or (2 Dy + 1)(2 Dx + 1)
-    ("displacements", `displacement_range`), 2 more with `pfa_coordinates`, `FLOW_CHANNELS`
-    more with `pfa_flow`; h, w = ceil(H/s), ceil(W/s), s = `feature_stride`."""
+    ("displacements", `displacement_range`); h, w = ceil(H/s), ceil(W/s), s = `feature_stride`."""
     stride = model_config.get("feature_stride", 16)
     h, w = (-(-size // stride) for size in image_size)
     if model_config.correlation_layout == "displacements":
         dy, dx = displacement_range(h, w, model_config.get("max_displacement"))
-        channels = (2 * dy + 1) * (2 * dx + 1)
-    else:
-        channels = h * w
-    return (channels + 2 * bool(model_config.pfa_coordinates)
-            + FLOW_CHANNELS * bool(model_config.pfa_flow))
+        return (2 * dy + 1) * (2 * dx + 1)
+    return h * w
 
 
 def init_variables(model, key, num_images, image_size, compiler_options=None):

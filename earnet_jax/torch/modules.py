@@ -183,26 +183,15 @@ class TorchEARNet(nn.Module):
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
                  confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
-                 symmetric_pairs=False, encoder="resnet18", correlation="dot",
-                 correlation_layout="positions", pfa_coordinates=False, pfa_flow=False,
-                 head_flow=False, feature_stride=16, max_displacement=None):
+                 symmetric_pairs=False, encoder="resnet18", correlation_layout="positions",
+                 feature_stride=16, max_displacement=None):
         super().__init__()
         if feature_stride not in model_lib.FEATURE_STRIDES:
             raise ValueError(f"feature_stride must be one of {tuple(model_lib.FEATURE_STRIDES)}, "
                              f"got {feature_stride}")
-        if correlation not in model_lib.CORRELATIONS:
-            raise ValueError(f"correlation must be one of {model_lib.CORRELATIONS}, "
-                             f"got {correlation!r}")
         model_lib.check_correlation_layout(correlation_layout, max_displacement)
-        self.correlation = correlation
         self.correlation_layout = correlation_layout
         self.max_displacement = None if max_displacement is None else tuple(max_displacement)
-        self.pfa_coordinates = pfa_coordinates
-        if pfa_flow or head_flow:  # `model.MatchFlow`
-            self.flow = nn.Module()
-            self.flow.log_scale = nn.Parameter(torch.ones(()))
-        self.pfa_flow = pfa_flow
-        self.head_flow = head_flow
         self.num_bins = num_bins
         self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
@@ -219,10 +208,6 @@ class TorchEARNet(nn.Module):
         _register_normalization(self, encoder)
         self.pfa = BasicBlock(feature_positions, pfa_width)
         self.rotation_fc1 = nn.Linear(pfa_width, rotation_hidden)
-        if head_flow:  # `model.pooled_flow` into the rotation branch
-            self.flow_bn = nn.BatchNorm1d(model_lib.POOLED_FLOW_FEATURES)
-            self.rotation_flow_fc = nn.Linear(model_lib.POOLED_FLOW_FEATURES, rotation_hidden,
-                                              bias=False)
         self.rotation_fc2 = nn.Linear(rotation_hidden, 3 * num_bins)
         sizes = (pfa_width, *confidence_hidden, 1)
         self.confidence = [f"confidence_fc{k}" for k in range(1, len(sizes))]
@@ -253,49 +238,21 @@ class TorchEARNet(nn.Module):
     def _decode_directed(self, f_i, f_j):
         """The head on pairs (i, j) as given (`decode_pairs` without symmetrisation)."""
         m, c, h, w = f_j.shape
-        # `model.correlation_volume`: channels = positions (h2, w2) of the second image.
-        if self.correlation == "cosine":
-            f_i, f_j = (f * torch.rsqrt((f * f).sum(1, keepdim=True)
-                                        + model_lib.COSINE_EPSILON) for f in (f_i, f_j))
-            scale = 1.0
-        else:
-            scale = 1.0 / math.sqrt(c)
-        q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) * scale
-        flow = self._match_flow(q) if self.pfa_flow or self.head_flow else None
+        # `model.correlation_volume` ("dot"): channels = positions (h2, w2) of the second image.
+        q = torch.einsum("mcab,mcxy->mxyab", f_i, f_j).reshape(m, h * w, h, w) / math.sqrt(c)
         if self.correlation_layout == "displacements":  # `model.displacement_volume`
             index = torch.tensor(model_lib.displacement_index(h, w, self.max_displacement),
                                  dtype=torch.long)
             padded = F.pad(q, (0, 0, 0, 0, 0, 1))  # a zero channel at index h * w
             q = padded.gather(1, index.permute(2, 0, 1)[None].expand(m, -1, -1, -1))
-        if self.pfa_coordinates:  # `model.coordinate_grid`
-            grid = torch.tensor(model_lib.coordinate_grid(h, w), dtype=q.dtype)
-            q = torch.cat([q, grid.permute(2, 0, 1)[None].expand(m, -1, -1, -1)], 1)
-        if self.pfa_flow:
-            q = torch.cat([q, flow], 1)
         x = self.pfa(q).mean((2, 3))
-        r = self.rotation_fc1(x)
-        if self.head_flow:
-            peak = flow[:, 2:3]
-            pooled = torch.cat([flow.mean((2, 3)), (flow * peak).sum((2, 3)) / peak.sum((2, 3))], 1)
-            r = r + self.rotation_flow_fc(self.flow_bn(pooled))
-        logits = self.rotation_fc2(F.relu(r)).reshape(m, 3, self.num_bins)
+        logits = self.rotation_fc2(F.relu(self.rotation_fc1(x))).reshape(m, 3, self.num_bins)
         angles = self._decode(logits)
         c = x
         for name in self.confidence[:-1]:
             c = F.relu(getattr(self, name)(c))
         c_logits = getattr(self, self.confidence[-1])(c)[:, 0] * self.logit_scale
         return logits, _euler_to_matrix(angles), torch.sigmoid(c_logits)
-
-    def _match_flow(self, q):
-        """`model.match_flow`: correlation `[M, h * w, h, w]` -> `[M, 5, h, w]`."""
-        h, w = q.shape[2:]
-        grid = torch.tensor(model_lib.isotropic_grid(h, w), dtype=q.dtype).permute(2, 0, 1)
-        centred = q - q.mean(1, keepdim=True)
-        z = centred * torch.rsqrt(centred.square().mean(1, keepdim=True) + model_lib.FLOW_EPSILON)
-        p = torch.softmax(z * self.flow.log_scale.exp(), 1)
-        dy, dx = (torch.einsum("mkab,k->mab", p, g.flatten()) - g for g in grid)
-        y, x = grid
-        return torch.stack([dy, dx, p.amax(1), x * dy - y * dx, x * dx + y * dy], 1)
 
     def _decode(self, logits):
         """Bin logits `[M, 3, B]` -> angles `[M, 3]` (`geometry.expected_angle`)."""
@@ -340,9 +297,7 @@ def build_torch_model(model_config, feature_positions):
         confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
         confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
         decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
-        encoder=cfg.encoder, correlation=cfg.correlation,
-        correlation_layout=cfg.correlation_layout, pfa_coordinates=cfg.pfa_coordinates,
-        pfa_flow=cfg.pfa_flow, head_flow=cfg.head_flow,
+        encoder=cfg.encoder, correlation_layout=cfg.correlation_layout,
         feature_stride=cfg.get("feature_stride", 16),
         max_displacement=cfg.get("max_displacement"))
 
