@@ -9,9 +9,17 @@ cameras with every edge random, on top of 10 %); "repeated" structure (20 % of t
 edges off by the same 180 deg turn about y, on top of 5 %). Every solver gets uniform
 weights: nothing tells it which edges are wrong.
 
+Real graphs ("7scenes", "hololens": `earnet_jax.evaluation.view_graph`): SIFT two-view
+rotations between the frames of the 7-Scenes and HoloLens samples (`--data-root`), each
+frame paired with its next frames and a few far ones, with the real outliers of
+RANSAC and the poses as ground truth; built once per run into a temporary folder (a
+few minutes on two cores), one graph per row.
+
 Solvers (`SOLVERS`): the robust sparse CARA (`sparse_cara(weighting="uniform",
-robust="gm")`: cycle-consistency tree, IRLS-L1, 3 GM steps; "robust10": 10 GM steps;
-"cauchy": 3 Cauchy steps),
+robust="gm")`: cycle-consistency tree, IRLS-L1, the graduated GM steps, alpha 40 ->
+20 -> 10 deg and on until the steps settle; "robust_fixed": 3 GM steps at 5 deg, the
+defaults before the graduated schedule; "robust10": 10 GM steps at 5 deg; "cauchy":
+Cauchy, graduated),
 the sparse CARA from the CAI tree with GM and without a robust loss (the paper's CAO,
 10 steps), the classical Chatterjee-Govindu L1 + IRLS-GM (NumPy/SciPy), pycolmap's
 rotation averaging and gtsam's Shonan averaging when installed (`pip install
@@ -43,6 +51,7 @@ import json
 import os
 import pathlib
 import sys
+import tempfile
 import time
 
 # Read when pycolmap / gtsam load (lazily, below): one OpenMP thread per solver keeps
@@ -66,12 +75,15 @@ SCENARIOS = {
     "repeated": (2.0, 0.05, 0.0, 0.2),
 }
 LARGE_SCENARIOS = ("random10", "random30")  # the default scenarios above 1000 cameras
+# Real view graphs (`view_graph.REAL_GRAPHS`): one graph each, sizes their own.
+REAL_SCENARIOS = ("7scenes", "hololens")
 # The turn of the repeated-structure outliers: the other side of a symmetric building.
 REPEATED_TURN = Rotation.from_rotvec([0.0, np.pi, 0.0]).as_matrix()
 # solver key: table name
 SOLVERS = {
     "robust": "robust sparse CARA (GM)",
-    "robust10": "robust sparse CARA (GM, T=10)",
+    "robust_fixed": "robust sparse CARA (GM, fixed T=3, 5 deg)",
+    "robust10": "robust sparse CARA (GM, fixed T=10, 5 deg)",
     "cauchy": "robust sparse CARA (Cauchy)",
     "tree_gm": "sparse CARA (CAI tree, GM)",
     "plain": "sparse CARA (CAI tree, L2)",
@@ -79,7 +91,7 @@ SOLVERS = {
     "pycolmap": "pycolmap rotation averaging",
     "shonan": "gtsam Shonan",
 }
-JAX_SOLVERS = ("robust", "robust10", "cauchy", "tree_gm", "plain")
+JAX_SOLVERS = ("robust", "robust_fixed", "robust10", "cauchy", "tree_gm", "plain")
 # E/N of a k-NN graph of uniform points is about this fraction of k (mutual neighbours).
 _EDGES_PER_K = 0.58
 
@@ -116,13 +128,45 @@ def make_graph(num_images, edges_per_camera, scenario, seed, graph_seed=0):
     return edge_i, edge_j, gt, rel
 
 
+def real_graph(scenario, cache_dir):
+    """`(edge_i, edge_j, ground truth, measurements)` of a real graph (REAL_SCENARIOS),
+    from the run's cache (`build_real_graphs`)."""
+    from earnet_jax.evaluation import view_graph
+
+    g = view_graph.ViewGraph.load(pathlib.Path(cache_dir) / f"{scenario}.npz")
+    return g.edge_i, g.edge_j, g.ground_truth, g.rotations
+
+
+def build_real_graphs(scenarios, data_root, cache_dir):
+    """Builds the real graphs of `scenarios` into cache_dir (one .npz each); returns those
+    built and prints what each holds (those whose data is missing are skipped)."""
+    from earnet_jax.evaluation import view_graph
+
+    built = []
+    for key in scenarios:
+        folder = pathlib.Path(data_root) / view_graph.REAL_GRAPHS[key][0]
+        if not folder.is_dir():
+            print(f"{folder} not found: real graph {key} skipped")
+            continue
+        start = time.perf_counter()
+        graph = view_graph.benchmark_graph(key, data_root, processes=os.cpu_count() or 1)
+        graph.save(pathlib.Path(cache_dir) / f"{key}.npz")
+        print(f"real graph {key}: built in {time.perf_counter() - start:.0f} s: "
+              + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                          for k, v in graph.stats.items()), flush=True)
+        built.append(key)
+    return built
+
+
 def sparse_solver(key):
     """`solve(edge_i, edge_j, rel, n) -> (rotations or None, info dict)` for a JAX row."""
     import jax.numpy as jnp
 
     from earnet_jax.averaging import sparse as sparse_averaging
 
-    kwargs = dict(robust=dict(robust="gm"), robust10=dict(robust="gm", num_iterations=10),
+    kwargs = dict(robust=dict(robust="gm"),
+                  robust_fixed=dict(robust="gm", robust_schedule="fixed"),
+                  robust10=dict(robust="gm", robust_schedule="fixed", num_iterations=10),
                   cauchy=dict(robust="cauchy"),
                   tree_gm=dict(robust="gm", robust_start=False, num_iterations=10),
                   plain=dict(num_iterations=10))[key]
@@ -228,7 +272,8 @@ def _reset_peak_rss():
 
 def phases(edge_i, edge_j, rel, n):
     """Seconds of each part of the robust sparse CARA's default solve (as `sparse_cara`
-    runs them, warm): triangles and their scores, the tree, the L1 steps, the T steps."""
+    runs them, warm): triangles and their scores, the tree, the L1 steps, the graduated
+    GM steps."""
     import jax
     import jax.numpy as jnp
 
@@ -254,8 +299,9 @@ def phases(edge_i, edge_j, rel, n):
                                                            options, num_images=n))
         times["l1_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        jax.block_until_ready(sparse.sparse_cao(ei, ej, rel32, jnp.asarray(ones), init, options,
-                                                num_images=n, cg_tol=sparse.ROBUST_CG_TOL))
+        jax.block_until_ready(sparse._graduated(ei, ej, rel32, jnp.asarray(ones), init,
+                                                sparse.ROBUST_CG_TOL, options, n,
+                                                sparse.CG_MAXITER)[0])
         times["t_steps_s"] = time.perf_counter() - start
     return times
 
@@ -269,8 +315,13 @@ def worker(args):
         solve = dict(classical=classical_solver, pycolmap=pycolmap_solver(),
                      shonan=shonan_solver())[key]
     errors, fails, times, peaks, infos, cold = [], 0, [], [], [], []
-    for seed in range(args.seeds):
-        edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, seed, args.seed)
+    real = scenario in REAL_SCENARIOS
+    for seed in range(1 if real else args.seeds):
+        if real:
+            edge_i, edge_j, gt, rel = real_graph(scenario, args.real_cache)
+            n = len(gt)
+        else:
+            edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, seed, args.seed)
         rss_before = _status_kb("VmRSS")
         measured = _reset_peak_rss()
         try:
@@ -308,7 +359,7 @@ def worker(args):
     print(json.dumps(dict(
         n=n, edges=len(edge_i), edges_per_camera=len(edge_i) / n, scenario=scenario,
         solver=SOLVERS[key], key=key, mean=float(np.mean(err)), median=float(np.median(err)),
-        acc10=float(np.mean(err < 10)), fails=fails, runs=args.seeds,
+        acc10=float(np.mean(err < 10)), fails=fails, runs=1 if real else args.seeds,
         ms=1e3 * float(np.nanmean(times)), cold_ms=1e3 * cold[0] if cold else None,
         peak_mb=float(np.max(peaks)) if peaks else None,
         info=info)))
@@ -386,6 +437,28 @@ def checks(rows):
     return lines
 
 
+def pycolmap_checks(rows):
+    """The targets against pycolmap: on the real graphs and at N = 1000, E/N 10, 10 and
+    30 %, the robust sparse CARA's median at most pycolmap's, and at least 5x faster."""
+    lines = []
+    for scenario in (*REAL_SCENARIOS, *LARGE_SCENARIOS):
+        pick = {r["key"]: r for r in rows if r["scenario"] == scenario
+                and (scenario in REAL_SCENARIOS
+                     or (r["n"] == 1000 and round(r["edges_per_camera"]) == 10))
+                and r["key"] in ("robust", "pycolmap")}
+        if len(pick) < 2:
+            continue
+        ours, ref = pick["robust"], pick["pycolmap"]
+        speedup = ref["ms"] / ours["ms"]
+        median_ok = ours["median"] <= ref["median"] or np.isnan(ref["median"])
+        lines.append(f"check vs pycolmap N={ours['n']} {scenario}: robust sparse CARA median "
+                     f"{ours['median']:.2f} deg vs {ref['median']:.2f} "
+                     f"({'PASS' if median_ok else 'FAIL'}), {speedup:.1f}x faster "
+                     f"({ours['ms']:.0f} vs {ref['ms']:.0f} ms: "
+                     f"{'PASS' if speedup >= 5 else 'FAIL'})")
+    return lines
+
+
 def default_jobs():
     """The default run: `(n, E/N, scenario, solver)`. N = 1000 at E/N = 10 with every
     scenario (Cauchy on four, the CAI-tree rows, which fail everywhere, on one); N =
@@ -395,6 +468,9 @@ def default_jobs():
             for sc in SCENARIOS]
     jobs += [(1000, 10.0, sc, "cauchy") for sc in ("random10", "random30", "random50", "noise5")]
     jobs += [(1000, 10.0, "random10", key) for key in ("tree_gm", "plain")]
+    jobs += [(1000, 10.0, sc, "robust_fixed") for sc in LARGE_SCENARIOS]
+    jobs += [(0, 0.0, sc, key) for sc in REAL_SCENARIOS
+             for key in ("robust", "robust_fixed", "classical", "pycolmap")]
     jobs += [(1000, 4.0, sc, key) for key in ("robust", "classical", "pycolmap")
              for sc in LARGE_SCENARIOS]
     jobs += [(10000, 10.0, sc, key) for key in ("robust", "pycolmap") for sc in LARGE_SCENARIOS]
@@ -407,7 +483,7 @@ def main():
                         help="with --edges-per-camera, --scenarios and --solvers: every "
                              "combination (default: `default_jobs`)")
     parser.add_argument("--edges-per-camera", type=float, nargs="*", default=[10.0])
-    parser.add_argument("--scenarios", nargs="*", choices=tuple(SCENARIOS),
+    parser.add_argument("--scenarios", nargs="*", choices=(*SCENARIOS, *REAL_SCENARIOS),
                         default=list(LARGE_SCENARIOS))
     parser.add_argument("--solvers", nargs="*", choices=tuple(SOLVERS), default=["robust"])
     parser.add_argument("--classical-max-n", type=int, default=1000)
@@ -420,8 +496,10 @@ def main():
                         help="image sets of N = 7 for the dense cara (0: skip)")
     parser.add_argument("--json", default="benchmarks/averaging.json")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--data-root", default=str(common.ROOT.parent / "shared" / "data"),
+                        help="folder of the 7scenes-sample and hololens-sample frames")
     for name, kind in (("worker", str), ("worker-n", int), ("worker-epc", float),
-                       ("worker-scenario", str)):
+                       ("worker-scenario", str), ("real-cache", str)):
         parser.add_argument(f"--{name}", type=kind, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -436,18 +514,27 @@ def main():
     jobs = default_jobs() if args.sizes is None else [
         (n, epc, sc, key) for n in args.sizes for epc in args.edges_per_camera
         for key in args.solvers for sc in args.scenarios]
+    # A real graph's row does not depend on the size or E/N asked for: once each.
+    jobs = list(dict.fromkeys((0, 0.0, sc, key) if sc in REAL_SCENARIOS else (n, epc, sc, key)
+                              for n, epc, sc, key in jobs))
+    cache = tempfile.TemporaryDirectory(prefix="earnet_view_graphs_")
+    real = build_real_graphs(sorted({sc for _, _, sc, _ in jobs if sc in REAL_SCENARIOS},
+                                    key=REAL_SCENARIOS.index), args.data_root, cache.name)
     print("| N | E/N | scenario | solver | mean | median | acc10 | fail | ms | cold ms | peak MB |"
           "\n|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for n, epc, scenario, key in jobs:
         # Shonan takes tens of seconds per graph at N = 1000 (and fails with outliers):
         # one graph at 10 %.
+        if scenario in REAL_SCENARIOS and scenario not in real:
+            continue
         if (key in missing or (key == "classical" and n > args.classical_max_n)
                 or (key == "shonan" and (n > args.shonan_max_n or scenario != "random10"))):
             continue
         argv = [f"--worker-n={n}", f"--worker-epc={epc}", f"--worker-scenario={scenario}",
                 f"--seeds={1 if key == 'shonan' else args.seeds}", f"--repeats={args.repeats}",
-                f"--seed={args.seed}", *(["--phases"] if args.phases else [])]
+                f"--seed={args.seed}", f"--real-cache={cache.name}",
+                *(["--phases"] if args.phases else [])]
         row = common.run_worker(__file__, key, argv)
         rows.append(row)
         print(format_row(row), flush=True)
@@ -455,7 +542,8 @@ def main():
         for row in dense_rows(args):
             rows.append(row)
             print(format_row(row), flush=True)
-    for line in checks(rows):
+    cache.cleanup()
+    for line in checks(rows) + pycolmap_checks(rows):
         print(line)
     for row in rows:
         if row["info"]:

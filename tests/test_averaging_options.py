@@ -154,8 +154,10 @@ def test_every_robust_loss_means_the_same_to_dense_and_sparse():
                                                ("cauchy", "confidence", False, 1e-6),
                                                ("l1/2", "confidence", False, 1e-6),
                                                ("gm", "uniform", True, 1e-5)):
+            # The dense solver runs the fixed T steps only; so does the sparse one here.
             options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust,
-                                  robust_start=start, l1_iterations=200, l1_tol_deg=1e-7)
+                                  robust_start=start, l1_iterations=200, l1_tol_deg=1e-7,
+                                  robust_schedule="fixed")
             dense = averaging.cara(rel, conf, options)
             sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, options, cg_tol=1e-12)
             assert bool(dense.ok) and bool(sparse.ok)

@@ -142,12 +142,13 @@ def _gm_objective(rotvecs, fixed, rel, i, j, alpha):
 
 def test_robust_solve_is_the_geman_mcclure_minimum_scipy_finds(x64):
     """(a) The same robust objective minimised by scipy (L-BFGS on jax.grad) from the
-    ground truth reaches the robust sparse CARA's solution from its tree start."""
+    ground truth reaches the robust sparse CARA's solution from its tree start (the
+    fixed schedule's T steps at alpha = 5 deg)."""
     n = 30
     i, j, gt, rel, _ = _graph(3, n, 6, 2.0, 0.2)
     res = sparse_averaging.sparse_cara(i, j, jnp.asarray(rel), np.ones(len(i)), n,
                                        weighting="uniform", robust="gm", num_iterations=150,
-                                       cg_tol=1e-12)
+                                       robust_schedule="fixed", cg_tol=1e-12)
     assert bool(res.ok)
     objective = jax.jit(jax.value_and_grad(
         lambda x: _gm_objective(x, gt, rel, i, j, np.radians(5.0))))
@@ -172,7 +173,10 @@ def test_robust_sparse_cara_matches_classical_l1_irls(outlier_frac, max_gap_deg)
     n, noise = 200, 2.0
     i, j, gt, rel, _ = _graph(4, n, 10, noise, outlier_frac)
     ours = _robust(i, j, rel, n)
-    classical = sparse_averaging.classical_robust_averaging_edges(i, j, rel, np.ones(len(i)), n)
+    # The same objective: GM at the graduated schedule's final alpha (10 deg).
+    alpha = sparse_averaging.resolve(robust="gm").graduated_alpha_end_deg()
+    classical = sparse_averaging.classical_robust_averaging_edges(i, j, rel, np.ones(len(i)), n,
+                                                                  robust_alpha_deg=alpha)
     assert bool(ours.ok) and classical.ok
     err, ref = _errors_deg(ours.rotations, gt), _errors_deg(classical.rotations, gt)
     assert np.median(err) <= 1.02 * np.median(ref)
@@ -288,3 +292,29 @@ def test_dense_robust_start_gradients(x64):
         d = jnp.asarray(rng.normal(size=v.shape))
         numeric = (f(v + 1e-6 * d) - f(v - 1e-6 * d)) / 2e-6
         np.testing.assert_allclose(jnp.sum(grad * d), numeric, rtol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_graduated_default_beats_the_fixed_steps_at_5_deg_noise(seed):
+    """The default robust schedule on edge lists ("graduated": GM alpha 40 -> 20 -> 10 deg,
+    then steps until they settle) against the known truth of a graph with 5 deg noise per
+    axis and 20 % random outliers: median camera error under 2.9 deg, where the fixed
+    3 GM steps at 5 deg (the old defaults) end above 3.1 (measured 2.56-2.73 vs
+    3.20-3.24 over three seeds). The dense solver keeps the fixed steps."""
+    n = 400
+    i, j, gt, rel, _ = _graph(seed, n, 16, 5.0, 0.2)
+    options = sparse_averaging.resolve(robust="gm", weighting="uniform")
+    assert options.resolved_schedule(True) == "graduated"
+    assert options.resolved_schedule(False) == "fixed"
+    assert sparse_averaging.resolve().resolved_schedule(True) == "fixed"  # no robust loss
+    result, info = _robust(i, j, rel, n, return_info=True)
+    assert bool(result.ok)
+    assert np.median(_errors_deg(result.rotations, gt)) < 2.9
+    old = _robust(i, j, rel, n, robust_schedule="fixed")
+    assert np.median(_errors_deg(old.rotations, gt)) > 3.1
+    # The steps settled before the cap: one more solve from there barely moves.
+    again = sparse_averaging.sparse_cao(
+        jnp.asarray(i), jnp.asarray(j), jnp.asarray(rel, jnp.float32), jnp.ones(len(i)),
+        result.rotations, options, num_images=n, num_iterations=1,
+        robust_alpha_deg=options.graduated_alpha_end_deg())
+    assert np.median(_errors_deg(again, np.asarray(result.rotations, np.float64))) < 0.05

@@ -18,6 +18,13 @@ WEIGHTINGS = ("confidence", "uniform")
 ROBUST_LOSSES = (None, "l2", "cauchy", "gm", "l1/2")
 # The redescending losses: with them the edge-list solver starts robustly by default.
 REDESCENDING_LOSSES = ("cauchy", "gm")
+# The robust steps of the edge-list solver (`CaraOptions.robust_schedule`).
+ROBUST_SCHEDULES = (None, "fixed", "graduated")
+# The "graduated" schedule ends at this multiple of robust_alpha_deg unless
+# robust_alpha_end_deg is set: after the robust start the residual filter of a wide
+# GM does the outlier rejection, and inliers keep near-quadratic weights (the choice
+# is measured in docs/averaging.md).
+GRADUATED_ALPHA_FACTOR = 2.0
 # l1/2 weights r^-1.5 are capped at r = 1e-4 rad, so that exact edges stay finite.
 _L_HALF_MIN_SQ = 1e-8
 
@@ -43,6 +50,18 @@ class CaraOptions:
     l1_iterations: most IRLS-L1 steps of the robust start.
     l1_tol_deg: the robust start stops once the mean update norm of an L1 step
         is below this, degrees.
+    robust_schedule: the robust steps of the edge-list solver (`sparse_cara`; the
+        dense `cara` always runs "fixed"): "fixed", the T steps at alpha;
+        "graduated", steps with alpha shrinking from `robust_alpha_start_deg` by
+        `robust_decay` per step to `graduated_alpha_end_deg()` (robust_alpha_end_deg,
+        or twice robust_alpha_deg), then steps until the mean
+        update is below `robust_tol_deg`, at most `robust_max_iterations` in all;
+        then, with `outlier_threshold_deg`, the edges whose residual exceeds it are
+        dropped and the same steps run again at alpha (COLMAP's filter).
+        None: "graduated" where `sparse_cara` runs the robust start with a
+        redescending loss, "fixed" otherwise (`resolved_schedule`).
+    outlier_threshold_deg: the residual filter of the "graduated" schedule, degrees
+        (None, the default: no filter; COLMAP uses 10).
     """
 
     num_iterations: int = 3
@@ -53,6 +72,13 @@ class CaraOptions:
     robust_start: bool | None = None
     l1_iterations: int = 50
     l1_tol_deg: float = 0.05
+    robust_schedule: str | None = None
+    robust_alpha_start_deg: float = 40.0
+    robust_decay: float = 0.5
+    robust_max_iterations: int = 20
+    robust_tol_deg: float = 0.01
+    robust_alpha_end_deg: float | None = None
+    outlier_threshold_deg: float | None = None
 
     def __post_init__(self):
         if self.weighting not in WEIGHTINGS:
@@ -61,16 +87,27 @@ class CaraOptions:
         if self.robust_start not in (None, True, False):
             raise ValueError(f"robust_start must be None, True or False, got "
                              f"{self.robust_start!r}")
-        for name in ("num_iterations", "l1_iterations"):
+        if self.robust_schedule not in ROBUST_SCHEDULES:
+            raise ValueError(f"robust_schedule must be one of {ROBUST_SCHEDULES}, got "
+                             f"{self.robust_schedule!r}")
+        for name in ("num_iterations", "l1_iterations", "robust_max_iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {value!r}")
-        for name in ("robust_alpha_deg", "l1_tol_deg", "ridge"):
+        for name in ("robust_alpha_deg", "l1_tol_deg", "ridge", "robust_alpha_start_deg",
+                     "robust_tol_deg"):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.robust_alpha_deg == 0:
             raise ValueError("robust_alpha_deg must be > 0")
+        if not (isinstance(self.robust_decay, numbers.Real) and 0 < self.robust_decay <= 1):
+            raise ValueError(f"robust_decay must be in (0, 1], got {self.robust_decay!r}")
+        for name in ("robust_alpha_end_deg", "outlier_threshold_deg"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, numbers.Real)
+                                          and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be None or a finite number > 0, got {value!r}")
 
     def uses_robust_start(self, edge_list):
         """Whether a solver runs the robust start: `robust_start`, or where it is None,
@@ -78,6 +115,24 @@ class CaraOptions:
         if self.robust_start is not None:
             return self.robust_start
         return edge_list and self.robust in REDESCENDING_LOSSES
+
+    def graduated_alpha_end_deg(self):
+        """The final alpha of the "graduated" schedule, degrees: `robust_alpha_end_deg`,
+        or where None, GRADUATED_ALPHA_FACTOR x `robust_alpha_deg` (10 deg by default)."""
+        if self.robust_alpha_end_deg is not None:
+            return self.robust_alpha_end_deg
+        return GRADUATED_ALPHA_FACTOR * self.robust_alpha_deg
+
+    def resolved_schedule(self, edge_list):
+        """The robust steps a solver runs: "fixed" or "graduated" (`robust_schedule`;
+        where None, "graduated" for `sparse_cara` (`edge_list`) with the robust start
+        and a redescending loss). The dense solver passes edge_list False."""
+        if not edge_list:
+            return "fixed"
+        if self.robust_schedule is not None:
+            return self.robust_schedule if self.robust in REDESCENDING_LOSSES else "fixed"
+        robust_start = self.uses_robust_start(edge_list)
+        return "graduated" if robust_start and self.robust in REDESCENDING_LOSSES else "fixed"
 
     @classmethod
     def from_model_config(cls, model_config, **overrides):
@@ -126,7 +181,7 @@ def robust_weights(residual_sq, robust, alpha_deg):
     """
     check_robust(robust)
     xp = jnp if isinstance(residual_sq, jax.Array) else np
-    a_sq = math.radians(alpha_deg) ** 2
+    a_sq = (alpha_deg * (math.pi / 180)) ** 2  # also for traced alphas
     if robust == "cauchy":
         return 1.0 / (1.0 + residual_sq / a_sq)
     if robust == "gm":

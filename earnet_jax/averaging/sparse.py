@@ -196,6 +196,53 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
     return rotations, steps, cg_total
 
 
+@functools.partial(jax.jit, static_argnames=("robust_loss", "max_steps", "num_images",
+                                             "cg_maxiter", "ridge"))
+def robust_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, alpha_start_deg,
+                 alpha_end_deg, decay, tol_deg, cg_tol, *, robust_loss, max_steps, num_images,
+                 ridge, cg_maxiter=CG_MAXITER):
+    """Graduated robust steps on an edge list (jitted; the schedule of `sparse_cara`).
+
+    IRLS steps with the weights of `robust_loss` at scale alpha, alpha starting at
+    alpha_start_deg and multiplied by `decay` each step down to alpha_end_deg; once
+    there, steps until one's mean update norm is below tol_deg; at most max_steps
+    (the alphas are traced: one compile for all of them). Each solve to relative
+    residual cg_tol. Returns `(rotations [N, 3, 3], steps, CG iterations in all)`.
+    """
+    tol = tol_deg * (math.pi / 180)
+    alpha_end = jnp.asarray(alpha_end_deg, weights.dtype)
+
+    def not_done(state):
+        _, steps, mean_update, alpha, _ = state
+        return (steps < max_steps) & ((alpha > alpha_end) | (mean_update >= tol))
+
+    def step(state):
+        rotations, steps, _, alpha, cg_total = state
+        alpha = jnp.maximum(alpha, alpha_end)
+
+        def reweight(residual_sq):
+            return robust_weights(residual_sq, robust_loss, alpha)
+
+        rotations, mean_update, cg_iterations = _lie_step(
+            rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
+            cg_maxiter, reweight)
+        return (rotations, steps + 1, mean_update, jnp.maximum(alpha * decay, alpha_end),
+                cg_total + cg_iterations)
+
+    zero = jnp.zeros((), jnp.int32)
+    state = (init_rotations, zero, jnp.asarray(jnp.inf, weights.dtype),
+             jnp.maximum(jnp.asarray(alpha_start_deg, weights.dtype), alpha_end), zero)
+    rotations, steps, _, _, cg_total = jax.lax.while_loop(not_done, step, state)
+    return rotations, steps, cg_total
+
+
+@jax.jit
+def residual_norms_deg(rotations, rel_rotations, edge_i, edge_j):
+    """Angles `[E]` of the residuals `log(R_j^T R_e R_i)`, degrees."""
+    db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
+    return jnp.sqrt(jnp.sum(db * db, -1)) * (180 / math.pi)
+
+
 def _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images):
     """`(edge_i, edge_j)` as int32 numpy, or ValueError naming what is wrong: shapes
     `[E]`, `[E, 3, 3]`, `[E]`, indices in [0, num_images), no self-loops, each pair of
@@ -232,8 +279,12 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
         (by default: robust "cauchy" or "gm") the start is robust: the spanning
         tree over the weights times the edges' cycle consistency
         (`robust.cycle_consistency`), then `l1_stage`; otherwise the paper's CAI
-        tree. The T steps (`sparse_cao`) follow; weights (confidences, or ones
-        with weighting="uniform") multiply the robust and L1 weights.
+        tree. The robust steps follow (`CaraOptions.resolved_schedule`): by default
+        after the robust start the "graduated" GM / Cauchy steps (`robust_stage`:
+        alpha 40 -> 20 -> 10 deg, then until they settle, at most 20; with
+        `outlier_threshold_deg`, COLMAP's residual filter and the steps again),
+        otherwise the T steps (`sparse_cao`); weights (confidences, or ones with
+        weighting="uniform") multiply the robust and L1 weights.
     cg_tol: relative residual of each of the T steps' CG solves; None: CG_TOL
         after the CAI tree, ROBUST_CG_TOL after the robust start (near a fixed
         point already; `benchmarks/averaging.py` measures both). cg_maxiter: the
@@ -273,13 +324,38 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
                                           num_images=num_images, cg_maxiter=cg_maxiter)
     if cg_tol is None:
         cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
-    rot, cao_cg = _sparse_cao(edge_i, edge_j, rel, weights, start, cg_tol, options,
-                              num_images=num_images, cg_maxiter=cg_maxiter)
+    if options.resolved_schedule(True) == "graduated":
+        rot, cao_cg, _ = _graduated(edge_i, edge_j, rel, weights, start, cg_tol, options,
+                                          num_images, cg_maxiter)
+    else:
+        rot, cao_cg = _sparse_cao(edge_i, edge_j, rel, weights, start, cg_tol, options,
+                                  num_images=num_images, cg_maxiter=cg_maxiter)
     rot, finite = finite_or_identity(rot)
     result = AveragingResult(rot, finite & tree.connected)
     if not return_info:
         return result
     return result, SolveInfo(num_triangles, int(l1_steps), int(l1_cg), int(cao_cg))
+
+
+def _graduated(edge_i, edge_j, rel, weights, start, cg_tol, options, num_images, cg_maxiter):
+    """The "graduated" schedule of `CaraOptions.robust_schedule`: `(rotations, CG
+    iterations in all, edges dropped by the residual filter)`."""
+    kwargs = dict(robust_loss=options.robust, max_steps=options.robust_max_iterations,
+                  num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter)
+    alpha = options.graduated_alpha_end_deg()
+    rot, _, cg_total = robust_stage(edge_i, edge_j, rel, weights, start,
+                                    options.robust_alpha_start_deg, alpha, options.robust_decay,
+                                    options.robust_tol_deg, cg_tol, **kwargs)
+    dropped = 0
+    if options.outlier_threshold_deg is not None:
+        keep = residual_norms_deg(rot, rel, edge_i, edge_j) <= options.outlier_threshold_deg
+        dropped = int(keep.size - jnp.sum(keep))
+        if dropped:
+            rot, _, cg = robust_stage(edge_i, edge_j, rel, weights * keep, rot, alpha, alpha,
+                                      options.robust_decay, options.robust_tol_deg, cg_tol,
+                                      **kwargs)
+            cg_total = cg_total + cg
+    return rot, cg_total, dropped
 
 
 def _np_residuals(rotations, rel, edge_i, edge_j):

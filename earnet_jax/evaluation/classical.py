@@ -128,13 +128,14 @@ def normalize_points(points, k):
 
 
 def relative_rotation(points_i, points_j, k_i, k_j, *, threshold_px=1.0, confidence=0.999,
-                      min_inliers=15):
+                      min_inliers=15, max_iters=1000):
     """5-point RANSAC rotation of one pair from matched pixels `[M, 2]` x 2 and K `[3, 3]` x 2.
 
     Returns `(R_ij [3, 3], inliers)`; `(identity, 0)` when the pair fails
     (fewer than 5 matches, no model or a degenerate sample, or fewer than
     `min_inliers` inliers).
-    The RANSAC threshold is `threshold_px` divided by the mean focal length.
+    The RANSAC threshold is `threshold_px` divided by the mean focal length; RANSAC
+    stops after `max_iters` samples at most (OpenCV's default 1000).
     """
     eye = np.eye(3)
     if len(points_i) < 5:
@@ -144,7 +145,7 @@ def relative_rotation(points_i, points_j, k_i, k_j, *, threshold_px=1.0, confide
     focal = np.mean([k_i[0, 0], k_i[1, 1], k_j[0, 0], k_j[1, 1]])
     try:
         e, mask = cv2.findEssentialMat(x_i, x_j, eye, cv2.RANSAC, confidence,
-                                       threshold_px / focal)
+                                       threshold_px / focal, maxIters=max_iters)
     except cv2.error:
         # Degenerate samples (e.g. near-duplicate matches) make the 5-point
         # polynomial solver assert; the pair then has no model.
