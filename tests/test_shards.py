@@ -212,3 +212,25 @@ def test_two_distributed_processes_prepare_like_one(scans_root, sharded, tmp_pat
 
 if __name__ == "__main__":
     globals()[sys.argv[1]](*sys.argv[2:])
+
+
+def test_training_takes_shards_made_by_the_command_and_refuses_other_settings(
+        tiny_dataset_root, tmp_path):
+    """`data.shards_dir`: shards the standalone command made with the config's settings are
+    read as they are (not prepared again); a manifest of other settings is refused."""
+    config = runpy.run_path(str(TINY))["get_config"]()
+    config.data.update(root=str(tiny_dataset_root), shards=True,
+                       shards_dir=str(tmp_path / "shards"))
+    data = config.data
+    made = dict(dataset="synthetic", root=tiny_dataset_root, split="train",
+                image_size=data.image_size, set_size=data.set_size,
+                sets_per_scan=data.train_sets_per_scan)  # what the CLI's flags give
+    result = shards.prepare_shards(tmp_path / "shards" / "synthetic", shards.settings(**made))
+    manifest = result["manifest"]
+    stamp = manifest.stat().st_mtime_ns
+    sources.prepare_data(config, tmp_path / "w")
+    assert sources.prepared_index(config, tmp_path / "w", "train") == manifest
+    assert manifest.stat().st_mtime_ns == stamp
+    config.data.train_sets_per_scan += 1
+    with pytest.raises(ValueError, match="differing: sets_per_scan"):
+        sources.prepare_data(config, tmp_path / "w2")
