@@ -107,8 +107,8 @@ def _atomic_write(path, write):
 
 
 def _prepare_scan(job):
-    """Indexes and prepares one scan into its shard; returns `(name, status, detail)`:
-    status "done" (detail: sets, images, skipped frames) or "skipped" (detail: reason)."""
+    """Indexes and prepares one scan into its shard; returns `(name, status, reason)`:
+    status "done" (reason None) or "skipped" (why, also in its `.skipped.json`)."""
     out_dir, name, config = job
     npz_file, npy_file, skipped_file = _scan_files(out_dir, name)
     start = time.perf_counter()
