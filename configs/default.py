@@ -68,7 +68,6 @@ def get_config():
             confidence_hidden=(512, 256),
             confidence_init="zero",  # or "scaled" (logits / confidence_scale, the paper's)
             confidence_scale=1000.0,
-            circular_decoding=False,
             decoding_window=0,  # bins each side of the peak decoded; 0: all (paper)
             symmetric_pairs=False,  # inference: decode (i, j) and (j, i), average
             num_iterations=3,  # CAO iterations T

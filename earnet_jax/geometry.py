@@ -149,13 +149,12 @@ def angle_to_bin(angle, num_bins=360):
     return jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
 
 
-def expected_angle(logits, circular=False, window=0):
+def expected_angle(logits, window=0):
     """Decodes bin logits `[..., B]` to angles `[...]` (paper Eq. 2).
 
-    `window=0`, `circular=False` is the paper's expectation over all bin centres;
-    `circular=True` takes atan2 of the expected sine and cosine, which has no
-    wrap-around bias. Both pull an angle toward 0 by the probability mass spread over
-    far bins (a flat tail of mass `t` shrinks the angle by a factor `1 - t`).
+    `window=0` is the paper's expectation over all bin centres. It pulls an angle toward
+    0 by the probability mass spread over far bins (a flat tail of mass `t` shrinks the
+    angle by a factor `1 - t`).
     `window=w > 0` takes the expectation over the `2w + 1` bins around the most
     likely one only (softmax renormalised there, offsets measured from it, so the
     window may wrap around +-pi), which that tail cannot bias; the result is wrapped
@@ -172,8 +171,6 @@ def expected_angle(logits, circular=False, window=0):
         return wrap_angle(peak_angle + width * (probs @ offsets.astype(probs.dtype)))
     probs = jax.nn.softmax(logits, -1)
     centers = bin_centers(logits.shape[-1]).astype(probs.dtype)
-    if circular:
-        return jnp.arctan2(probs @ jnp.sin(centers), probs @ jnp.cos(centers))
     return probs @ centers
 
 

@@ -82,12 +82,12 @@ def test_bins_centred_on_zero_and_decoding():
     expected = np.floor((np.mod(np.asarray(angles) + math.pi, 2 * math.pi)) / (2 * math.pi) * 360)
     np.testing.assert_array_equal(bins, np.clip(expected, 0, 359))
     # Sharp logits decode to the bin centre; a symmetric spread around -pi decodes
-    # to ~0 with the plain expectation and to ~pi with the circular one.
+    # to ~0 with the plain expectation (the wrap-around the windowed decoding avoids).
     logits = 50.0 * jax.nn.one_hot(bins[:4], 360)
     np.testing.assert_allclose(geometry.expected_angle(logits), centers[bins[:4]], atol=1e-4)
     wrap = jnp.zeros(360).at[0].set(20.0).at[359].set(20.0)
     assert abs(float(geometry.expected_angle(wrap))) < 1e-3
-    assert abs(abs(float(geometry.expected_angle(wrap, circular=True))) - math.pi) < 1e-3
+    assert abs(abs(float(geometry.expected_angle(wrap, window=2))) - math.pi) < 1e-3
 
 
 @pytest.mark.parametrize("peak", [100, 359])  # 359: the window wraps around +-pi

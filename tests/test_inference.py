@@ -101,17 +101,17 @@ def test_predictor_rejects_bad_inputs(tiny):
 def test_load_predictor_roundtrip(tiny, tmp_path):
     cfg, variables, images = tiny
     cfg = cfg.copy_and_resolve_references()
-    cfg.circular_decoding = True  # non-default settings must survive the JSON
-    cfg.decoding_window = 2
+    cfg.decoding_window = 2  # non-default settings must survive the JSON
+    cfg.confidence_scale = 500.0
     run_dir.save_model(tmp_path / "model", variables, cfg)
     loaded_cfg, loaded = run_dir.load_model(tmp_path / "model")
-    assert loaded_cfg.circular_decoding and loaded_cfg.widths == (8, 16, 32)
+    assert loaded_cfg.confidence_scale == 500.0 and loaded_cfg.widths == (8, 16, 32)
     assert loaded_cfg.decoding_window == 2
-    # The model decodes its own logits with the window (which overrides circular).
+    # The model decodes its own logits with the window.
     out = model_lib.build_model(loaded_cfg).apply(loaded, images, train=False)
     windowed = geometry.euler_to_matrix(geometry.expected_angle(out.euler_logits, window=2))
     np.testing.assert_allclose(out.relative_rotations, windowed, atol=1e-5)
-    full = geometry.euler_to_matrix(geometry.expected_angle(out.euler_logits, circular=True))
+    full = geometry.euler_to_matrix(geometry.expected_angle(out.euler_logits))
     assert np.abs(np.asarray(out.relative_rotations) - np.asarray(full)).max() > 1e-3
     jax.tree.map(np.testing.assert_array_equal, loaded, variables)
     expected = earnet_jax.make_predict_fn(variables, cfg)(images)

@@ -148,19 +148,19 @@ def test_torch_module_refuses_match_base():
         torch_model.build_torch_model(cfg, 16)
 
 
-@pytest.mark.parametrize("circular, window", [(False, 0), (True, 0), (False, 3)])
-def test_torch_decoding_matches_jax(circular, window):
+@pytest.mark.parametrize("window", [0, 3])
+def test_torch_decoding_matches_jax(window):
     """Bin logits -> angles: the torch module's decoding against `geometry.expected_angle`,
     with peaks near +-pi so that the window wraps."""
     logits = np.random.default_rng(2).normal(size=(40, 3, 60)).astype(np.float32)
     logits[:20, :, 58] += 4.0
     module = torch_model.TorchEARNet(4, num_bins=60, widths=WIDTHS, pfa_width=8,
                                      rotation_hidden=8, confidence_hidden=(8,),
-                                     circular_decoding=circular, decoding_window=window)
+                                     decoding_window=window)
     with torch.no_grad():
         angles = module._decode(torch.from_numpy(logits)).numpy()
-    np.testing.assert_allclose(angles, geometry.expected_angle(jnp.asarray(logits), circular,
-                                                               window), atol=1e-5)
+    np.testing.assert_allclose(angles, geometry.expected_angle(jnp.asarray(logits), window),
+                               atol=1e-5)
 
 
 def test_torch_module_reproduces_jax_outputs_at_paper_widths(monkeypatch):

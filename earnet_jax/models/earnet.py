@@ -58,12 +58,13 @@ INPUT_KEYS = ("image_size", "keep_aspect_ratio")
 # Keys that change no parameter: a run resumes, or an export is evaluated, with others.
 RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions",
                 "pair_fit_confidence", "pair_fit_robust")
-# Model keys retired (no shipped config turned them on, and they lost on validation:
-# docs/experiments.md, "Retired options") -> the value that meant "off". A recorded
+# Model keys retired (no shipped config turned them on, and they lost on validation or,
+# circular_decoding, were never validated: docs/experiments.md, "Retired options") -> the
+# value that meant "off". A recorded
 # config that holds one at that value describes today's model, and `drop_retired_keys`
 # drops it; one that holds it turned on describes a model this code no longer builds.
 RETIRED_KEYS = {"correlation": "dot", "pfa_coordinates": False, "pfa_flow": False,
-                "head_flow": False}
+                "head_flow": False, "circular_decoding": False}
 PAIR_FITS = ("epipolar",)
 PAIR_FIT_CONFIDENCES = ("head", "inliers")
 # "inliers": the confidence of a pair the fit could not read (too few matches), so that
@@ -150,7 +151,6 @@ def default_model_config():
             # (the paper's way).
             confidence_init="zero",
             confidence_scale=1000.0,
-            circular_decoding=False,
             # Bins each side of the most likely one that the decoded angle averages
             # over (`geometry.expected_angle`); 0: all bins, the paper's Eq. 2.
             decoding_window=0,
@@ -398,7 +398,6 @@ class PairHead(nn.Module):
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
     confidence_scale: float = 1000.0
-    circular_decoding: bool = False
     decoding_window: int = 0
     layers: str = "flax"
     dtype: Any = jnp.float32
@@ -427,8 +426,7 @@ class PairHead(nn.Module):
         r = nn.relu(dense(self.rotation_hidden, name="rotation_fc1")(x))
         logits = dense(3 * self.num_bins, name="rotation_fc2")(r)
         logits = logits.astype(jnp.float32).reshape(-1, 3, self.num_bins)
-        angles = geometry.expected_angle(logits, self.circular_decoding,
-                                        self.decoding_window)  # [M, 3]
+        angles = geometry.expected_angle(logits, self.decoding_window)  # [M, 3]
         rel = geometry.euler_to_matrix(angles)
         if self.match_base:
             rel = rel @ base
@@ -476,7 +474,6 @@ class EARNet(nn.Module):
     confidence_hidden: Sequence[int] = (512, 256)
     confidence_init: str = "zero"
     confidence_scale: float = 1000.0
-    circular_decoding: bool = False
     decoding_window: int = 0
     symmetric_pairs: bool = False
     num_iterations: int = 3
@@ -521,7 +518,6 @@ class EARNet(nn.Module):
             confidence_hidden=tuple(self.confidence_hidden),
             confidence_init=self.confidence_init,
             confidence_scale=self.confidence_scale,
-            circular_decoding=self.circular_decoding,
             decoding_window=self.decoding_window,
             layers=self.layers,
             dtype=self.dtype,

@@ -182,7 +182,7 @@ class TorchEARNet(nn.Module):
 
     def __init__(self, feature_positions, num_bins=360, widths=(64, 128, 256), pfa_width=512,
                  rotation_hidden=512, confidence_hidden=(512, 256), confidence_init="zero",
-                 confidence_scale=1000.0, circular_decoding=False, decoding_window=0,
+                 confidence_scale=1000.0, decoding_window=0,
                  symmetric_pairs=False, encoder="resnet18", correlation_layout="positions",
                  feature_stride=16, max_displacement=None):
         super().__init__()
@@ -193,7 +193,6 @@ class TorchEARNet(nn.Module):
         self.correlation_layout = correlation_layout
         self.max_displacement = None if max_displacement is None else tuple(max_displacement)
         self.num_bins = num_bins
-        self.circular_decoding = circular_decoding
         self.decoding_window = decoding_window
         self.symmetric_pairs = symmetric_pairs
         self.logit_scale = 1.0 / confidence_scale if confidence_init == "scaled" else 1.0
@@ -265,9 +264,6 @@ class TorchEARNet(nn.Module):
             angle = self.bin_centers[peak[..., 0]] + shift * (2 * math.pi / self.num_bins)
             return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
         probs = torch.softmax(logits, -1)
-        if self.circular_decoding:
-            return torch.atan2(probs @ torch.sin(self.bin_centers),
-                               probs @ torch.cos(self.bin_centers))
         return probs @ self.bin_centers
 
     def forward(self, images):
@@ -295,8 +291,8 @@ def build_torch_model(model_config, feature_positions):
         feature_positions, num_bins=cfg.num_bins, widths=tuple(cfg.widths),
         pfa_width=cfg.pfa_width, rotation_hidden=cfg.rotation_hidden,
         confidence_hidden=tuple(cfg.confidence_hidden), confidence_init=cfg.confidence_init,
-        confidence_scale=cfg.confidence_scale, circular_decoding=cfg.circular_decoding,
-        decoding_window=cfg.decoding_window, symmetric_pairs=cfg.symmetric_pairs,
+        confidence_scale=cfg.confidence_scale, decoding_window=cfg.decoding_window,
+        symmetric_pairs=cfg.symmetric_pairs,
         encoder=cfg.encoder, correlation_layout=cfg.correlation_layout,
         feature_stride=cfg.get("feature_stride", 16),
         max_displacement=cfg.get("max_displacement"))
