@@ -17,6 +17,7 @@ import numpy as np
 from earnet_jax import run_dir
 from earnet_jax.averaging.options import CaraOptions
 from earnet_jax.averaging.sparse import sparse_cara
+from earnet_jax.data.intrinsics import resized_intrinsics
 from earnet_jax.data.prepare import image_hw
 from earnet_jax.data.resize import resize_images
 from earnet_jax.models import earnet as model_lib
@@ -54,6 +55,30 @@ def to_model_size(images, model_config):
     return resize_images(images, size, keep_aspect_ratio)
 
 
+def to_model_intrinsics(intrinsics, images_hw, model_config):
+    """K `[..., 3, 3]` of `images_hw` images -> K of the same images at the model's size, as
+    `to_model_size` resizes (and crops) them (`data.intrinsics.resized_intrinsics`)."""
+    size, keep_aspect_ratio = model_input_size(model_config)
+    move = resized_intrinsics(np.eye(3), tuple(images_hw), size, keep_aspect_ratio)
+    return jnp.asarray(move, jnp.float32) @ jnp.asarray(intrinsics, jnp.float32)
+
+
+def check_intrinsics(intrinsics, shape, model_config):
+    """Raises ValueError unless `intrinsics` are finite `shape + (3, 3)` pinhole matrices
+    (positive focal lengths, last row (0, 0, 1)) and the model reads them (`pair_fit`)."""
+    if not model_config.get("pair_fit"):
+        raise ValueError("intrinsics are read by model.pair_fit, which this model does not "
+                         "run: predict without them")
+    k = np.asarray(intrinsics, np.float64)
+    if k.shape != (*shape, 3, 3):
+        raise ValueError(f"expected intrinsics of shape {(*shape, 3, 3)} (one K per image, "
+                         f"in pixels of the images given), got {k.shape}")
+    if not np.all(np.isfinite(k)) or np.any(k[..., 0, 0] <= 0) or np.any(k[..., 1, 1] <= 0) \
+            or not np.allclose(k[..., 2, :], [0, 0, 1]):
+        raise ValueError("intrinsics must be finite pinhole matrices [[fx, s, cx], "
+                         "[0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+
+
 def check_images(images, *, min_images=2):
     """Raises ValueError unless `images` is uint8 `[B, N, H, W, 3]` with N >= min_images."""
     shape, dtype = getattr(images, "shape", None), getattr(images, "dtype", None)
@@ -76,9 +101,12 @@ def _jitted_predict(model_config_json):
     net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
 
     @jax.jit
-    def predict(variables, images_uint8):
+    def predict(variables, images_uint8, intrinsics=None):
         n = images_uint8.shape[1]
-        out = net.apply(variables, to_model_size(images_uint8, model_config), train=False)
+        if intrinsics is not None:
+            intrinsics = to_model_intrinsics(intrinsics, images_uint8.shape[2:4], model_config)
+        out = net.apply(variables, to_model_size(images_uint8, model_config), train=False,
+                        intrinsics=intrinsics)
         rel = pairs_to_dense(out.relative_rotations, n, feature_ndim=2, transpose_fn=_transpose)
         rel = rel + jnp.eye(n)[:, :, None, None] * jnp.eye(3)  # diagonal was zero
         conf = pairs_to_dense(out.confidences, n)
@@ -88,20 +116,25 @@ def _jitted_predict(model_config_json):
 
 
 def make_predict_fn(variables, model_config):
-    """`predict(images_uint8 [B, N, H, W, 3]) -> Prediction`, jitted.
+    """`predict(images_uint8 [B, N, H, W, 3], intrinsics=None) -> Prediction`, jitted.
 
     Images may have any size (one size within a call): they are resized
     inside to the model's `image_size`, squashed or scaled and centre-cropped
-    as `keep_aspect_ratio` says (`resize`). Wrong rank, dtype or N < 2 raise
-    ValueError. The variables are passed as a jit argument, not baked in as
-    constants, so compilation stays fast for large models.
+    as `keep_aspect_ratio` says (`resize`). intrinsics: `[B, N, 3, 3]` K in pixels of
+    the images given, moved with the resize and crop; `pair_fit` fits each pair with
+    its images' K (None: a centred camera of `model.match_focal` image widths). Wrong
+    rank, dtype, N < 2 or intrinsics that are not pinhole matrices raise ValueError.
+    The variables are passed as a jit argument, not baked in as constants, so
+    compilation stays fast for large models.
     """
     predict = _jitted_predict(model_config.to_json(sort_keys=True))
     variables = jax.device_put(variables)
 
-    def checked_predict(images_uint8):
+    def checked_predict(images_uint8, intrinsics=None):
         check_images(images_uint8)
-        return predict(variables, images_uint8)
+        if intrinsics is not None:
+            check_intrinsics(intrinsics, images_uint8.shape[:2], model_config)
+        return predict(variables, images_uint8, intrinsics)
 
     return checked_predict
 
@@ -135,28 +168,28 @@ def _jitted_scene_parts(model_config_json):
     forward decodes them (`EARNet.__call__`)."""
     model_config = run_dir.model_config_from(json.loads(model_config_json))
     net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
-    width = model_input_size(model_config)[0][1]
+    size = model_input_size(model_config)[0]
 
     @jax.jit
     def encode(variables, images_uint8):
         return net.apply(variables, to_model_size(images_uint8, model_config),
                          method=model_lib.EARNet.encode_with_fine)
 
-    def decode_pairs(module, f_i, f_j, fine_i, fine_j):
+    def decode_pairs(module, f_i, f_j, fine_i, fine_j, intrinsics):
         _, rel, conf = module.decode_pairs(f_i, f_j)
         if module.pair_fit:
-            rel, conf = module.fit_pairs(f_i, f_j, fine_i, fine_j, rel, conf, width)
+            rel, conf = module.fit_pairs(f_i, f_j, fine_i, fine_j, rel, conf, size, intrinsics)
         return rel, conf
 
     @jax.jit
-    def decode(variables, f_i, f_j, fine_i=None, fine_j=None):
-        return net.apply(variables, f_i, f_j, fine_i, fine_j, method=decode_pairs)
+    def decode(variables, f_i, f_j, fine_i=None, fine_j=None, intrinsics=None):
+        return net.apply(variables, f_i, f_j, fine_i, fine_j, intrinsics, method=decode_pairs)
 
     return encode, decode
 
 
 def predict_scene(variables, model_config, images, edges, *, num_images=None, image_batch=64,
-                  edge_batch=256, feature_file=None, **averaging_kwargs):
+                  edge_batch=256, feature_file=None, intrinsics=None, **averaging_kwargs):
     """Absolute rotations of a large scene from its view graph (paper Sec. 3.5).
 
     images: uint8 `[K, H, W, 3]` array, or a callable `k -> [H, W, 3]` uint8
@@ -172,7 +205,8 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     device memory does not grow with K or E. The averaging is `sparse_cara`
     with the model's own CARA options (`CaraOptions.from_model_config`: T =
     `num_iterations`, as in the dense path); `averaging_kwargs` override them
-    or set `cg_tol` and `cg_maxiter`.
+    or set `cg_tol` and `cg_maxiter`. intrinsics: `[K, 3, 3]` K of the images in their
+    pixels, as for `make_predict_fn` (read by `pair_fit`).
 
     Returns numpy `(rotations [K, 3, 3], relative_rotations [E, 3, 3],
     confidences [E], ok)`.
@@ -187,6 +221,10 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         load, k = (lambda index: images[index]), len(images)
     edges = np.asarray(edges, np.int32).reshape(-1, 2)
     variables = jax.device_put(variables)
+    if intrinsics is not None:
+        check_intrinsics(intrinsics, (k,), model_config)
+        intrinsics = np.asarray(to_model_intrinsics(intrinsics, np.shape(load(0))[:2],
+                                                    model_config))
 
     files = (feature_file, None if feature_file is None else
              pathlib.Path(feature_file).with_name(pathlib.Path(feature_file).stem + "_fine.npy"))
@@ -206,8 +244,10 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     conf = np.empty((len(edges),), np.float32)
     for start in range(0, len(edges), edge_batch):
         chunk = _padded(edges[start:start + edge_batch], edge_batch)
+        pair_k = None if intrinsics is None else (intrinsics[chunk[:, 0]],
+                                                  intrinsics[chunk[:, 1]])
         r, c = decode(variables, *(x[chunk[:, side]] for x in stores if x is not None
-                                   for side in (0, 1)))
+                                   for side in (0, 1)), intrinsics=pair_k)
         stop = min(start + edge_batch, len(edges))
         rel[start:stop] = np.asarray(r)[:stop - start]
         conf[start:stop] = np.asarray(c)[:stop - start]

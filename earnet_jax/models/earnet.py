@@ -544,12 +544,14 @@ class EARNet(nn.Module):
         out = self.encoder(images, train)
         return out if self.pair_fit else (out, None)
 
-    def fit_pairs(self, f_i, f_j, fine_i, fine_j, rel, conf, width):
+    def fit_pairs(self, f_i, f_j, fine_i, fine_j, rel, conf, image_hw, intrinsics=None):
         """`pair_fit` at inference: the pairs' rotations `rel [M, 3, 3]` refitted to the
         mutual matches of `f_i, f_j [M, h, w, C]` refined on `fine_i, fine_j` (from
-        `encode_with_fine`), for images `width` pixels wide -> (rotations `[M, 3, 3]`,
+        `encode_with_fine`), for images of `image_hw` pixels -> (rotations `[M, 3, 3]`,
         confidences `[M]`: `conf`, or the fit's inlier shares with
         `pair_fit_confidence="inliers"`, at least MIN_FIT_CONFIDENCE).
+        intrinsics: `(k_i, k_j)` `[M, 3, 3]` each, the pairs' cameras on that pixel grid;
+        None: a centred camera of `match_focal` image widths.
 
         Each pair is fitted both ways, (i, j) and (j, i), the nearest rotation to
         `R_ij + R_ji^T` kept and the two shares averaged: the matches and their
@@ -565,9 +567,12 @@ class EARNet(nn.Module):
         first, matched, valid = match_rotation.refined_matches(second, fine_a, fine_b)
         valid &= jnp.repeat(mutual, matched.shape[1] // (h * w), 1)
         start = jnp.concatenate([rel, jnp.swapaxes(rel, -1, -2)])
+        if intrinsics is not None:
+            k_i, k_j = intrinsics
+            intrinsics = jnp.concatenate([k_i, k_j]), jnp.concatenate([k_j, k_i])
         rotations, shares = relative_pose.fitted_rotations(
-            first, matched, valid, start, fine_a.shape[1:3], self.match_focal, width,
-            self.pair_fit_matches, self.pair_fit_directions)
+            first, matched, valid, start, fine_a.shape[1:3], self.match_focal, image_hw[1],
+            self.pair_fit_matches, self.pair_fit_directions, intrinsics, image_hw)
         rel = geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
         if self.pair_fit_confidence == "inliers":
             conf = jnp.maximum(0.5 * (shares[:m] + shares[m:]), MIN_FIT_CONFIDENCE)
@@ -598,8 +603,12 @@ class EARNet(nn.Module):
         rel = geometry.project_to_so3(rel[:m] + jnp.swapaxes(rel[m:], -1, -2))
         return logits[:m], rel, 0.5 * (conf[:m] + conf[m:]), None if base is None else base[:m]
 
-    def __call__(self, images, train, use_averaging=True):
+    def __call__(self, images, train, use_averaging=True, intrinsics=None):
         """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.
+
+        intrinsics: `[B, N, 3, 3]` K of the images on their pixel grid, read by
+        `pair_fit` (None: a centred camera of `match_focal` image widths); the head's
+        match base keeps `match_focal`, the camera it was trained with.
 
         Any H, W: the features are ceil(H/s) x ceil(W/s) (`encode`), and the pair head's
         parameters fit the size they were built for. The encoder sees each
@@ -620,7 +629,9 @@ class EARNet(nn.Module):
         f_i, f_j = pairs(feats)
         logits, rel, conf, base = self._decode_pairs(f_i, f_j, train)
         if self.pair_fit and not train:
-            rel, conf = self.fit_pairs(f_i, f_j, *pairs(fine), rel, conf, w)
+            rel, conf = self.fit_pairs(f_i, f_j, *pairs(fine), rel, conf, (h, w),
+                                       None if intrinsics is None
+                                       else pairs(intrinsics.reshape(b * n, 3, 3)))
         logits = logits.reshape(b, p, 3, self.num_bins)
         rel = rel.reshape(b, p, 3, 3)
         conf = conf.reshape(b, p)

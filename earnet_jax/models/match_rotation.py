@@ -113,6 +113,19 @@ def bearings(cells, h, w, focal):
     return rays / jnp.linalg.norm(rays, axis=-1, keepdims=True)
 
 
+def pixel_bearings(cells, map_hw, image_hw, k):
+    """Unit rays `[..., 3]` of cells `[..., 2]` (y, x) of an `h x w` map of images of
+    `image_hw` pixels with intrinsics `k [..., 3, 3]` (broadcast against the cells' batch)
+    on that pixel grid. The cell grid spans the image as `bearings`'s does: cell x sits at
+    pixel `x W / w - 0.5` (pixel centres at integers), so that with K's principal point at
+    the image centre and focal `focal W` this is `bearings`."""
+    (h, w), (height, width) = map_hw, image_hw
+    pixels = jnp.stack([cells[..., 1] * (width / w) - 0.5, cells[..., 0] * (height / h) - 0.5,
+                        jnp.ones_like(cells[..., 0])], -1)
+    rays = jnp.einsum("...ab,...b->...a", jnp.linalg.inv(k), pixels)
+    return rays / jnp.linalg.norm(rays, axis=-1, keepdims=True)
+
+
 def kabsch(x, y, weights):
     """Rotations `[M, 3, 3]` minimising `sum_k w_k |y_k - R x_k|^2` (x, y `[M, K, 3]`,
     weights `[M, K]`)."""

@@ -142,13 +142,16 @@ def _some_matches(weights, count):
 
 
 def fitted_rotations(first, second, valid, start, map_hw, focal, width, max_matches=1024,
-                     directions=64):
+                     directions=64, intrinsics=None, image_hw=None):
     """Rotations `[M, 3, 3]` (`R_ij = R_j R_i^T`) fitted with the translation to matches of
     `map_hw = (h, w)` maps: first-map cells `[K, 2]` (y, x; `match_rotation.cell_grid`'s
     units), their matches `[M, K, 2]`, valid `[M, K]` bool, from `start [M, 3, 3]` (the pair
     head's rotations), for a camera of `focal` image widths, `width` pixels wide (the
     Sampson distances are in its pixels) -> (rotations, inlier shares `[M]`: the share of
     the matches read that the fit holds within 1 px, 0 where it keeps the start).
+    intrinsics: `(k_i, k_j)`, `[M, 3, 3]` each, the pairs' cameras on the pixel grid of
+    `image_hw` images, instead of that camera (`match_rotation.pixel_bearings`; the
+    Sampson distances are then in pixels of the mean of the pair's focal lengths).
 
     The start is refitted to the matches rotation-only (`match_rotation.rotation_refit`),
     then `epipolar_rotation` runs on up to `max_matches` of them per pair with
@@ -158,8 +161,17 @@ def fitted_rotations(first, second, valid, start, map_hw, focal, width, max_matc
     """
     h, w = map_hw
     weights = jax.lax.stop_gradient(valid.astype(jnp.float32))
-    b_i = jnp.broadcast_to(match_rotation.bearings(first, h, w, focal), second.shape[:2] + (3,))
-    b_j = match_rotation.bearings(jax.lax.stop_gradient(second), h, w, focal)
+    second = jax.lax.stop_gradient(second)
+    if intrinsics is None:
+        b_i = match_rotation.bearings(first, h, w, focal)
+        b_j = match_rotation.bearings(second, h, w, focal)
+        pixels = jnp.full(second.shape[:1], focal * width, jnp.float32)
+    else:
+        k_i, k_j = (jnp.asarray(k, jnp.float32) for k in intrinsics)
+        b_i = match_rotation.pixel_bearings(first, map_hw, image_hw, k_i[:, None])
+        b_j = match_rotation.pixel_bearings(second, map_hw, image_hw, k_j[:, None])
+        pixels = 0.5 * (k_i[:, 0, 0] + k_j[:, 0, 0])
+    b_i = jnp.broadcast_to(b_i, second.shape[:2] + (3,))
     start = jax.lax.stop_gradient(start.astype(jnp.float32))
     refit, _ = match_rotation.rotation_refit(b_i, b_j, weights, start)
     index = _some_matches(weights, max_matches)
@@ -168,10 +180,12 @@ def fitted_rotations(first, second, valid, start, map_hw, focal, width, max_matc
         return jnp.take_along_axis(x, index[..., None] if x.ndim == 3 else index, 1)
 
     def fit(pair):
-        return epipolar_rotation(*pair, focal * width, directions=directions)[::2]
+        *pair, pixel_focal = pair
+        return epipolar_rotation(*pair, pixel_focal, directions=directions)[::2]
 
     read = take(weights)
-    rotations, inliers = jax.lax.map(fit, (take(b_i), take(b_j), read, refit), batch_size=8)
+    rotations, inliers = jax.lax.map(fit, (take(b_i), take(b_j), read, refit, pixels),
+                                     batch_size=8)
     usable = ((weights.sum(-1) >= match_rotation.MIN_MATCHES)
               & jnp.all(jnp.isfinite(rotations), (-2, -1)))
     share = inliers / jnp.maximum(read.sum(-1), 1.0)
