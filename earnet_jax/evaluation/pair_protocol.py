@@ -34,6 +34,7 @@ import cv2
 import jax
 import numpy as np
 
+from earnet_jax.data import intrinsics as data_intrinsics
 from earnet_jax.data import prepare
 from earnet_jax.evaluation import classical
 
@@ -175,12 +176,19 @@ def model_method(variables, model_config):
     size = prepare.image_hw(model_config.image_size)
     keep_aspect_ratio = bool(model_config.keep_aspect_ratio)
     predict = inference.make_predict_fn(variables, model_config)
-    jax.block_until_ready(predict(np.zeros((1, 2, *size, 3), np.uint8)))
+    with_k = bool(model_config.get("pair_fit"))  # only the fit reads K
+    warm_k = np.broadcast_to(np.array([[size[1], 0, size[1] / 2], [0, size[1], size[0] / 2],
+                                       [0, 0, 1]]), (1, 2, 3, 3)) if with_k else None
+    jax.block_until_ready(predict(np.zeros((1, 2, *size, 3), np.uint8), warm_k))
 
     def estimate(images, intrinsics):
-        del intrinsics  # the network does not use K
         batch = resize_for_model(images, size, keep_aspect_ratio)[None]
-        rel = np.asarray(predict(batch).relative_rotations[0, 0, 1], np.float64)
+        k = None
+        if with_k:  # each image's K moved with its own resize (sizes may differ)
+            k = np.stack([data_intrinsics.resized_intrinsics(kk, image.shape[:2], size,
+                                                             keep_aspect_ratio)
+                          for kk, image in zip(intrinsics, images, strict=True)])[None]
+        rel = np.asarray(predict(batch, k).relative_rotations[0, 0, 1], np.float64)
         return rel if np.all(np.isfinite(rel)) else None
 
     return estimate
