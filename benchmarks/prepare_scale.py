@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from absl import flags
 
-from earnet_jax.data import make_sets, pipeline, prepare, scannet, shards, synthetic
+from earnet_jax.data import pipeline, prepare, scannet, shards, synthetic
 
 flags.DEFINE_string("out", None, "Work folder (default: a temporary one, removed after).")
 flags.DEFINE_integer("scans", 40, "Generated scans.")
@@ -49,11 +49,6 @@ FLAGS = flags.FLAGS
 # The loader's stated memory bound: its peak RSS (and each Grain worker's) grows by at most
 # this many times its read-ahead (`pipeline.READ_AHEAD` batches) over its start.
 RSS_BOUND = 2
-
-
-def _size(text):
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def _settings(root):
@@ -107,15 +102,8 @@ def _scan_cost(root, work):
     config = _settings(root)
     name = scannet.split_scans(root, "train")[0]
     start = time.perf_counter()
-    scan = scannet.read_scan(scannet.scan_dir(root, name))
-    sets = make_sets.scan_sets(scan, sets_per_scan=config["sets_per_scan"],
-                               set_size=config["set_size"],
-                               overlap_range=tuple(config["overlap_range"]), seed=0,
-                               grid_width=config["grid_width"], rel_tol=config["rel_tol"],
-                               sampling="overlap", angle_range=tuple(config["angle_range"]))
+    scan, sets, index = shards.index_scan(config, name)
     index_s = time.perf_counter() - start
-    index = make_sets.set_arrays([(0, *s) for s in sets], [scan], [scan], set_size=7,
-                                 num_outliers=0, seed=0)
     start = time.perf_counter()
     arrays = prepare.decode_images(index, work / "cost.npy", config["image_size"],
                                    num_threads=1)
@@ -180,14 +168,14 @@ def main(argv):
         start = time.perf_counter()
         if not (root / "scannetv2_train.txt").is_file():
             synthetic.generate_dataset(root, num_scans=FLAGS.scans, num_frames=FLAGS.frames,
-                                       size=_size(FLAGS.render_size),
-                                       depth_size=_size(FLAGS.depth_size), seed=0)
+                                       size=synthetic.parse_size(FLAGS.render_size),
+                                       depth_size=synthetic.parse_size(FLAGS.depth_size), seed=0)
             names = [synthetic.scan_name(k) for k in range(FLAGS.scans)]
             (root / "scannetv2_train.txt").write_text("".join(f"{n}\n" for n in names))
         results["generate_s"] = time.perf_counter() - start
         _scan_cost(root, work)  # untimed: JAX's first calls (the poses' SO(3) projection)
         results["scan_cost_generated"] = _scan_cost(root, work)
-        big = _upsampled_scan(root, work, _size(FLAGS.scannet_colour))
+        big = _upsampled_scan(root, work, synthetic.parse_size(FLAGS.scannet_colour))
         results["scan_cost_scannet"] = _scan_cost(big, work)
 
         runs = {

@@ -201,7 +201,8 @@ def load_index(path):
     return index
 
 
-def _parse_range(text):
+def parse_range(text):
+    """`"a:b"` -> `(a, b)`; "" -> None (every frame)."""
     if not text:
         return None
     a, b = text.split(":")
@@ -215,7 +216,7 @@ def main(argv):
     out = build_index(cfg.dataset, cfg.root, cfg.split, cfg.out,
                       sets_per_scan=cfg.sets_per_scan, set_size=cfg.set_size,
                       overlap_range=(cfg.overlap_min, cfg.overlap_max), seed=cfg.seed,
-                      frame_range=_parse_range(cfg.frame_range), frame_step=cfg.frame_step,
+                      frame_range=parse_range(cfg.frame_range), frame_step=cfg.frame_step,
                       num_outliers=cfg.num_outliers, sampling=cfg.sampling,
                       angle_range=(cfg.angle_min, cfg.angle_max))
     index = load_index(out)
@@ -228,6 +229,13 @@ def _define_flags():
     flags.DEFINE_string("root", None, "Dataset root.", required=True)
     flags.DEFINE_string("split", "train", "Split name (scannet: train/val/test/trainval).")
     flags.DEFINE_string("out", None, "Output index file (.npz).", required=True)
+    define_set_flags()
+    flags.DEFINE_integer("num_outliers", 0, "Images appended from other scans (0..10).")
+
+
+def define_set_flags():
+    """The flags of the set sampling (`build_index`'s arguments), shared with the sharded
+    preparation's CLI (`shards`)."""
     flags.DEFINE_string("frame_range", "", "a:b, frame numbers a <= k < b.")
     flags.DEFINE_integer("frame_step", 1, "Keep every k-th frame.")
     flags.DEFINE_integer("sets_per_scan", 150, "Sets per scan (paper: 150 train, 15 test).")
@@ -238,8 +246,7 @@ def _define_flags():
                       "Set rule (auto: angle without depth, else overlap).")
     flags.DEFINE_float("angle_min", DEFAULT_ANGLE_RANGE[0], "Lowest pairwise angle, degrees.")
     flags.DEFINE_float("angle_max", DEFAULT_ANGLE_RANGE[1], "Highest pairwise angle, degrees.")
-    flags.DEFINE_integer("num_outliers", 0, "Images appended from other scans (0..10).")
-    flags.DEFINE_integer("seed", 0, "Random seed.")
+    flags.DEFINE_integer("seed", 0, "Random seed (train.py: data.index_seed + the split's).")
 
 
 if __name__ == "__main__":

@@ -35,6 +35,12 @@ def image_hw(image_size):
     return h, w
 
 
+def parse_image_size(text):
+    """`"S"` -> `(S, S)`, `"HxW"` -> `(H, W)` (the CLIs' --image_size)."""
+    h, _, w = text.partition("x")
+    return int(h), int(w or h)
+
+
 def size_tag(image_size, keep_aspect_ratio=False):
     """File-name tag of a resolution: `120x160`, `120x160_crop` when the aspect ratio is kept."""
     h, w = image_hw(image_size)
@@ -116,8 +122,7 @@ def decode_images(index, images_file, image_size, keep_aspect_ratio=False, num_t
 def main(argv):
     del argv
     cfg = flags.FLAGS
-    h, _, w = cfg.image_size.partition("x")
-    print(prepare(cfg.index, cfg.out, (int(h), int(w or h)), cfg.keep_aspect_ratio))
+    print(prepare(cfg.index, cfg.out, parse_image_size(cfg.image_size), cfg.keep_aspect_ratio))
 
 
 if __name__ == "__main__":

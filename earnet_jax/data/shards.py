@@ -106,6 +106,28 @@ def _atomic_write(path, write):
         tmp.unlink(missing_ok=True)
 
 
+def index_scan(config, name):
+    """Reads scan `name` of `config` (`settings()`) and samples its sets: `(scan, sets,
+    index arrays)` (`make_sets.scan_sets`, `make_sets.set_arrays`). Raises OSError or
+    ValueError for a scan that cannot be read."""
+    scan_dir = scannet.scan_dir(config["root"], name)
+    if scan_dir is None:
+        raise FileNotFoundError(f"scan directory not found under {config['root']}")
+    scan = scannet.read_scan(scan_dir, tuple(config["frame_range"] or ()) or None)
+    scan.frames = scan.frames[::config["frame_step"]]
+    if not scan.frames:
+        raise ValueError(f"no valid frame (skipped: {scan.skip_counts()})")
+    sets = make_sets.scan_sets(
+        scan, sets_per_scan=config["sets_per_scan"], set_size=config["set_size"],
+        overlap_range=tuple(config["overlap_range"]), seed=config["seed"],
+        grid_width=config["grid_width"], rel_tol=config["rel_tol"],
+        sampling=make_sets.resolve_sampling(config["sampling"], [scan]),
+        angle_range=tuple(config["angle_range"]))
+    index = make_sets.set_arrays([(0, *s) for s in sets], [scan], [scan],
+                                 set_size=config["set_size"], num_outliers=0, seed=config["seed"])
+    return scan, sets, index
+
+
 def _prepare_scan(job):
     """Indexes and prepares one scan into its shard; returns `(name, status, reason)`:
     status "done" (reason None) or "skipped" (why, also in its `.skipped.json`)."""
@@ -113,23 +135,7 @@ def _prepare_scan(job):
     npz_file, npy_file, skipped_file = _scan_files(out_dir, name)
     start = time.perf_counter()
     try:
-        scan_dir = scannet.scan_dir(config["root"], name)
-        if scan_dir is None:
-            raise FileNotFoundError(f"scan directory not found under {config['root']}")
-        frame_range = tuple(config["frame_range"]) if config["frame_range"] else None
-        scan = scannet.read_scan(scan_dir, frame_range)
-        scan.frames = scan.frames[::config["frame_step"]]
-        if not scan.frames:
-            raise ValueError(f"no valid frame (skipped: {scan.skip_counts()})")
-        sets = make_sets.scan_sets(
-            scan, sets_per_scan=config["sets_per_scan"], set_size=config["set_size"],
-            overlap_range=tuple(config["overlap_range"]), seed=config["seed"],
-            grid_width=config["grid_width"], rel_tol=config["rel_tol"],
-            sampling=make_sets.resolve_sampling(config["sampling"], [scan]),
-            angle_range=tuple(config["angle_range"]))
-        index = make_sets.set_arrays([(0, *s) for s in sets], [scan], [scan],
-                                     set_size=config["set_size"], num_outliers=0,
-                                     seed=config["seed"])
+        scan, sets, index = index_scan(config, name)
         hw = config["image_size"]
         arrays = {}
 
@@ -368,12 +374,12 @@ def main(argv):
     del argv
     cfg = flags.FLAGS
     logging.basicConfig(level=logging.INFO)
-    h, _, w = cfg.image_size.partition("x")
-    frame_range = tuple(int(v) for v in cfg.frame_range.split(":")) if cfg.frame_range else None
-    config = settings(cfg.dataset, cfg.root, cfg.split, image_size=(int(h), int(w or h)),
+    config = settings(cfg.dataset, cfg.root, cfg.split,
+                      image_size=prepare.parse_image_size(cfg.image_size),
                       keep_aspect_ratio=cfg.keep_aspect_ratio, sets_per_scan=cfg.sets_per_scan,
                       set_size=cfg.set_size, overlap_range=(cfg.overlap_min, cfg.overlap_max),
-                      seed=cfg.seed, frame_range=frame_range, frame_step=cfg.frame_step,
+                      seed=cfg.seed, frame_range=make_sets.parse_range(cfg.frame_range),
+                      frame_step=cfg.frame_step,
                       sampling=cfg.sampling, angle_range=(cfg.angle_min, cfg.angle_max))
     start = time.perf_counter()
     result = prepare_shards(cfg.out, config, shard=cfg.shard, num_shards=cfg.num_shards,
@@ -392,16 +398,7 @@ def _define_flags():
     flags.DEFINE_string("out", None, "Output folder of the shards and manifest.", required=True)
     flags.DEFINE_string("image_size", "256", "Training resolution: S (square) or HxW.")
     flags.DEFINE_bool("keep_aspect_ratio", False, "Scale and centre-crop instead of squashing.")
-    flags.DEFINE_string("frame_range", "", "a:b, frame numbers a <= k < b.")
-    flags.DEFINE_integer("frame_step", 1, "Keep every k-th frame (paper: 10).")
-    flags.DEFINE_integer("sets_per_scan", 150, "Sets per scan (paper: 150 train).")
-    flags.DEFINE_integer("set_size", 7, "Images per set.")
-    flags.DEFINE_float("overlap_min", 0.4, "Lowest pairwise overlap.")
-    flags.DEFINE_float("overlap_max", 0.8, "Highest pairwise overlap.")
-    flags.DEFINE_enum("sampling", "auto", ["auto", *make_sets.SAMPLINGS], "Set rule.")
-    flags.DEFINE_float("angle_min", make_sets.DEFAULT_ANGLE_RANGE[0], "Lowest angle, degrees.")
-    flags.DEFINE_float("angle_max", make_sets.DEFAULT_ANGLE_RANGE[1], "Highest angle, degrees.")
-    flags.DEFINE_integer("seed", 0, "Index seed (train.py: data.index_seed).")
+    make_sets.define_set_flags()
     flags.DEFINE_integer("shard", 0, "This worker's shard k (0 <= k < num_shards).")
     flags.DEFINE_integer("num_shards", 1, "Workers P sharing the scans.")
     flags.DEFINE_integer("num_workers", 0, "Processes of this worker (0 = CPUs).")

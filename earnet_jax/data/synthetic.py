@@ -410,7 +410,8 @@ def generate_dataset(out_dir, *, num_scans, num_frames=100, size=(160, 120), see
     return out_dir
 
 
-def _parse_size(text):
+def parse_size(text):
+    """`"WxH"` -> `(W, H)` (the generator's --size and --depth_size)."""
     width, height = (int(v) for v in text.lower().split("x"))
     return width, height
 
@@ -418,7 +419,7 @@ def _parse_size(text):
 def main(argv):
     del argv
     cfg = flags.FLAGS
-    width, height = _parse_size(cfg.size)
+    width, height = parse_size(cfg.size)
     start = time.perf_counter()
     texture_frames = []
     for entry in cfg.texture_frames:
@@ -430,7 +431,7 @@ def main(argv):
     out = generate_dataset(cfg.out, num_scans=cfg.scans, num_frames=cfg.frames,
                            size=(width, height), seed=cfg.seed, num_workers=cfg.workers or None,
                            textures=cfg.textures, texture_frames=texture_frames,
-                           depth_size=_parse_size(cfg.depth_size) if cfg.depth_size else None)
+                           depth_size=parse_size(cfg.depth_size) if cfg.depth_size else None)
     print(f"wrote {cfg.scans} scans x {cfg.frames} frames ({width}x{height}) to {out} "
           f"in {time.perf_counter() - start:.1f} s")
 
