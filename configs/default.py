@@ -78,6 +78,8 @@ def get_config():
             layers="auto",  # "auto" | "flax" | "cpu" (earnet_jax.models.layers)
             image_size=(256, 256),  # recorded from data.image_size
             keep_aspect_ratio=False,  # recorded from data.keep_aspect_ratio
+            # (H, W) pair_fit matches and fits at in the predictors (None: image_size)
+            fit_image_size=ml_collections.FieldReference(None, field_type=tuple),
         ),
         data=dict(
             dataset="synthetic",  # synthetic | scannet | 7scenes

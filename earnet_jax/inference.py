@@ -49,17 +49,30 @@ def model_input_size(model_config):
     return image_hw(model_config.image_size), bool(model_config.keep_aspect_ratio)
 
 
-def to_model_size(images, model_config):
-    """Resizes uint8 images `[..., h, w, 3]` to the model's `[..., H, W, 3]` (float32, 0-255)."""
-    size, keep_aspect_ratio = model_input_size(model_config)
-    return resize_images(images, size, keep_aspect_ratio)
+def fit_input_size(model_config):
+    """(H', W') that `pair_fit` reads the images at (`model.fit_image_size`), or None where
+    it reads the head's images (no fit, no fit size, or the model's own size)."""
+    fit_size = model_config.get("fit_image_size")
+    if not model_config.get("pair_fit") or fit_size is None:
+        return None
+    fit_size = image_hw(fit_size)
+    return None if fit_size == model_input_size(model_config)[0] else fit_size
 
 
-def to_model_intrinsics(intrinsics, images_hw, model_config):
-    """K `[..., 3, 3]` of `images_hw` images -> K of the same images at the model's size, as
-    `to_model_size` resizes (and crops) them (`data.intrinsics.resized_intrinsics`)."""
-    size, keep_aspect_ratio = model_input_size(model_config)
-    move = resized_intrinsics(np.eye(3), tuple(images_hw), size, keep_aspect_ratio)
+def to_model_size(images, model_config, size=None):
+    """Resizes uint8 images `[..., h, w, 3]` to the model's `[..., H, W, 3]` (float32, 0-255),
+    or to `size` (the fit's) the same way."""
+    model_size, keep_aspect_ratio = model_input_size(model_config)
+    return resize_images(images, size or model_size, keep_aspect_ratio)
+
+
+def to_model_intrinsics(intrinsics, images_hw, model_config, size=None):
+    """K `[..., 3, 3]` of `images_hw` images -> K of the same images at the model's size (or
+    `size`), as `to_model_size` resizes (and crops) them
+    (`data.intrinsics.resized_intrinsics`)."""
+    model_size, keep_aspect_ratio = model_input_size(model_config)
+    move = resized_intrinsics(np.eye(3), tuple(images_hw), size or model_size,
+                              keep_aspect_ratio)
     return jnp.asarray(move, jnp.float32) @ jnp.asarray(intrinsics, jnp.float32)
 
 
@@ -99,14 +112,18 @@ def _jitted_predict(model_config_json):
     (jit compiles once more for each new input shape)."""
     model_config = run_dir.model_config_from(json.loads(model_config_json))
     net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
+    fit_size = fit_input_size(model_config)
 
     @jax.jit
     def predict(variables, images_uint8, intrinsics=None):
         n = images_uint8.shape[1]
         if intrinsics is not None:
-            intrinsics = to_model_intrinsics(intrinsics, images_uint8.shape[2:4], model_config)
+            intrinsics = to_model_intrinsics(intrinsics, images_uint8.shape[2:4], model_config,
+                                             fit_size)
+        fit_images = None if fit_size is None else to_model_size(images_uint8, model_config,
+                                                                 fit_size)
         out = net.apply(variables, to_model_size(images_uint8, model_config), train=False,
-                        intrinsics=intrinsics)
+                        intrinsics=intrinsics, fit_images=fit_images)
         rel = pairs_to_dense(out.relative_rotations, n, feature_ndim=2, transpose_fn=_transpose)
         rel = rel + jnp.eye(n)[:, :, None, None] * jnp.eye(3)  # diagonal was zero
         conf = pairs_to_dense(out.confidences, n)
@@ -120,9 +137,10 @@ def make_predict_fn(variables, model_config):
 
     Images may have any size (one size within a call): they are resized
     inside to the model's `image_size`, squashed or scaled and centre-cropped
-    as `keep_aspect_ratio` says (`resize`). intrinsics: `[B, N, 3, 3]` K in pixels of
-    the images given, moved with the resize and crop; `pair_fit` fits each pair with
-    its images' K (None: a centred camera of `model.match_focal` image widths). Wrong
+    as `keep_aspect_ratio` says (`resize`), and for `pair_fit` also to its
+    `fit_image_size`. intrinsics: `[B, N, 3, 3]` K in pixels of the images given, moved
+    with the resize and crop; `pair_fit` fits each pair with its images' K (None: a
+    centred camera of `model.match_focal` image widths). Wrong
     rank, dtype, N < 2 or intrinsics that are not pinhole matrices raise ValueError.
     The variables are passed as a jit argument, not baked in as constants, so
     compilation stays fast for large models.
@@ -168,22 +186,32 @@ def _jitted_scene_parts(model_config_json):
     forward decodes them (`EARNet.__call__`)."""
     model_config = run_dir.model_config_from(json.loads(model_config_json))
     net = model_lib.build_model(model_config, jax.devices()[:1])  # where jit runs it
-    size = model_input_size(model_config)[0]
+    fit_size = fit_input_size(model_config)
 
     @jax.jit
     def encode(variables, images_uint8):
-        return net.apply(variables, to_model_size(images_uint8, model_config),
-                         method=model_lib.EARNet.encode_with_fine)
+        """-> (features, the fit's features at `fit_size` or None, its fine features)."""
+        feats, fine = net.apply(variables, to_model_size(images_uint8, model_config),
+                                method=model_lib.EARNet.encode_with_fine)
+        if fit_size is None:
+            return feats, None, fine
+        return feats, *net.apply(variables, to_model_size(images_uint8, model_config, fit_size),
+                                 method=model_lib.EARNet.encode_with_fine)
 
-    def decode_pairs(module, f_i, f_j, fine_i, fine_j, intrinsics):
+    def decode_pairs(module, f_i, f_j, fit_i, fit_j, fine_i, fine_j, intrinsics):
         _, rel, conf = module.decode_pairs(f_i, f_j)
         if module.pair_fit:
-            rel, conf = module.fit_pairs(f_i, f_j, fine_i, fine_j, rel, conf, size, intrinsics)
+            fit_i, fit_j = (f_i, f_j) if fit_i is None else (fit_i, fit_j)
+            rel, conf = module.fit_pairs(fit_i, fit_j, fine_i, fine_j, rel, conf,
+                                         fit_size or model_input_size(model_config)[0],
+                                         intrinsics)
         return rel, conf
 
     @jax.jit
-    def decode(variables, f_i, f_j, fine_i=None, fine_j=None, intrinsics=None):
-        return net.apply(variables, f_i, f_j, fine_i, fine_j, intrinsics, method=decode_pairs)
+    def decode(variables, f_i, f_j, fit_i=None, fit_j=None, fine_i=None, fine_j=None,
+               intrinsics=None):
+        return net.apply(variables, f_i, f_j, fit_i, fit_j, fine_i, fine_j, intrinsics,
+                         method=decode_pairs)
 
     return encode, decode
 
@@ -199,7 +227,8 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     Features of all K images are computed in batches of `image_batch` and
     kept on the host (numpy, or a memory-mapped `.npy` at `feature_file`; with
     `model.pair_fit` also the stride-2 features its matches are refined on, at
-    `<feature_file stem>_fine.npy`, 60 x 80 x 16 float32 per 120 x 160 image); the pair
+    `<feature_file stem>_fine.npy`, 60 x 80 x 16 float32 per 120 x 160 image, and with
+    `model.fit_image_size` the fit's own features at `<stem>_fit.npy`); the pair
     head (and the fit) runs over `edge_batch` edges at a time. Last batches are
     padded, so each part compiles once per model config and batch size, and
     device memory does not grow with K or E. The averaging is `sparse_cara`
@@ -224,11 +253,12 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     if intrinsics is not None:
         check_intrinsics(intrinsics, (k,), model_config)
         intrinsics = np.asarray(to_model_intrinsics(intrinsics, np.shape(load(0))[:2],
-                                                    model_config))
+                                                    model_config, fit_input_size(model_config)))
 
-    files = (feature_file, None if feature_file is None else
-             pathlib.Path(feature_file).with_name(pathlib.Path(feature_file).stem + "_fine.npy"))
-    stores = None  # features, fine features (None without pair_fit)
+    files = (feature_file,) + ((None,) * 2 if feature_file is None else tuple(
+        pathlib.Path(feature_file).with_name(f"{pathlib.Path(feature_file).stem}_{kind}.npy")
+        for kind in ("fit", "fine")))
+    stores = None  # features, the fit's features, fine features (None where absent)
     for start in range(0, k, image_batch):
         stop = min(start + image_batch, k)
         batch = np.stack([np.asarray(load(index), np.uint8) for index in range(start, stop)])
@@ -246,8 +276,8 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         chunk = _padded(edges[start:start + edge_batch], edge_batch)
         pair_k = None if intrinsics is None else (intrinsics[chunk[:, 0]],
                                                   intrinsics[chunk[:, 1]])
-        r, c = decode(variables, *(x[chunk[:, side]] for x in stores if x is not None
-                                   for side in (0, 1)), intrinsics=pair_k)
+        r, c = decode(variables, *(None if x is None else x[chunk[:, side]]
+                                   for x in stores for side in (0, 1)), intrinsics=pair_k)
         stop = min(start + edge_batch, len(edges))
         rel[start:stop] = np.asarray(r)[:stop - start]
         conf[start:stop] = np.asarray(c)[:stop - start]

@@ -255,3 +255,44 @@ def test_pair_fit_reads_each_images_intrinsics(tmp_path):
 
     fitted = pair_protocol.model_method(variables, config)(list(images), np.stack([k, k]))
     assert _angle_deg(fitted, d_rotation) < 0.5
+    # The fit at a size of its own (`fit_image_size`, the head still at 120x160): K moves
+    # to the fit's pixels, and predict_scene fits as predict does.
+    config.fit_image_size = (240, 320)
+    predict = earnet_jax.make_predict_fn(variables, config)
+    large_k = predict(images[None], np.broadcast_to(k, (1, 2, 3, 3)))
+    large_default = predict(images[None])
+    error_k = _angle_deg(large_k.relative_rotations[0, 0, 1], d_rotation)
+    error_default = _angle_deg(large_default.relative_rotations[0, 0, 1], d_rotation)
+    assert error_k < 0.5, (error_k, error_default)
+    assert error_default > 4 * error_k and error_default > 1.0, (error_k, error_default)
+    _, rel, conf, _ = earnet_jax.predict_scene(variables, config, images, np.array([[0, 1]]),
+                                               edge_batch=1, intrinsics=np.stack([k, k]))
+    np.testing.assert_allclose(rel[0], large_k.relative_rotations[0, 0, 1], atol=1e-5)
+    np.testing.assert_allclose(conf[0], large_k.confidences[0, 0, 1], atol=1e-6)
+
+
+def test_fit_matches_in_chunks_equal_one_batch(monkeypatch):
+    """`fit_pairs` forms its correlations a few pairs at a time (MATCH_CHUNK_FLOATS): the
+    fitted rotations and confidences equal those of all pairs in one batch."""
+    from configs import real_cpu
+    from earnet_jax.models import earnet as model_lib
+
+    config = real_cpu.get_config().model
+    config.update(image_size=(32, 48))
+    net = model_lib.build_model(config)
+    rng = np.random.default_rng(0)
+    f_i, f_j = (jnp.asarray(rng.normal(size=(5, 4, 6, 40)), jnp.float32) for _ in range(2))
+    fine_i, fine_j = (jnp.asarray(rng.normal(size=(5, 16, 24, 16)), jnp.float32)
+                      for _ in range(2))
+    rel = jnp.broadcast_to(jnp.eye(3), (5, 3, 3))
+    conf = jnp.full((5,), 0.5)
+
+    def fit():
+        return jax.jit(lambda *a: net.apply({}, *a, (32, 48), method=net.fit_pairs))(
+            f_i, f_j, fine_i, fine_j, rel, conf)
+
+    whole = fit()
+    monkeypatch.setattr(model_lib, "MATCH_CHUNK_FLOATS", 3 * 24**2)  # 3 of 10 per chunk
+    chunked = fit()
+    for a, b in zip(whole, chunked, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)

@@ -52,12 +52,12 @@ ENCODERS = ("resnet18", "efficientnet_lite0")
 # Feature stride -> ResNet18 layers / Lite0 blocks the encoder runs.
 FEATURE_STRIDES = {16: (3, efficientnet.ENCODER_BLOCKS), 8: (2, 5)}
 # Config keys that describe the model's input, not EARNet fields.
-INPUT_KEYS = ("image_size", "keep_aspect_ratio")
+INPUT_KEYS = ("image_size", "keep_aspect_ratio", "fit_image_size")
 # Config keys that change how the model runs, not its variables (a run may resume with
 # another value).
 # Keys that change no parameter: a run resumes, or an export is evaluated, with others.
 RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions",
-                "pair_fit_confidence", "pair_fit_robust")
+                "pair_fit_confidence", "pair_fit_robust", "fit_image_size")
 # Model keys retired (no shipped config turned them on, and they lost on validation or,
 # circular_decoding, were never validated: docs/experiments.md, "Retired options") -> the
 # value that meant "off". A recorded
@@ -70,6 +70,9 @@ PAIR_FIT_CONFIDENCES = ("head", "inliers")
 # "inliers": the confidence of a pair the fit could not read (too few matches), so that
 # its head rotation still joins the view graph, with next to no weight.
 MIN_FIT_CONFIDENCE = 1e-3
+# Correlation floats `fit_pairs` forms at once (256 MB): pairs of 15 x 20 maps all go
+# in one chunk, of 60 x 80 maps (480 x 640 images at stride 8) 2 at a time.
+MATCH_CHUNK_FLOATS = 2**26
 
 
 def drop_retired_keys(model_config):
@@ -174,6 +177,11 @@ def default_model_config():
             # whether images are resized keeping their aspect ratio.
             image_size=(256, 256),
             keep_aspect_ratio=False,
+            # (H, W) the predictors resize the images to for `pair_fit`'s matches and fit
+            # (None: image_size); the head still reads image_size. Nothing the fit reads is
+            # trained, and the encoder is convolutional, so any size serves one model
+            # (`benchmarks/fit_size.py` measures accuracy and time per set by size).
+            fit_image_size=ml_collections.FieldReference(None, field_type=tuple),
         )
     )
 
@@ -551,27 +559,41 @@ class EARNet(nn.Module):
         confidences `[M]`: `conf`, or the fit's inlier shares with
         `pair_fit_confidence="inliers"`, at least MIN_FIT_CONFIDENCE).
         intrinsics: `(k_i, k_j)` `[M, 3, 3]` each, the pairs' cameras on that pixel grid;
-        None: a centred camera of `match_focal` image widths.
+        None: a centred camera of `match_focal` image widths. The features may be of
+        images larger than the head's (`fit_image_size`): nothing here is learned.
 
         Each pair is fitted both ways, (i, j) and (j, i), the nearest rotation to
         `R_ij + R_ji^T` kept and the two shares averaged: the matches and their
         refinement depend on which image is first, and so a set's estimates would
-        depend on its order (as `symmetric_pairs` averts for the head's)."""
+        depend on its order (as `symmetric_pairs` averts for the head's). The
+        correlations are formed MATCH_CHUNK_FLOATS at a time, so that memory stays
+        bounded at camera resolutions ((h w)^2 floats a pair).
+        """
         m, h, w, _ = f_i.shape
-        f_a, f_b = jnp.concatenate([f_i, f_j]), jnp.concatenate([f_j, f_i])
-        q = jax.lax.stop_gradient(correlation_volume(f_a, f_b, "cosine").astype(jnp.float32))
-        second, mutual = match_rotation.mutual_matches(q.reshape(2 * m, h * w, h * w), w)
-        fine_a, fine_b = (jax.lax.stop_gradient(f / jnp.linalg.norm(f, axis=-1, keepdims=True))
-                          .astype(jnp.float32) for f in (jnp.concatenate([fine_i, fine_j]),
-                                                         jnp.concatenate([fine_j, fine_i])))
-        first, matched, valid = match_rotation.refined_matches(second, fine_a, fine_b)
-        valid &= jnp.repeat(mutual, matched.shape[1] // (h * w), 1)
+        fine_hw = fine_i.shape[1:3]
+
+        def matches(features):  # one pair (lax.map vmaps it over a chunk)
+            f_a, f_b, fine_a, fine_b = (x[None] for x in features)
+            q = jax.lax.stop_gradient(correlation_volume(f_a, f_b, "cosine")
+                                      .astype(jnp.float32))
+            second, mutual = match_rotation.mutual_matches(q.reshape(-1, h * w, h * w), w)
+            fine_a, fine_b = (jax.lax.stop_gradient(
+                f / jnp.linalg.norm(f, axis=-1, keepdims=True)).astype(jnp.float32)
+                for f in (fine_a, fine_b))
+            _, matched, valid = match_rotation.refined_matches(second, fine_a, fine_b)
+            return matched[0], (valid & jnp.repeat(mutual, matched.shape[1] // (h * w), 1))[0]
+
+        both = (jnp.concatenate([f_i, f_j]), jnp.concatenate([f_j, f_i]),
+                jnp.concatenate([fine_i, fine_j]), jnp.concatenate([fine_j, fine_i]))
+        matched, valid = jax.lax.map(matches, both,
+                                     batch_size=max(1, MATCH_CHUNK_FLOATS // (h * w) ** 2))
+        first = match_rotation.fine_cells(h, w, fine_hw[0] // h) + 0.5
         start = jnp.concatenate([rel, jnp.swapaxes(rel, -1, -2)])
         if intrinsics is not None:
             k_i, k_j = intrinsics
             intrinsics = jnp.concatenate([k_i, k_j]), jnp.concatenate([k_j, k_i])
         rotations, shares = relative_pose.fitted_rotations(
-            first, matched, valid, start, fine_a.shape[1:3], self.match_focal, image_hw[1],
+            first, matched, valid, start, fine_hw, self.match_focal, image_hw[1],
             self.pair_fit_matches, self.pair_fit_directions, intrinsics, image_hw)
         rel = geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
         if self.pair_fit_confidence == "inliers":
@@ -603,11 +625,13 @@ class EARNet(nn.Module):
         rel = geometry.project_to_so3(rel[:m] + jnp.swapaxes(rel[m:], -1, -2))
         return logits[:m], rel, 0.5 * (conf[:m] + conf[m:]), None if base is None else base[:m]
 
-    def __call__(self, images, train, use_averaging=True, intrinsics=None):
+    def __call__(self, images, train, use_averaging=True, intrinsics=None, fit_images=None):
         """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.
 
-        intrinsics: `[B, N, 3, 3]` K of the images on their pixel grid, read by
-        `pair_fit` (None: a centred camera of `match_focal` image widths); the head's
+        fit_images: the same sets at another size `[B, N, H', W', 3]` (`fit_image_size`)
+        that `pair_fit` matches and fits on (None: `images`); the head reads `images`.
+        intrinsics: `[B, N, 3, 3]` K on the pixel grid of the images the fit reads, read
+        by `pair_fit` (None: a centred camera of `match_focal` image widths); the head's
         match base keeps `match_focal`, the camera it was trained with.
 
         Any H, W: the features are ceil(H/s) x ceil(W/s) (`encode`), and the pair head's
@@ -629,7 +653,11 @@ class EARNet(nn.Module):
         f_i, f_j = pairs(feats)
         logits, rel, conf, base = self._decode_pairs(f_i, f_j, train)
         if self.pair_fit and not train:
-            rel, conf = self.fit_pairs(f_i, f_j, *pairs(fine), rel, conf, (h, w),
+            fit_hw = (h, w)
+            if fit_images is not None:
+                fit_hw = fit_images.shape[2:4]
+                feats, fine = self.encode_with_fine(fit_images.reshape(b * n, *fit_hw, 3))
+            rel, conf = self.fit_pairs(*pairs(feats), *pairs(fine), rel, conf, fit_hw,
                                        None if intrinsics is None
                                        else pairs(intrinsics.reshape(b * n, 3, 3)))
         logits = logits.reshape(b, p, 3, self.num_bins)

@@ -63,6 +63,15 @@ def mutual_matches(q, w):
     return _subcell_peak(q, k // w, w, forward), mutual
 
 
+def fine_cells(h, w, r):
+    """Integer (y, x) `[h w r r, 2]` of the r x r fine cells of each cell of an `h x w`
+    coarse map, coarse cells row-major, children row-major within each (the order of
+    `refined_matches`' first-map cells, which are these + 0.5)."""
+    child = jnp.stack(jnp.meshgrid(jnp.arange(r), jnp.arange(r), indexing="ij"), -1)
+    return (jnp.floor(cell_grid(h, w))[:, None] * r + child.reshape(-1, 2)).astype(
+        jnp.int32).reshape(-1, 2)
+
+
 def refined_matches(second, f_i, f_j, radius=1):
     """Coarse matches refined on finer feature maps, cell by cell.
 
@@ -85,9 +94,7 @@ def refined_matches(second, f_i, f_j, radius=1):
     if h * w != k or h * r != hf or w * r != wf:
         raise ValueError(f"fine maps {hf} x {wf} are not an integer multiple of the "
                          f"coarse map's {k} cells")
-    child = jnp.stack(jnp.meshgrid(jnp.arange(r), jnp.arange(r), indexing="ij"), -1)
-    first_cells = (jnp.floor(cell_grid(h, w))[:, None] * r + child.reshape(-1, 2)).astype(
-        jnp.int32).reshape(-1, 2)  # [K r r, 2]
+    first_cells = fine_cells(h, w, r)
     first = first_cells + 0.5
     shift = jnp.repeat((second - cell_grid(h, w)) * r, r * r, axis=1)  # [M, K r r, 2]
     centre = jnp.floor(first + shift).astype(jnp.int32)
