@@ -3,7 +3,8 @@ predictor by `model.fit_image_size`, on a run's validation or test sets, read fr
 cameras' images as a user's `load_predictor` reads them, with and without their K.
 
     python benchmarks/fit_size.py --workdir runs/real --split val \
-        --sizes 120x160,240x320,360x480 [--stage e2e] [--sift] [--json out.json]
+        --sizes 120x160,240x320,360x480 [--matches 1024,2048] [--stage e2e] [--sift] \
+        [--json out.json]
 
 For every source of the split (the run's own sets, `data/<split>/<source>/sets.npz`), the
 median and mean of the per-camera errors (degrees, after gauge alignment, as the test
@@ -69,6 +70,8 @@ def main(argv):
     parser.add_argument("--split", default="val", choices=("val", "test"))
     parser.add_argument("--sizes", default="120x160,240x320,360x480",
                         help="comma-separated HxW fit sizes")
+    parser.add_argument("--matches", default="",
+                        help="comma-separated pair_fit_matches to try (empty: the model's)")
     parser.add_argument("--max_sets", type=int, default=-1, help="first sets a source (-1 all)")
     parser.add_argument("--sift", action="store_true", help="add the classical SIFT row")
     parser.add_argument("--json", default="")
@@ -77,24 +80,28 @@ def main(argv):
 
     loaded = run_dir.load_model_and_config(run_dir.model_dir(args.workdir, args.stage))
     sizes = [prepare.parse_image_size(text) for text in args.sizes.split(",")]
+    match_counts = ([int(m) for m in args.matches.split(",")] if args.matches
+                    else [loaded.model_config.pair_fit_matches])
     results = {}
     print(f"{args.workdir} {args.stage}, {args.split} sets; model image_size "
           f"{tuple(loaded.model_config.image_size)}")
-    print("| source | method | fit size | K | median (deg) | mean (deg) | s / set |")
-    print("|---|---|---|---|---:|---:|---:|")
+    print("| source | method | fit size | matches | K | median (deg) | mean (deg) | s / set |")
+    print("|---|---|---|---:|---|---:|---:|---:|")
     for name, source in sources.data_sources(loaded.run_config, args.workdir, args.split):
         images, ks, rotations, index = load_sets(loaded.run_config, args.workdir, args.split,
                                                  name, source, args.max_sets)
         rows = []
         for size in sizes:
-            config = loaded.model_config.copy_and_resolve_references()
-            config.fit_image_size = size
-            predict = inference.make_predict_fn(loaded.variables, config)
-            for with_k in (True, False):
-                summary, seconds = score(lambda x, k, p=predict, w=with_k: p(x, k if w else None),
-                                         images, ks, rotations)
-                rows.append(dict(method="EAR-Net", fit_size=list(size), intrinsics=with_k,
-                                 seconds_per_set=seconds, **summary))
+            for matches in match_counts:
+                config = loaded.model_config.copy_and_resolve_references()
+                config.update(fit_image_size=size, pair_fit_matches=matches)
+                predict = inference.make_predict_fn(loaded.variables, config)
+                for with_k in (True, False):
+                    summary, seconds = score(
+                        lambda x, k, p=predict, w=with_k: p(x, k if w else None),
+                        images, ks, rotations)
+                    rows.append(dict(method="EAR-Net", fit_size=list(size), matches=matches,
+                                     intrinsics=with_k, seconds_per_set=seconds, **summary))
         identity = metrics.ErrorAccumulator()
         identity.add(np.asarray(evaluation.identity_errors_deg(rotations)),
                      np.ones(len(rotations), bool))
@@ -112,7 +119,8 @@ def main(argv):
             size = "x".join(map(str, row["fit_size"])) if "fit_size" in row else "-"
             k = {True: "yes", False: "no"}.get(row.get("intrinsics"), "-")
             seconds = f"{row['seconds_per_set']:.3f}" if "seconds_per_set" in row else "-"
-            print(f"| {name} ({len(rotations)} sets) | {row['method']} | {size} | {k} | "
+            print(f"| {name} ({len(rotations)} sets) | {row['method']} | {size} | "
+                  f"{row.get('matches', '-')} | {k} | "
                   f"{row['median']:.2f} | {row['mean']:.2f} | {seconds} |", flush=True)
         results[name] = rows
     if args.json:

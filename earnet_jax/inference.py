@@ -59,6 +59,13 @@ def fit_input_size(model_config):
     return None if fit_size == model_input_size(model_config)[0] else fit_size
 
 
+def fit_head_input(model_config):
+    """`((H, W), keep_aspect_ratio)` of the head where `pair_fit` reads images at a size of
+    its own (`fit_input_size`), else None: what `evaluation.engine.Predictor` takes when
+    its batches hold the images at the fit's size."""
+    return None if fit_input_size(model_config) is None else model_input_size(model_config)
+
+
 def to_model_size(images, model_config, size=None):
     """Resizes uint8 images `[..., h, w, 3]` to the model's `[..., H, W, 3]` (float32, 0-255),
     or to `size` (the fit's) the same way."""

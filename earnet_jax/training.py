@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from earnet_jax import checkpointing, losses, model_selection, run_dir
+from earnet_jax import checkpointing, inference, losses, model_selection, run_dir
 from earnet_jax import sharding as sharding_lib
 from earnet_jax.averaging.options import CaraOptions
 from earnet_jax.data import augment as augment_lib
@@ -579,7 +579,10 @@ def train_and_evaluate(config, workdir):
     model = model_lib.build_model(config.model, mesh.devices.flat)
     eval_batch = sharding_lib.per_process_batch_size(config.eval_batch_size, mesh)
 
-    predictor = evaluation.Predictor(model, mesh)  # compiled once, reused by every evaluation
+    # Compiled once, reused by every test evaluation; its batches hold the images at the
+    # fit's own size where the model has one (`model.fit_image_size`).
+    fit_size = inference.fit_input_size(config.model)
+    predictor = evaluation.Predictor(model, mesh, inference.fit_head_input(config.model))
     # Validation ranks the trained network: without `model.pair_fit`, which changes no
     # parameter (and would cost each validation the fit of every pair).
     val_predictor = predictor if not config.model.get("pair_fit") else evaluation.Predictor(
@@ -594,7 +597,8 @@ def train_and_evaluate(config, workdir):
             variables = sharding_lib.replicate(variables, mesh)
         accumulators, _ = evaluation.evaluate_sets(
             val_predictor if split == "val" else predictor, variables,
-            sources.eval_dataset(config, workdir, eval_batch, source, split, reverse),
+            sources.eval_dataset(config, workdir, eval_batch, source, split, reverse,
+                                 None if split == "val" else fit_size),
             {kind: methods["val" if split == "val" else "test"][kind]}, batch_size=eval_batch,
             max_batches=max_batches)
         return accumulators[kind].summary()

@@ -225,3 +225,57 @@ def test_random_image_order_keeps_each_image_with_its_label(prepared, images_per
             assert in_order == 40
         else:  # a pair is in order half the time, a set of 7 in 1 of 5040
             assert (10 < in_order < 30) if images_per_example == 2 else in_order < 3
+
+
+class _ReadsIntrinsics:
+    """A model that "fits" (`pair_fit`) and returns each pair's first focal length as its
+    confidence: what the evaluation engine gave it as K."""
+
+    pair_fit = "epipolar"
+
+    def __init__(self):
+        self.shapes = None  # (head's images, fit's images) shapes, as traced
+
+    def apply(self, variables, images, train, use_averaging, intrinsics, fit_images=None):
+        import jax.numpy as jnp
+
+        from earnet_jax.view_pairs import pair_indices
+
+        self.shapes = images.shape, None if fit_images is None else fit_images.shape
+
+        i, _ = pair_indices(images.shape[1])
+        conf = jnp.zeros(images.shape[:1] + i.shape) if intrinsics is None else \
+            intrinsics[:, i, 0, 0]
+        rel = jnp.broadcast_to(jnp.eye(3), conf.shape + (3, 3))
+        return type("Out", (), dict(relative_rotations=rel, confidences=conf))
+
+
+def test_evaluation_batches_carry_each_images_intrinsics(prepared, index_file):
+    """With `intrinsics=True` evaluation batches hold each image's K moved from the image
+    file's 64x48 grid to the prepared 32x32 one (pixel edges on pixel edges: x' + 0.5 =
+    (x + 0.5) s), and the evaluation engine hands them to a model with `pair_fit` (with a
+    `head_input`, the batch's images as the fit's and resized for the head); training
+    batches hold none."""
+    from earnet_jax.evaluation import engine
+    from earnet_jax.models import earnet as model_lib
+
+    index = make_sets.load_index(index_file)
+    batch = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=3, seed=0,
+                                            train=False, intrinsics=True)))
+    sx, sy = 32 / 64, 32 / 48
+    moved = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    np.testing.assert_allclose(batch["intrinsics"], moved @ index["intrinsics"][:3], rtol=1e-12)
+    train = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=3, seed=0,
+                                            train=True, intrinsics=True)))
+    assert "intrinsics" not in train
+    methods = {"EAR-Net": engine.variant_method("EAR-Net", model_lib.default_model_config())}
+    i, _ = np.triu_indices(batch["images"].shape[1], 1)
+    for head_input in (None, ((16, 24), False)):  # batches at the fit's own size
+        model = _ReadsIntrinsics()
+        _, extras = engine.evaluate_sets(engine.Predictor(model, head_input=head_input), {},
+                                         [batch], methods, with_extras=True)
+        np.testing.assert_allclose(extras["confidences"],
+                                   batch["intrinsics"][:, i, 0, 0].ravel(), rtol=1e-6)
+        shape = batch["images"].shape
+        assert model.shapes == ((shape, None) if head_input is None else
+                                ((*shape[:2], 16, 24, 3), shape))

@@ -67,8 +67,9 @@ class SetSource(grain.sources.RandomAccessDataSource):
     """Random access to the image sets of an index file.
 
     Element: dict(images uint8 `[N, H, W, 3]`, rotations float32 `[N, 3, 3]`,
-    outlier bool `[N]`, and with `rotation_ranges` intrinsics float64 `[N, 3, 3]`, K
-    of these images). A prepared index reads its memory-mapped array
+    outlier bool `[N]`, and with `rotation_ranges` or `with_intrinsics` intrinsics float64
+    `[N, 3, 3]`, K of these images, where the index holds them). A prepared index reads
+    its memory-mapped array
     (opened lazily, so the source pickles cheaply into worker processes); a
     raw index decodes and resizes with OpenCV on access.
 
@@ -78,7 +79,8 @@ class SetSource(grain.sources.RandomAccessDataSource):
     narrow for them fails before training starts.
     """
 
-    def __init__(self, index_file, image_size, keep_aspect_ratio=False, rotation_ranges=None):
+    def __init__(self, index_file, image_size, keep_aspect_ratio=False, rotation_ranges=None,
+                 with_intrinsics=False):
         index = load_index(index_file)
         self._image_size = image_hw(image_size)
         self._keep_aspect_ratio = keep_aspect_ratio
@@ -86,7 +88,8 @@ class SetSource(grain.sources.RandomAccessDataSource):
         self._outlier = index["outlier"]
         self._paths = index["image_paths"]
         self._image_idx = index.get("image_idx")
-        self._intrinsics = index.get("intrinsics") if rotation_ranges is not None else None
+        self._intrinsics = (index.get("intrinsics")
+                            if rotation_ranges is not None or with_intrinsics else None)
         if rotation_ranges is not None and self._intrinsics is None:
             stamp = pathlib.Path(index_file).parent / "data_config.json"
             raise ValueError(
@@ -104,7 +107,7 @@ class SetSource(grain.sources.RandomAccessDataSource):
                 raise ValueError(f"{index_file} was prepared at (H, W), keep_aspect_ratio = "
                                  f"{prepared}, not {(self._image_size, keep_aspect_ratio)}")
             self._images_file = str(pathlib.Path(index_file).parent / meta["images_file"])
-            if self._intrinsics is not None:
+            if rotation_ranges is not None:
                 for k in np.unique(self._intrinsics.reshape(-1, 3, 3), axis=0):
                     rotation_lib.border_safe_zoom(k, self._image_size, rotation_ranges)
 
@@ -183,7 +186,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
                  prefetch_batches: int = READ_AHEAD["prefetch_batches"], augment: bool = True,
                  keep_aspect_ratio: bool = False, rotation_augment=None,
                  random_order: bool = False, reverse: bool = False,
-                 mirror_probability: float = 0.0):
+                 mirror_probability: float = 0.0, intrinsics: bool = False):
     """Batched image sets as a `grain.IterDataset` (see module docstring).
 
     index_files: one index path, or several for a training mixture; a `.json` path is
@@ -210,6 +213,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         sets as a model would get them in the other order (validation, `val_reversed`).
     mirror_probability: (train only) the share of examples flipped left to right, with
         their labels mirrored (`earnet_jax.data.mirror`).
+    intrinsics: (evaluation only) batches carry the index's K of the images they hold,
+        `[B, N, 3, 3]` (where the index has them), for a model's `pair_fit`.
     """
     if isinstance(index_files, str | pathlib.Path):
         index_files = [index_files]
@@ -227,7 +232,8 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     rotation_ranges = rotation_lib.RotationRanges.from_config(rotation_augment)
     rotation_ranges = rotation_ranges if train and rotation_ranges.active else None
     sources = [(shards.ShardedSetSource if pathlib.Path(f).suffix == ".json" else SetSource)(
-        f, image_size, keep_aspect_ratio, rotation_ranges) for f in index_files]
+        f, image_size, keep_aspect_ratio, rotation_ranges, intrinsics and not train)
+        for f in index_files]
     keep_outlier = any(s.has_outliers for s in sources)
     parts = [grain.MapDataset.source(s).seed(seed + k) for k, s in enumerate(sources)]
     if train:

@@ -303,7 +303,7 @@ class ShardedSetSource(grain.sources.RandomAccessDataSource):
     """
 
     def __init__(self, manifest_file, image_size, keep_aspect_ratio=False, rotation_ranges=None,
-                 expected=None, cache_scans=64):
+                 with_intrinsics=False, expected=None, cache_scans=64):
         manifest = load_manifest(manifest_file, expected)
         config = manifest["settings"]
         prepared = (tuple(config["image_size"]), config["keep_aspect_ratio"])
@@ -319,7 +319,7 @@ class ShardedSetSource(grain.sources.RandomAccessDataSource):
         if missing:
             raise FileNotFoundError(f"{manifest_file}: {len(missing)} shards missing "
                                     f"(first: {missing[0]}); prepare them again")
-        self._with_intrinsics = rotation_ranges is not None
+        self._with_intrinsics = rotation_ranges is not None or with_intrinsics
         if rotation_ranges is not None:
             for k in np.unique(np.concatenate(
                     [np.reshape(s["intrinsics"], (-1, 3, 3)) for s in manifest["scans"]]), axis=0):

@@ -301,10 +301,18 @@ def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None)
         **pipeline.read_ahead(config.data))
 
 
-def eval_dataset(config, workdir, batch_size, name=None, split="test", reverse=False):
+def eval_dataset(config, workdir, batch_size, name=None, split="test", reverse=False,
+                 image_size=None):
     """One pass over this process's share of the sets of a source of `split` (default: its
-    first source), in index order; `reverse`: each set's images in reversed order."""
+    first source), in index order; `reverse`: each set's images in reversed order.
+    image_size: `(H, W)` other than `data.image_size` (a model's `fit_image_size`): the
+    sets' images decoded from their files at that size instead of the prepared ones."""
+    index = prepared_index(config, workdir, split, name)
+    if image_size is not None:
+        index = run_dir.sets_file(workdir, split, name or data_sources(config, workdir,
+                                                                       split)[0][0])
     return pipeline.make_dataset(
-        prepared_index(config, workdir, split, name), image_size=config.data.image_size,
+        index, image_size=image_size or config.data.image_size,
         keep_aspect_ratio=config.data.keep_aspect_ratio, batch_size=batch_size,
-        seed=config.seed, train=False, reverse=reverse, **pipeline.read_ahead(config.data))
+        seed=config.seed, train=False, reverse=reverse, intrinsics=True,
+        **pipeline.read_ahead(config.data))

@@ -49,6 +49,7 @@ from earnet_jax import sharding as sharding_lib
 from earnet_jax import view_pairs as pairs
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.data import resize
 from earnet_jax.evaluation import classical, metrics
 
 # name -> CARA overrides of the model's own options, and "init" ("random" variants are
@@ -131,22 +132,31 @@ class Predictor:
 
     model: a flax module (`model.build_model`) whose `apply(variables, images,
     train=False, use_averaging=False)` gives relative rotations `[B, P, 3, 3]`
-    and confidences `[B, P]`; None for an identity-only evaluation. Every
+    and confidences `[B, P]`; None for an identity-only evaluation. A model with
+    `pair_fit` fits with the sets' K where the batches carry them. head_input:
+    `((H, W), keep_aspect_ratio)` of the head when the batches hold the images at the
+    fit's own size (`model.fit_image_size`, `inference.fit_input_size`): they are resized
+    to it inside, as the predictor does, and the fit reads them as given. Every
     call takes global arrays split on 'data' (`sharding.global_batch`) and
     replicated variables; times are wall seconds with the result on device.
     """
 
-    def __init__(self, model, mesh=None):
+    def __init__(self, model, mesh=None, head_input=None):
         self.mesh = mesh or single_device_mesh()
         batch = sharding_lib.batch_sharding(self.mesh)
         replicated = sharding_lib.replicated_sharding(self.mesh)
         self._batch, self._replicated = batch, replicated
+        self.reads_intrinsics = bool(getattr(model, "pair_fit", None))
         if model is not None:
-            def pair_outputs(variables, images):
-                out = model.apply(variables, images, train=False, use_averaging=False)
+            def pair_outputs(variables, images, intrinsics):
+                fit = dict(intrinsics=intrinsics) if self.reads_intrinsics else {}
+                if head_input is not None:
+                    fit["fit_images"] = images
+                    images = resize.resize_images(images, *head_input)
+                out = model.apply(variables, images, train=False, use_averaging=False, **fit)
                 return out.relative_rotations, out.confidences
 
-            self._pairs = jax.jit(pair_outputs, in_shardings=(replicated, batch),
+            self._pairs = jax.jit(pair_outputs, in_shardings=(replicated, batch, batch),
                                   out_shardings=(batch, batch))
         self._averagers = {}
         self._scorers = {}
@@ -154,16 +164,17 @@ class Predictor:
 
     def _warm(self, tag, fn, *args):
         """Runs `fn` once untimed for every new (tag, shapes), so timings exclude compiling."""
-        sig = (tag, *(a.shape for a in args if hasattr(a, "shape")))
+        sig = (tag, *(getattr(a, "shape", None) for a in args))
         if sig not in self._seen:
             jax.block_until_ready(fn(*args))
             self._seen.add(sig)
 
-    def pairs(self, variables, images):
-        """`(rel [B, P, 3, 3], conf [B, P], seconds)` of images `[B, N, H, W, 3]`."""
-        self._warm("pairs", partial(self._pairs, variables), images)
+    def pairs(self, variables, images, intrinsics=None):
+        """`(rel [B, P, 3, 3], conf [B, P], seconds)` of images `[B, N, H, W, 3]` (with their
+        K `[B, N, 3, 3]` on that grid, or None: the model's `match_focal`)."""
+        self._warm("pairs", partial(self._pairs, variables), images, intrinsics)
         start = time.perf_counter()
-        rel, conf = jax.block_until_ready(self._pairs(variables, images))
+        rel, conf = jax.block_until_ready(self._pairs(variables, images, intrinsics))
         return rel, conf, time.perf_counter() - start
 
     def average(self, method, rel, conf, key):
@@ -310,10 +321,14 @@ def evaluate_sets(predictor, variables, batches, methods, *, batch_size=None, ma
         if use_model:
             images = np.asarray(batch["images"])[:valid, :num_images]
             arrays["images"] = _pad(images, batch_size)
+            if predictor.reads_intrinsics and "intrinsics" in batch:
+                k = np.asarray(batch["intrinsics"], np.float32)[:valid, :num_images]
+                arrays["intrinsics"] = _pad(k, batch_size)
         arrays = sharding_lib.global_batch(arrays, predictor.mesh)
         keep = multihost_utils.process_allgather(np.arange(batch_size) < valid, tiled=True)
         if use_model:
-            rel, conf, model_s = predictor.pairs(variables, arrays["images"])
+            rel, conf, model_s = predictor.pairs(variables, arrays["images"],
+                                                 arrays.get("intrinsics"))
         for name, method in methods.items():
             for s in range(method.num_seeds):
                 if method.options is None:

@@ -6,6 +6,7 @@ import pathlib
 
 import numpy as np
 
+from earnet_jax import inference
 from earnet_jax.data import make_sets, pipeline
 from earnet_jax.evaluation import classical_frames as frames
 from earnet_jax.evaluation import engine as evaluation
@@ -77,10 +78,11 @@ class Evaluator:
                 methods[row] = evaluation.variant_method(variant, model_config, ev.num_seeds)
             if k == 0:  # model-independent: on the first model's pass over the sets
                 methods[evaluation.IDENTITY_NAME] = evaluation.IDENTITY
-            batches = pipeline.make_dataset(
-                str(index_file), image_size=self.config.data.image_size,
+            batches = pipeline.make_dataset(  # at the fit's own size where it has one
+                str(index_file), image_size=(inference.fit_input_size(model_config)
+                                             or self.config.data.image_size),
                 keep_aspect_ratio=self.config.data.get("keep_aspect_ratio", False),
-                batch_size=ev.batch_size, seed=0, train=False,
+                batch_size=ev.batch_size, seed=0, train=False, intrinsics=True,
                 **pipeline.read_ahead(self.config.data))
             accumulators, model_extras = evaluation.evaluate_sets(
                 predictor_for(model_config), variables, batches, methods,

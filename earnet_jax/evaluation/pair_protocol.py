@@ -168,12 +168,13 @@ def resize_for_model(images, size_hw, keep_aspect_ratio=False):
 
 def model_method(variables, model_config):
     """The network's `R_01` (entry (0, 1) of `inference.make_predict_fn`'s relative
-    rotations) on the pair resized to the model's `image_size` (a model config
-    normalised by `run_dir.model_config_from`). Compiles once here, so that per-pair
-    times exclude compilation."""
+    rotations) on the pair resized to the largest size the predictor reads (the model's
+    `image_size`, or the fit's `fit_image_size`), each image's K moved with its own
+    resize (a model config normalised by `run_dir.model_config_from`). Compiles once
+    here, so that per-pair times exclude compilation."""
     from earnet_jax import inference  # imports the model; keep this module light
 
-    size = prepare.image_hw(model_config.image_size)
+    size = inference.fit_input_size(model_config) or prepare.image_hw(model_config.image_size)
     keep_aspect_ratio = bool(model_config.keep_aspect_ratio)
     predict = inference.make_predict_fn(variables, model_config)
     with_k = bool(model_config.get("pair_fit"))  # only the fit reads K

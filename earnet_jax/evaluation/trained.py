@@ -9,7 +9,7 @@ import pathlib
 
 import ml_collections
 
-from earnet_jax import run_dir
+from earnet_jax import inference, run_dir
 from earnet_jax.evaluation import engine as evaluation
 from earnet_jax.models import earnet as model_lib
 
@@ -72,9 +72,9 @@ def name_models(models):
 @functools.cache
 def _predictor(model_json):
     mesh = evaluation.single_device_mesh()
-    model = model_lib.build_model(ml_collections.ConfigDict(json.loads(model_json)),
-                                  mesh.devices.flat)
-    return evaluation.Predictor(model, mesh)
+    model_config = ml_collections.ConfigDict(json.loads(model_json))
+    model = model_lib.build_model(model_config, mesh.devices.flat)
+    return evaluation.Predictor(model, mesh, inference.fit_head_input(model_config))
 
 
 def predictor_for(model_config):

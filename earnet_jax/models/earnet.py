@@ -70,6 +70,11 @@ PAIR_FIT_CONFIDENCES = ("head", "inliers")
 # "inliers": the confidence of a pair the fit could not read (too few matches), so that
 # its head rotation still joins the view graph, with next to no weight.
 MIN_FIT_CONFIDENCE = 1e-3
+# A pair whose fit holds fewer than this share of its matches within 1 px (both ways
+# averaged) keeps the head's rotation, at MIN_FIT_CONFIDENCE with "inliers": on wide
+# baselines such fits are wrong more often than the head (`benchmarks/fit_fallback.py`,
+# chosen on validation pairs: docs/experiments.md, "Wide baselines").
+MIN_FIT_SHARE = 0.0
 # Correlation floats `fit_pairs` forms at once (256 MB): pairs of 15 x 20 maps all go
 # in one chunk, of 60 x 80 maps (480 x 640 images at stride 8) 2 at a time.
 MATCH_CHUNK_FLOATS = 2**26
@@ -557,7 +562,8 @@ class EARNet(nn.Module):
         mutual matches of `f_i, f_j [M, h, w, C]` refined on `fine_i, fine_j` (from
         `encode_with_fine`), for images of `image_hw` pixels -> (rotations `[M, 3, 3]`,
         confidences `[M]`: `conf`, or the fit's inlier shares with
-        `pair_fit_confidence="inliers"`, at least MIN_FIT_CONFIDENCE).
+        `pair_fit_confidence="inliers"`, at least MIN_FIT_CONFIDENCE). A pair whose fit
+        holds less than MIN_FIT_SHARE keeps `rel` (and MIN_FIT_CONFIDENCE).
         intrinsics: `(k_i, k_j)` `[M, 3, 3]` each, the pairs' cameras on that pixel grid;
         None: a centred camera of `match_focal` image widths. The features may be of
         images larger than the head's (`fit_image_size`): nothing here is learned.
@@ -595,9 +601,12 @@ class EARNet(nn.Module):
         rotations, shares = relative_pose.fitted_rotations(
             first, matched, valid, start, fine_hw, self.match_focal, image_hw[1],
             self.pair_fit_matches, self.pair_fit_directions, intrinsics, image_hw)
-        rel = geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
+        fitted = geometry.project_to_so3(rotations[:m] + jnp.swapaxes(rotations[m:], -1, -2))
+        share = 0.5 * (shares[:m] + shares[m:])
+        kept = share < MIN_FIT_SHARE  # too few inliers: the head's, not a wrong fit
+        rel = jnp.where(kept[:, None, None], rel, fitted)
         if self.pair_fit_confidence == "inliers":
-            conf = jnp.maximum(0.5 * (shares[:m] + shares[m:]), MIN_FIT_CONFIDENCE)
+            conf = jnp.where(kept, MIN_FIT_CONFIDENCE, jnp.maximum(share, MIN_FIT_CONFIDENCE))
         return rel, conf
 
     def decode_pairs(self, f_i, f_j, train=False):
