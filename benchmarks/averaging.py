@@ -278,7 +278,6 @@ def phases(edge_i, edge_j, rel, n):
     import jax.numpy as jnp
 
     from earnet_jax.averaging import robust, sparse
-    from earnet_jax.averaging.dense import chain_tree
     from earnet_jax.averaging.options import CaraOptions
 
     options = CaraOptions(weighting="uniform", robust="gm")
@@ -292,7 +291,7 @@ def phases(edge_i, edge_j, rel, n):
         times["cycles_s"] = time.perf_counter() - start
         start = time.perf_counter()
         tree = sparse.SpanningTree(edge_i, edge_j, robust.tree_weights(ones, scores), n)
-        init = jax.block_until_ready(chain_tree(jnp.asarray(tree.parent), tree.to_parent(rel32)))
+        init = jax.block_until_ready(tree.start(rel32))
         times["tree_s"] = time.perf_counter() - start
         start = time.perf_counter()
         init, _, _ = jax.block_until_ready(sparse.l1_stage(ei, ej, rel32, jnp.asarray(ones), init,

@@ -5,6 +5,7 @@ tree must cross them)."""
 
 import jax
 import jax.numpy as jnp
+import jax.test_util
 import numpy as np
 import pytest
 import scipy.optimize
@@ -106,20 +107,83 @@ def test_cycle_consistency_scores_match_scipy():
     assert np.median(scores[~outlier]) > 1.0 > 10 * np.median(scores[outlier])
 
 
-def test_laplacian_solve_matches_scipy(x64):
-    rng = np.random.default_rng(2)
-    n = 30
+def _laplacian_problem(seed=2, n=30):
+    """A k-NN graph's weights, a right-hand side and numpy's solve of
+    `(L_w + 11^T / N + 1e-6 I) x = rhs` from a dense Laplacian built here."""
+    rng = np.random.default_rng(seed)
     i, j = _knn_edges(rng.uniform(size=(n, 3)), 4)
     w = rng.uniform(0.1, 2.0, len(i))
     rhs = rng.normal(size=(n, 3))
     lap = scipy.sparse.coo_matrix((np.r_[-w, -w, w, w], (np.r_[i, j, i, j], np.r_[j, i, i, j])),
                                   (n, n)).toarray()
     expected = np.linalg.solve(lap + np.full((n, n), 1.0 / n) + 1e-6 * np.eye(n), rhs)
-    x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-12, 500)
+    return i, j, w, rhs, expected
+
+
+@pytest.mark.parametrize("direct", [False, True, None])
+def test_laplacian_solve_matches_scipy(x64, direct):
+    """CG, the dense Cholesky solve and the default for 30 cameras (direct: below
+    DIRECT_MAX_N) against numpy's dense solve."""
+    n = 30
+    i, j, w, rhs, expected = _laplacian_problem(n=n)
+    x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-12, 500,
+                                    direct=direct)
     np.testing.assert_allclose(x, expected, rtol=1e-8, atol=1e-9)
-    assert 0 < int(iterations) <= 500
-    x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-12, 3)
-    assert int(iterations) == 3 and not np.allclose(x, expected, atol=1e-3)
+    if direct is False:
+        assert 0 < int(iterations) <= 500
+        x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-12,
+                                        3, direct=False)
+        assert int(iterations) == 3 and not np.allclose(x, expected, atol=1e-3)
+    else:
+        assert int(iterations) == 0
+    np.testing.assert_allclose(laplacian.dense_matrix(jnp.asarray(w), i, j, n, 1e-6) @ expected,
+                               rhs, atol=1e-9)
+
+
+def test_direct_solve_in_float32_matches_scipy():
+    """The float32 Cholesky solve (the solver's default precision) against scipy's sparse
+    float64 solve of the same system, to float32 rounding."""
+    n = 300
+    i, j, w, rhs, _ = _laplacian_problem(seed=4, n=n)
+    lap = scipy.sparse.coo_matrix((np.r_[-w, -w, w, w], (np.r_[i, j, i, j], np.r_[j, i, i, j])),
+                                  (n, n)).tocsc()
+    # The gauge term 11^T / N only adds the mean of x, which is 0 where rhs sums to 0.
+    rhs = rhs - rhs.mean(0)
+    expected = scipy.sparse.linalg.spsolve(lap + 1e-6 * scipy.sparse.identity(n, format="csc"),
+                                           rhs)
+    expected -= expected.mean(0)
+    x, _ = laplacian.solve(jnp.asarray(w, jnp.float32), jnp.asarray(rhs, jnp.float32), i, j, n,
+                           1e-6, 1e-3, 10, direct=True)
+    np.testing.assert_allclose(x, expected, atol=2e-4 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("direct", [False, True])
+def test_laplacian_solve_gradients(x64, direct):
+    """Gradients in the weights and the right-hand side (custom_linear_solve: the
+    transposed solve by CG or by the same Cholesky factor) against finite differences."""
+    n = 12
+    i, j, w, rhs, _ = _laplacian_problem(seed=5, n=n)
+
+    def f(w, rhs):
+        return laplacian.solve(w, rhs, i, j, n, 1e-6, 1e-13, 200, direct=direct)[0]
+
+    jax.test_util.check_grads(f, (jnp.asarray(w), jnp.asarray(rhs)), order=1,
+                              modes=("fwd", "rev"))
+
+
+def test_cg_from_a_guess_reaches_the_same_solution(x64):
+    """CG from a guess (scaled, `laplacian._pcg`) converges to numpy's solution, in fewer
+    iterations when the guess is near it and no more than a few when it is 0."""
+    n = 30
+    i, j, w, rhs, expected = _laplacian_problem(n=n)
+    rng = np.random.default_rng(6)
+    args = (jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-10, 500)
+    _, cold = laplacian.solve(*args, direct=False)
+    for guess, fewer in ((2.0 * expected + 1e-3 * rng.normal(size=expected.shape), True),
+                         (np.zeros_like(expected), False)):
+        x, warm = laplacian.solve(*args, direct=False, guess=jnp.asarray(guess))
+        np.testing.assert_allclose(x, expected, rtol=1e-7, atol=1e-8)
+        assert int(warm) < int(cold) if fewer else int(warm) == int(cold)
 
 
 def _gm_objective(rotvecs, fixed, rel, i, j, alpha):

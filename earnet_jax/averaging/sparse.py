@@ -6,7 +6,8 @@ Edge e = (edge_i[e], edge_j[e]) carries `R_e ~ R_j R_i^T` and a weight in
 - `sparse_cara`: CAI + CAO of `averaging` with the Laplacian applied by
   `segment_sum` and each step's solve done by Jacobi-preconditioned conjugate
   gradients (`laplacian.solve`, three right-hand sides as one block-diagonal
-  system). Memory O(N + E). It solves the same system as the dense
+  system), or on graphs of at most `laplacian.DIRECT_MAX_N` cameras by a dense
+  Cholesky factorisation. Memory O(N + E). It solves the same system as the dense
   `averaging.cara` (`L_w + 11^T / N + ridge I`), so the two agree on complete
   graphs, with the same options (`averaging_options.CaraOptions`). With the
   redescending losses ("cauchy", "gm") it starts robustly by default: a tree
@@ -92,9 +93,26 @@ class SpanningTree:
     def to_parent(self, rel_rotations):
         """`R_v R_parent(v)^T` per vertex from edge rotations `[E, 3, 3]` -> `[N, 3, 3]`."""
         xp = jnp if isinstance(rel_rotations, jax.Array) else np
-        rel = rel_rotations[np.maximum(self.parent_edge, 0)]
-        rel = xp.where(self.flip[:, None, None], xp.swapaxes(rel, -1, -2), rel)
-        return xp.where((self.parent_edge < 0)[:, None, None], xp.eye(3, dtype=rel.dtype), rel)
+        return _to_parent(self.parent_edge, self.flip, rel_rotations, xp)
+
+    def start(self, rel_rotations):
+        """The tree's absolute rotations `[N, 3, 3]` (`chain_tree` of `to_parent`), root
+        at identity, from JAX edge rotations `[E, 3, 3]`: one jitted call (run eagerly, the
+        dispatch of its gathers dominated the solve of the 1000-camera graphs of
+        `benchmarks/averaging.py`)."""
+        return _tree_start(self.parent, self.parent_edge, self.flip, rel_rotations)
+
+
+def _to_parent(parent_edge, flip, rel_rotations, xp):
+    """`SpanningTree.to_parent` on its arrays (numpy or JAX, `xp`)."""
+    rel = rel_rotations[xp.maximum(parent_edge, 0)]
+    rel = xp.where(flip[:, None, None], xp.swapaxes(rel, -1, -2), rel)
+    return xp.where((parent_edge < 0)[:, None, None], xp.eye(3, dtype=rel.dtype), rel)
+
+
+@jax.jit
+def _tree_start(parent, parent_edge, flip, rel_rotations):
+    return chain_tree(parent, _to_parent(parent_edge, flip, rel_rotations, jnp))
 
 
 class SolveInfo(NamedTuple):
@@ -102,28 +120,32 @@ class SolveInfo(NamedTuple):
 
     num_triangles: triangles scored for the robust start's tree (0 without it);
     l1_steps, l1_cg_iterations: IRLS-L1 steps of the robust start and their CG
-    iterations in all; cao_cg_iterations: CG iterations of the T steps in all.
+    iterations in all; cao_cg_iterations: CG iterations of the T steps in all;
+    robust_steps: the T steps taken (the "graduated" schedule stops early). CG
+    iterations are 0 for the direct solves of small graphs (`laplacian.DIRECT_MAX_N`).
     """
 
     num_triangles: int
     l1_steps: int
     l1_cg_iterations: int
     cao_cg_iterations: int
+    robust_steps: int = 0
 
 
 def _lie_step(rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
-              cg_maxiter, reweight):
+              cg_maxiter, reweight, guess=None):
     """One Lie-algebra step `R_i <- R_i exp(dv_i)`, dv from the weighted solve of
-    `dv_j - dv_i = db_e`, weights `weights * reweight(|db|^2)`: `(rotations [N, 3, 3],
-    mean update norm, CG iterations)`."""
+    `dv_j - dv_i = db_e`, weights `weights * reweight(|db|^2)`; guess: None or a
+    `[N, 3]` start for CG (`laplacian.solve`). Returns `(rotations [N, 3, 3], mean
+    update norm, CG iterations, dv [N, 3])`."""
     db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
     w = weights * reweight(jnp.sum(db * db, -1))
     rhs = (jax.ops.segment_sum(w[:, None] * db, edge_j, num_images)
            - jax.ops.segment_sum(w[:, None] * db, edge_i, num_images))
     dv, cg_iterations = laplacian.solve(w, rhs, edge_i, edge_j, num_images, ridge, cg_tol,
-                                        cg_maxiter)
+                                        cg_maxiter, guess=guess)
     mean_update = jnp.mean(jnp.sqrt(jnp.sum(dv * dv, -1)))
-    return rotations @ geometry.exp_so3(dv), mean_update, cg_iterations
+    return rotations @ geometry.exp_so3(dv), mean_update, cg_iterations, dv
 
 
 def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, options=None, *,
@@ -152,7 +174,7 @@ def _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol, 
 
     def step(_, state):
         rotations, cg_total = state
-        rotations, _, cg_iterations = _lie_step(
+        rotations, _, cg_iterations, _ = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
             cg_tol, cg_maxiter, reweight)
         return rotations, cg_total + cg_iterations
@@ -171,7 +193,11 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
     CaraOptions. Steps until one's mean update norm is below `options.l1_tol_deg`,
     at most `options.l1_iterations`; each solve to relative residual `L1_CG_TOL`
     (inexact Gauss-Newton: the residuals are exact at every step, so the tolerance
-    moves the path, not the fixed point), at most cg_maxiter CG iterations.
+    moves the path, not the fixed point), at most cg_maxiter CG iterations. CG starts
+    from the previous step's update, scaled (`laplacian.solve`'s guess): IRLS-L1
+    converges linearly, so successive updates point nearly the same way (fewer CG
+    iterations in `benchmarks/averaging.py`'s SolveInfo; not so for the robust steps,
+    whose alpha changes the direction).
     Returns `(rotations [N, 3, 3], steps, CG iterations in all)`.
     """
     tol = math.radians(options.l1_tol_deg)
@@ -180,19 +206,20 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
         return robust.l1_weights(residual_sq, options.robust_alpha_deg)
 
     def not_done(state):
-        _, steps, mean_update, _ = state
+        _, steps, mean_update, _, _ = state
         return (steps < options.l1_iterations) & (mean_update >= tol)
 
     def step(state):
-        rotations, steps, _, cg_total = state
-        rotations, mean_update, cg_iterations = _lie_step(
+        rotations, steps, _, cg_total, dv = state
+        rotations, mean_update, cg_iterations, dv = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
-            L1_CG_TOL, cg_maxiter, reweight)
-        return rotations, steps + 1, mean_update, cg_total + cg_iterations
+            L1_CG_TOL, cg_maxiter, reweight, dv)
+        return rotations, steps + 1, mean_update, cg_total + cg_iterations, dv
 
     zero = jnp.zeros((), jnp.int32)
-    state = (init_rotations, zero, jnp.asarray(jnp.inf, weights.dtype), zero)
-    rotations, steps, _, cg_total = jax.lax.while_loop(not_done, step, state)
+    state = (init_rotations, zero, jnp.asarray(jnp.inf, weights.dtype), zero,
+             jnp.zeros((num_images, 3), weights.dtype))
+    rotations, steps, _, cg_total, _ = jax.lax.while_loop(not_done, step, state)
     return rotations, steps, cg_total
 
 
@@ -223,7 +250,7 @@ def robust_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, alpha_s
         def reweight(residual_sq):
             return robust_weights(residual_sq, robust_loss, alpha)
 
-        rotations, mean_update, cg_iterations = _lie_step(
+        rotations, mean_update, cg_iterations, _ = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
             cg_maxiter, reweight)
         return (rotations, steps + 1, mean_update, jnp.maximum(alpha * decay, alpha_end),
@@ -262,7 +289,9 @@ def _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images):
     loops = int(np.sum(edge_i == edge_j))
     if loops:
         raise ValueError(f"{loops} edges join a camera to itself")
-    pairs = np.unique(np.sort(np.stack([edge_i, edge_j], 1), 1), axis=0)
+    # One int64 key per unordered pair: a 1-D unique (a row-wise unique sorts records).
+    low = np.minimum(edge_i, edge_j).astype(np.int64)
+    pairs = np.unique(low * num_images + np.maximum(edge_i, edge_j))
     if len(pairs) < num_edges:
         raise ValueError(f"{num_edges - len(pairs)} edges repeat another's pair of cameras "
                          "(in either direction): give each pair once")
@@ -299,7 +328,9 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     host_i, host_j = _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images)
     rel = jnp.asarray(rel_rotations)
     weights = jnp.asarray(confidences, rel.dtype)
-    bad = int(jnp.sum(~jnp.all(jnp.isfinite(rel), (-2, -1)) | ~jnp.isfinite(weights)))
+    # On the host (the inputs are concrete): eager JAX reductions cost more here.
+    bad = int(np.sum(~np.all(np.isfinite(np.asarray(rel)), (-2, -1))
+                     | ~np.isfinite(np.asarray(weights))))
     if bad:
         # A solve would carry the NaNs into CG's stopping test, which then stops at once.
         log.warning("sparse_cara: %d of %d edges are not finite; returning identities",
@@ -317,7 +348,7 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
                                                          options.robust_alpha_deg)
         tree_weights = robust.tree_weights(tree_weights, scores)
     tree = SpanningTree(host_i, host_j, tree_weights, num_images)
-    start = chain_tree(jnp.asarray(tree.parent), tree.to_parent(rel))
+    start = tree.start(rel)
     l1_steps = l1_cg = jnp.zeros((), jnp.int32)
     if robust_start:
         start, l1_steps, l1_cg = l1_stage(edge_i, edge_j, rel, weights, start, options,
@@ -325,37 +356,43 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     if cg_tol is None:
         cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
     if options.resolved_schedule(True) == "graduated":
-        rot, cao_cg, _ = _graduated(edge_i, edge_j, rel, weights, start, cg_tol, options,
-                                          num_images, cg_maxiter)
+        rot, robust_steps, cao_cg, _ = _graduated(edge_i, edge_j, rel, weights, start, cg_tol,
+                                                  options, num_images, cg_maxiter)
     else:
         rot, cao_cg = _sparse_cao(edge_i, edge_j, rel, weights, start, cg_tol, options,
                                   num_images=num_images, cg_maxiter=cg_maxiter)
-    rot, finite = finite_or_identity(rot)
+        robust_steps = options.num_iterations
+    rot, finite = _jit_finite_or_identity(rot)
     result = AveragingResult(rot, finite & tree.connected)
     if not return_info:
         return result
-    return result, SolveInfo(num_triangles, int(l1_steps), int(l1_cg), int(cao_cg))
+    return result, SolveInfo(num_triangles, int(l1_steps), int(l1_cg), int(cao_cg),
+                             int(robust_steps))
+
+
+_jit_finite_or_identity = jax.jit(finite_or_identity)
 
 
 def _graduated(edge_i, edge_j, rel, weights, start, cg_tol, options, num_images, cg_maxiter):
-    """The "graduated" schedule of `CaraOptions.robust_schedule`: `(rotations, CG
-    iterations in all, edges dropped by the residual filter)`."""
+    """The "graduated" schedule of `CaraOptions.robust_schedule`: `(rotations, steps,
+    CG iterations in all, edges dropped by the residual filter)`."""
     kwargs = dict(robust_loss=options.robust, max_steps=options.robust_max_iterations,
                   num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter)
     alpha = options.graduated_alpha_end_deg()
-    rot, _, cg_total = robust_stage(edge_i, edge_j, rel, weights, start,
-                                    options.robust_alpha_start_deg, alpha, options.robust_decay,
-                                    options.robust_tol_deg, cg_tol, **kwargs)
+    rot, steps, cg_total = robust_stage(edge_i, edge_j, rel, weights, start,
+                                        options.robust_alpha_start_deg, alpha,
+                                        options.robust_decay, options.robust_tol_deg, cg_tol,
+                                        **kwargs)
     dropped = 0
     if options.outlier_threshold_deg is not None:
         keep = residual_norms_deg(rot, rel, edge_i, edge_j) <= options.outlier_threshold_deg
         dropped = int(keep.size - jnp.sum(keep))
         if dropped:
-            rot, _, cg = robust_stage(edge_i, edge_j, rel, weights * keep, rot, alpha, alpha,
-                                      options.robust_decay, options.robust_tol_deg, cg_tol,
-                                      **kwargs)
-            cg_total = cg_total + cg
-    return rot, cg_total, dropped
+            rot, more, cg = robust_stage(edge_i, edge_j, rel, weights * keep, rot, alpha, alpha,
+                                         options.robust_decay, options.robust_tol_deg, cg_tol,
+                                         **kwargs)
+            steps, cg_total = steps + more, cg_total + cg
+    return rot, steps, cg_total, dropped
 
 
 def _np_residuals(rotations, rel, edge_i, edge_j):
