@@ -243,3 +243,33 @@ def test_method_failing_every_pair_is_dashed_not_nan():
     # No pairs at all: every averaged value is "-".
     empty = pair_protocol.summarize(np.array([]))
     assert all(empty[k] is None for k in ("mean", "median", "acc10", "auc10"))
+
+
+def test_wide_pairs_file_holds_the_poses_wide_pairs(seven_scenes_root, tmp_path):
+    """`wide_pairs` writes pairs of test frames whose relative rotation, read back by the
+    pair protocol, is the pose files' `R_1 R_0^T` (read here with numpy) and lies in the
+    angle range; names resolve under the root; K is the camera's."""
+    from earnet_jax.evaluation import wide_pairs
+
+    out = tmp_path / "wide.txt"
+    count = wide_pairs.wide_pairs("7scenes", seven_scenes_root, "all", out, num_pairs=12,
+                                  angle_range=(20.0, 45.0), frame_range=(400, 500))
+    pairs = pair_protocol.read_pairs(out)
+    assert count == len(pairs) >= 5
+    assert len({(p.name0, p.name1) for p in pairs}) == len(pairs)
+    k = np.loadtxt(seven_scenes_root / "camera-intrinsics.txt")
+    for pair in pairs:
+        t_wc0, t_wc1 = (np.loadtxt(seven_scenes_root / name.replace(".color.jpg", ".pose.txt"))
+                        for name in (pair.name0, pair.name1))
+        for t in (t_wc0, t_wc1):  # the files' blocks are near-orthonormal; Frame projects
+            t[:3, :3] = pair_protocol.project_to_rotation(t[:3, :3])
+        truth = t_wc1[:3, :3].T @ t_wc0[:3, :3]
+        np.testing.assert_allclose(pair.t_0to1[:3, :3], truth, atol=1e-6)
+        np.testing.assert_allclose(pair.t_0to1, np.linalg.inv(t_wc1) @ t_wc0, atol=1e-6)
+        angle = np.degrees(Rotation.from_matrix(
+            pair_protocol.project_to_rotation(truth)).magnitude())
+        assert 20.0 <= angle <= 45.0
+        assert (pair.rot0, pair.rot1) == (0, 0)
+        np.testing.assert_allclose(pair.k0, k, rtol=1e-6)
+        images, _, _ = pair_protocol.load_pair(pair, seven_scenes_root)
+        assert images[0].shape == (480, 640, 3)
