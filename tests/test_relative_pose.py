@@ -271,9 +271,10 @@ def test_pair_fit_reads_each_images_intrinsics(tmp_path):
     np.testing.assert_allclose(conf[0], large_k.confidences[0, 0, 1], atol=1e-6)
 
 
-def test_fit_matches_in_chunks_equal_one_batch(monkeypatch):
-    """`fit_pairs` forms its correlations a few pairs at a time (MATCH_CHUNK_FLOATS): the
-    fitted rotations and confidences equal those of all pairs in one batch."""
+def _unrelated_pairs_fit():
+    """`fit()` of configs/real_cpu.py's `fit_pairs` on 5 pairs of unrelated random feature
+    maps (4 x 6 at stride 8 of 32 x 48 images, and 16 x 24 at stride 2) from the
+    identity with confidence 0.5, read at call time (so that patched constants hold)."""
     from configs import real_cpu
     from earnet_jax.models import earnet as model_lib
 
@@ -286,13 +287,36 @@ def test_fit_matches_in_chunks_equal_one_batch(monkeypatch):
                       for _ in range(2))
     rel = jnp.broadcast_to(jnp.eye(3), (5, 3, 3))
     conf = jnp.full((5,), 0.5)
+    return lambda: jax.jit(lambda *a: net.apply({}, *a, (32, 48), method=net.fit_pairs))(
+        f_i, f_j, fine_i, fine_j, rel, conf)
 
-    def fit():
-        return jax.jit(lambda *a: net.apply({}, *a, (32, 48), method=net.fit_pairs))(
-            f_i, f_j, fine_i, fine_j, rel, conf)
 
+def test_fit_matches_in_chunks_equal_one_batch(monkeypatch):
+    """`fit_pairs` forms its correlations a few pairs at a time (MATCH_CHUNK_FLOATS): the
+    fitted rotations and confidences equal those of all pairs in one batch."""
+    from earnet_jax.models import earnet as model_lib
+
+    fit = _unrelated_pairs_fit()
     whole = fit()
     monkeypatch.setattr(model_lib, "MATCH_CHUNK_FLOATS", 3 * 24**2)  # 3 of 10 per chunk
     chunked = fit()
     for a, b in zip(whole, chunked, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_unsupported_fits_keep_the_heads_rotation_at_a_low_confidence(monkeypatch):
+    """Fits to unrelated feature maps hold few of their matches (5-7 % here): below
+    MIN_FIT_SHARE (raised to 0.5 for the test) the pair keeps the head's rotation (the
+    identity here) at MIN_FIT_CONFIDENCE; without the threshold the same fits move the
+    rotations away from it."""
+    from earnet_jax.models import earnet as model_lib
+
+    fit = _unrelated_pairs_fit()
+    monkeypatch.setattr(model_lib, "MIN_FIT_SHARE", 0.5)
+    rel, conf = (np.asarray(x) for x in fit())
+    np.testing.assert_allclose(rel, np.broadcast_to(np.eye(3), rel.shape), atol=1e-6)
+    np.testing.assert_allclose(conf, model_lib.MIN_FIT_CONFIDENCE)
+    monkeypatch.setattr(model_lib, "MIN_FIT_SHARE", 0.0)
+    rel, conf = (np.asarray(x) for x in fit())
+    moved = [_angle_deg(r, np.eye(3)) for r in rel]
+    assert max(moved) > 1.0 and np.all(conf < 0.5), (moved, conf)

@@ -71,10 +71,11 @@ PAIR_FIT_CONFIDENCES = ("head", "inliers")
 # its head rotation still joins the view graph, with next to no weight.
 MIN_FIT_CONFIDENCE = 1e-3
 # A pair whose fit holds fewer than this share of its matches within 1 px (both ways
-# averaged) keeps the head's rotation, at MIN_FIT_CONFIDENCE with "inliers": on wide
-# baselines such fits are wrong more often than the head (`benchmarks/fit_fallback.py`,
-# chosen on validation pairs: docs/experiments.md, "Wide baselines").
-MIN_FIT_SHARE = 0.0
+# averaged) keeps the head's rotation, at MIN_FIT_CONFIDENCE with "inliers", rather than
+# a fit that nothing supports. The largest share that cost nothing on wide validation
+# pairs (`benchmarks/fit_fallback.py`; docs/experiments.md, "Wide baselines"): there the
+# head was as wrong as such fits, and above it the fit was the better of the two.
+MIN_FIT_SHARE = 0.05
 # Correlation floats `fit_pairs` forms at once (256 MB): pairs of 15 x 20 maps all go
 # in one chunk, of 60 x 80 maps (480 x 640 images at stride 8) 2 at a time.
 MATCH_CHUNK_FLOATS = 2**26
