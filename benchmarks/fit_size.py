@@ -8,8 +8,9 @@ cameras' images as a user's `load_predictor` reads them, with and without their 
 
 For every source of the split (the run's own sets, `data/<split>/<source>/sets.npz`), the
 median and mean of the per-camera errors (degrees, after gauge alignment, as the test
-tables score them) of the predictor with the fit at each size, each with the images' K
-(`predict(images, intrinsics)`) and without (a camera of `model.match_focal` widths), and
+tables score them) of the predictor with the fit at each size, with the images' K
+(`predict(images, intrinsics)`; at the first size also without: a camera of
+`model.match_focal` widths), and
 the seconds a set takes (compiled; images decoded beforehand); identity, and with
 `--sift` the classical SIFT + 5-point + IRLS row on the same sets at the images' own
 resolution (`engine.evaluate_classical`). The head always reads the model's
@@ -96,7 +97,10 @@ def main(argv):
                 config = loaded.model_config.copy_and_resolve_references()
                 config.update(fit_image_size=size, pair_fit_matches=matches)
                 predict = inference.make_predict_fn(loaded.variables, config)
-                for with_k in (True, False):
+                # Without K once, at the first size: what the images' K are worth.
+                for with_k in (True, False) if size == sizes[0] else (True,):
+                    print(f"{name}: fit at {size}, {matches} matches, K {with_k}",
+                          file=sys.stderr, flush=True)
                     summary, seconds = score(
                         lambda x, k, p=predict, w=with_k: p(x, k if w else None),
                         images, ks, rotations)

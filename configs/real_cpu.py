@@ -43,6 +43,12 @@ without a robust loss (`benchmarks/fit_weighting.py`). Training and its validati
 model selection) run without the fit; the test tables and the exported models'
 predictors use it (docs/experiments.md, "The epipolar fit at inference").
 
+The fit matches and fits the images at 240x320 (`model.fit_image_size`; the head reads
+120x160): on the validation sets, 120x160 / 240x320 / 360x480 gave medians of 1.60 / 0.79
+/ 0.93 (HoloLens) and 0.67 / 0.72 / 0.60 (7-Scenes), means 1.14 / 0.76 / 0.77, at 1.2 /
+2.2 / 5.7 s a set (`benchmarks/fit_size.py`, seed 0's model). The fit is not trained:
+the size changes no step of training.
+
 Images keep their aspect ratio (scaled and centre-cropped to 120x160). The ImageNet
 encoder's units to stride 8 are all it runs, and all frozen (`frozen_blocks=6`).
 """
@@ -67,7 +73,7 @@ def get_config():
                         correlation_layout="displacements", feature_stride=8,
                         max_displacement=(7, 11), match_base=True, match_focal=0.95,
                         pair_fit="epipolar", pair_fit_confidence="inliers",
-                        pair_fit_robust="gm")
+                        pair_fit_robust="gm", fit_image_size=(240, 320))
     config.init_encoder = "imagenet"
     config.data.update(image_size=(120, 160), keep_aspect_ratio=True, num_workers=0,
                        random_image_order=True, val_reversed=True)

@@ -177,7 +177,7 @@ def test_model_pair_fit_recovers_a_turned_camera(seven_scenes_root, tmp_path):
     wide = cv2.resize(cv2.imread(str(seven_scenes_root / "seq-01" / "frame-000000.color.jpg")),
                       (320, 240), interpolation=cv2.INTER_AREA)[..., ::-1]
     config = real_cpu.get_config().model
-    config.update(image_size=(120, 160), keep_aspect_ratio=True)
+    config.update(image_size=(120, 160), keep_aspect_ratio=True, fit_image_size=None)
     focal = config.match_focal * 160  # the model's camera, centred, in pixels
     k_wide = np.array([[focal, 0, 159.5], [0, focal, 119.5], [0, 0, 1]])
     d_rotation = rotation_augment.camera_rotation(*np.radians([6.0, -3.0, 4.0]))
@@ -233,7 +233,7 @@ def test_pair_fit_reads_each_images_intrinsics(tmp_path):
     turned[:3, :3] = pose[:3, :3] @ d_rotation.T  # R_j = dR R_i
     images = np.stack([synthetic.render(room, p, k, width, height)[0] for p in (pose, turned)])
     config = real_cpu.get_config().model
-    config.update(image_size=(120, 160), keep_aspect_ratio=True)
+    config.update(image_size=(120, 160), keep_aspect_ratio=True, fit_image_size=None)
     variables = model_lib.init_variables(model_lib.build_model(config), jax.random.PRNGKey(0),
                                          2, (120, 160), {"xla_backend_optimization_level": 0})
     variables = torch_model.load_pretrained_encoder("imagenet", variables, config.encoder)

@@ -72,9 +72,9 @@ PAIR_FIT_CONFIDENCES = ("head", "inliers")
 MIN_FIT_CONFIDENCE = 1e-3
 # A pair whose fit holds fewer than this share of its matches within 1 px (both ways
 # averaged) keeps the head's rotation, at MIN_FIT_CONFIDENCE with "inliers", rather than
-# a fit that nothing supports. The largest share that cost nothing on wide validation
-# pairs (`benchmarks/fit_fallback.py`; docs/experiments.md, "Wide baselines"): there the
-# head was as wrong as such fits, and above it the fit was the better of the two.
+# a fit that nothing supports (unrelated random features reach 0.05-0.06). The largest
+# share that cost nothing on wide validation pairs (`benchmarks/fit_fallback.py`;
+# docs/experiments.md, "The fit at its own size, intrinsics and wide baselines").
 MIN_FIT_SHARE = 0.05
 # Correlation floats `fit_pairs` forms at once (256 MB): pairs of 15 x 20 maps all go
 # in one chunk, of 60 x 80 maps (480 x 640 images at stride 8) 2 at a time.
