@@ -36,9 +36,10 @@ from earnet_jax.evaluation import classical_frames, metrics  # noqa: E402
 from earnet_jax.evaluation import engine as evaluation  # noqa: E402
 
 
-def load_sets(run_config, workdir, split, name, source, max_sets):
-    """`(images [S, N, H, W, 3] uint8, K [S, N, 3, 3], rotations [S, N, 3, 3], index)` of a
-    source's sets in the run, at the cameras' resolution."""
+def load_sets(workdir, split, name, source, max_sets):
+    """`(images [S, N, H, W, 3] uint8, K [S, N, 3, 3], rotations [S, N, 3, 3], index,
+    lookup)` of a source's sets in the run, at the cameras' resolution; the
+    `FrameLookup` also serves the SIFT row."""
     index = make_sets.load_index(run_dir.sets_file(workdir, split, name))
     lookup = classical_frames.FrameLookup.from_split(source["dataset"], source["root"],
                                                      source["split"], source["frame_range"])
@@ -46,13 +47,12 @@ def load_sets(run_config, workdir, split, name, source, max_sets):
     loaded = [[lookup.load(path) for path in index["image_paths"][s]] for s in range(count)]
     images = np.stack([[image for image, _ in views] for views in loaded])
     ks = np.stack([[k for _, k in views] for views in loaded])
-    return images, ks, np.asarray(index["rotations"][:count]), index
+    return images, ks, np.asarray(index["rotations"][:count]), index, lookup
 
 
 def score(predict, images, ks, rotations):
     """`(summary dict, seconds a set)` of a predictor over sets, one set a call."""
-    jax_out = predict(images[:1], ks[:1])  # compile
-    np.asarray(jax_out.rotations)
+    np.asarray(predict(images[:1], ks[:1]).rotations)  # compile
     acc, seconds = metrics.ErrorAccumulator(), 0.0
     for s in range(len(images)):
         start = time.perf_counter()
@@ -89,8 +89,8 @@ def main(argv):
     print("| source | method | fit size | matches | K | median (deg) | mean (deg) | s / set |")
     print("|---|---|---|---:|---|---:|---:|---:|")
     for name, source in sources.data_sources(loaded.run_config, args.workdir, args.split):
-        images, ks, rotations, index = load_sets(loaded.run_config, args.workdir, args.split,
-                                                 name, source, args.max_sets)
+        images, ks, rotations, index, lookup = load_sets(args.workdir, args.split, name,
+                                                         source, args.max_sets)
         rows = []
         for size in sizes:
             for matches in match_counts:
@@ -112,9 +112,7 @@ def main(argv):
         rows.append(dict(method="identity", **identity.summary()))
         if args.sift:
             table, failed, total = evaluation.evaluate_classical(
-                index, classical_frames.FrameLookup.from_split(
-                    source["dataset"], source["root"], source["split"], source["frame_range"]),
-                max_sets=len(rotations), num_features=2000)
+                index, lookup, max_sets=len(rotations), num_features=2000)
             summary = table.summary()
             rows.append(dict(method="SIFT", failed_pairs=failed, total_pairs=total,
                              seconds_per_set=table.model_seconds / max(table.num_sets, 1),
