@@ -11,11 +11,20 @@ median and mean of the per-camera errors (degrees, after gauge alignment, as the
 tables score them) of the predictor with the fit at each size, with the images' K
 (`predict(images, intrinsics)`; at the first size also without: a camera of
 `model.match_focal` widths), and
-the seconds a set takes (compiled; images decoded beforehand); identity, and with
+the seconds a set takes (compiled; images decoded beforehand), NS / NT the sets solved of
+those scored (the errors are over the solved ones); identity, and with
 `--sift` the classical SIFT + 5-point + IRLS row on the same sets at the images' own
 resolution (`engine.evaluate_classical`). The head always reads the model's
 `image_size`: only the fit's matches change, so one trained model serves every size.
 Choose a size on `--split val`; the test split is for reporting it.
+
+`--sets NAME=FILE` (repeatable) scores sets indices of one's own instead of the run's
+split, e.g. wide-baseline sets (`python -m earnet_jax.evaluation.wide_pairs --set_size 7`);
+their images are read by the dataset, root, split and frame range of each index's meta
+(a relative root from the folder this runs in):
+
+    python benchmarks/fit_size.py --workdir runs/real --sizes 240x320 --sift \
+        --sets hololens=/tmp/wide_sets/hololens.npz --json /tmp/wide_sets/fit.json
 """
 
 import argparse
@@ -36,11 +45,36 @@ from earnet_jax.evaluation import classical_frames, metrics  # noqa: E402
 from earnet_jax.evaluation import engine as evaluation  # noqa: E402
 
 
-def load_sets(workdir, split, name, source, max_sets):
+def index_sources(specs):
+    """`[(name, index file, source)]` of `--sets NAME=FILE` entries, the source (dataset,
+    root, split, frame_range) from each index's meta. Raises ValueError for a malformed
+    entry, a repeated name, a missing file or root, or an index without sets."""
+    entries = []
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not (sep and name and path):
+            raise ValueError(f"--sets takes NAME=FILE, got {spec!r}")
+        if name in (n for n, _, _ in entries):
+            raise ValueError(f"--sets: name {name!r} given twice")
+        if not pathlib.Path(path).is_file():
+            raise ValueError(f"--sets {name}: no sets index {path}")
+        index = make_sets.load_index(path)
+        meta = index["meta"]
+        if not pathlib.Path(meta["root"]).is_dir():
+            raise ValueError(f"--sets {name}: the index's root {meta['root']} is not a folder")
+        if not len(index["rotations"]):
+            raise ValueError(f"--sets {name}: {path} holds no set")
+        frame_range = tuple(meta["frame_range"]) if meta["frame_range"] else None
+        entries.append((name, path, dict(dataset=meta["dataset"], root=meta["root"],
+                                         split=meta["split"], frame_range=frame_range)))
+    return entries
+
+
+def load_sets(index_file, source, max_sets):
     """`(images [S, N, H, W, 3] uint8, K [S, N, 3, 3], rotations [S, N, 3, 3], index,
-    lookup)` of a source's sets in the run, at the cameras' resolution; the
-    `FrameLookup` also serves the SIFT row."""
-    index = make_sets.load_index(run_dir.sets_file(workdir, split, name))
+    lookup)` of the sets of an index file of `source`'s frames, at the cameras'
+    resolution; the `FrameLookup` also serves the SIFT row."""
+    index = make_sets.load_index(index_file)
     lookup = classical_frames.FrameLookup.from_split(source["dataset"], source["root"],
                                                      source["split"], source["frame_range"])
     count = len(index["rotations"]) if max_sets < 0 else min(max_sets, len(index["rotations"]))
@@ -75,8 +109,14 @@ def main(argv):
                         help="comma-separated pair_fit_matches to try (empty: the model's)")
     parser.add_argument("--max_sets", type=int, default=-1, help="first sets a source (-1 all)")
     parser.add_argument("--sift", action="store_true", help="add the classical SIFT row")
+    parser.add_argument("--sets", action="append", default=[], metavar="NAME=FILE",
+                        help="score this sets index instead of the run's split (repeatable)")
     parser.add_argument("--json", default="")
     args = parser.parse_args(argv[1:])
+    try:
+        entries = index_sources(args.sets) if args.sets else None
+    except ValueError as error:
+        parser.error(str(error))
     flags.FLAGS(argv[:1], known_only=True)
 
     loaded = run_dir.load_model_and_config(run_dir.model_dir(args.workdir, args.stage))
@@ -84,13 +124,19 @@ def main(argv):
     match_counts = ([int(m) for m in args.matches.split(",")] if args.matches
                     else [loaded.model_config.pair_fit_matches])
     results = {}
-    print(f"{args.workdir} {args.stage}, {args.split} sets; model image_size "
+    if entries is None:
+        entries = [(name, run_dir.sets_file(args.workdir, args.split, name), source)
+                   for name, source in sources.data_sources(loaded.run_config, args.workdir,
+                                                             args.split)]
+    what = ", ".join(f"{n} {f}" for n, f, _ in entries) if args.sets else f"{args.split} sets"
+    print(f"{args.workdir} {args.stage}, {what}; model image_size "
           f"{tuple(loaded.model_config.image_size)}")
-    print("| source | method | fit size | matches | K | median (deg) | mean (deg) | s / set |")
-    print("|---|---|---|---:|---|---:|---:|---:|")
-    for name, source in sources.data_sources(loaded.run_config, args.workdir, args.split):
-        images, ks, rotations, index, lookup = load_sets(args.workdir, args.split, name,
-                                                         source, args.max_sets)
+    # NS / NT: the errors are over the sets a method solved (SIFT's can fail on wide sets).
+    print("| source | method | fit size | matches | K | median (deg) | mean (deg) | NS / NT "
+          "| s / set |")
+    print("|---|---|---|---:|---|---:|---:|---:|---:|")
+    for name, index_file, source in entries:
+        images, ks, rotations, index, lookup = load_sets(index_file, source, args.max_sets)
         rows = []
         for size in sizes:
             for matches in match_counts:
@@ -123,11 +169,13 @@ def main(argv):
             seconds = f"{row['seconds_per_set']:.3f}" if "seconds_per_set" in row else "-"
             print(f"| {name} ({len(rotations)} sets) | {row['method']} | {size} | "
                   f"{row.get('matches', '-')} | {k} | "
-                  f"{row['median']:.2f} | {row['mean']:.2f} | {seconds} |", flush=True)
+                  f"{row['median']:.2f} | {row['mean']:.2f} | {row['ns']}/{row['nt']} | "
+                  f"{seconds} |", flush=True)
         results[name] = rows
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(dict(
-            workdir=args.workdir, stage=args.stage, split=args.split, sources=results),
+            workdir=args.workdir, stage=args.stage, split=None if args.sets else args.split,
+            sets={n: str(f) for n, f, _ in entries}, sources=results),
             indent=1))
 
 

@@ -273,3 +273,98 @@ def test_wide_pairs_file_holds_the_poses_wide_pairs(seven_scenes_root, tmp_path)
         np.testing.assert_allclose(pair.k0, k, rtol=1e-6)
         images, _, _ = pair_protocol.load_pair(pair, seven_scenes_root)
         assert images[0].shape == (480, 640, 3)
+
+
+def _pose_rotations(image_paths):
+    """Camera-to-world rotations `[N, 3, 3]` (scipy `Rotation`) of 7-Scenes images, read
+    from their pose files with numpy; scipy projects the not quite orthonormal blocks."""
+    return Rotation.from_matrix(np.stack([
+        np.loadtxt(str(p).replace(".color.jpg", ".pose.txt").replace(".color.png", ".pose.txt"))
+        [:3, :3] for p in image_paths]))
+
+
+def test_wide_sets_lie_in_the_angle_range(seven_scenes_root, tmp_path):
+    """`wide_sets` writes 7-image sets whose angles, from the pose files (numpy, scipy),
+    lie in range by their rule: each image's to the set's first under "reference", every
+    pair's under "pairs"; no set in range, a missing root or an empty range is an error."""
+    from earnet_jax.data import make_sets
+    from earnet_jax.evaluation import wide_pairs
+
+    frames = dict(frame_range=(440, 500), frame_step=2)  # 30 frames: ~1 s a call
+    out = tmp_path / "reference.npz"
+    count = wide_pairs.wide_sets("7scenes", seven_scenes_root, "all", out, num_sets=6,
+                                 angle_range=(20.0, 45.0), rule="reference", **frames)
+    index = make_sets.load_index(out)
+    assert count == len(index["scan"]) == 6 and index["meta"]["rule"] == "reference"
+    assert index["image_paths"].shape == (6, 7)
+    assert len({frozenset(ids) for ids in index["frame_ids"].tolist()}) == 6
+    for paths, ids, rotations in zip(index["image_paths"], index["frame_ids"],
+                                     index["rotations"], strict=True):
+        assert len(set(ids)) == 7 and all(440 <= i < 500 and i % 2 == 0 for i in ids)
+        cam_to_world = _pose_rotations(paths)
+        np.testing.assert_allclose(rotations, cam_to_world.inv().as_matrix(), atol=1e-5)
+        angles = np.degrees((cam_to_world[1:].inv() * cam_to_world[0]).magnitude())
+        assert np.all((angles >= 20.0 - 1e-3) & (angles <= 45.0 + 1e-3)), angles
+
+    # Every pair: none at 20-45 deg along this path (nothing written), but some at 3-30.
+    with pytest.raises(ValueError, match=r"no 7-image set of rule 'pairs' .* 30 frames read"):
+        wide_pairs.wide_sets("7scenes", seven_scenes_root, "all", tmp_path / "none.npz",
+                             num_sets=6, angle_range=(20.0, 45.0), rule="pairs", **frames)
+    assert not (tmp_path / "none.npz").exists()
+    out = tmp_path / "pairs.npz"
+    assert wide_pairs.wide_sets("7scenes", seven_scenes_root, "all", out, num_sets=4,
+                                angle_range=(3.0, 30.0), rule="pairs", **frames) == 4
+    i, j = np.triu_indices(7, 1)
+    for paths in make_sets.load_index(out)["image_paths"]:
+        cam_to_world = _pose_rotations(paths)
+        angles = np.degrees((cam_to_world[j].inv() * cam_to_world[i]).magnitude())
+        assert np.all((angles >= 3.0 - 1e-3) & (angles <= 30.0 + 1e-3)), angles
+
+    for root, frame_range, message in ((tmp_path / "missing", (440, 500), "not a folder"),
+                                       (seven_scenes_root, (500, 440), "holds no frame"),
+                                       (seven_scenes_root, (9000, 9100), "0 frames read")):
+        with pytest.raises(ValueError, match=message):
+            wide_pairs.wide_sets("7scenes", root, "all", tmp_path / "bad.npz", num_sets=2,
+                                 angle_range=(20.0, 45.0), rule="reference",
+                                 frame_range=frame_range)
+
+
+def test_fit_size_reads_a_sets_index_of_ones_own(seven_scenes_root, tmp_path, capsys):
+    """`benchmarks/fit_size.py --sets NAME=FILE` finds an index's frames by its meta and
+    loads its sets as it loads a run's (images at the files' size, each image's K, the
+    index's rotations); a malformed entry, a missing file or root or an empty index is a
+    usage error before any model is read. (Scoring is the run's splits' code.)"""
+    import runpy
+
+    from earnet_jax.data import make_sets
+    from earnet_jax.evaluation import wide_pairs
+
+    fit_size = runpy.run_path(str(REPO / "benchmarks" / "fit_size.py"))
+    index_file = tmp_path / "wide.npz"
+    wide_pairs.wide_sets("7scenes", seven_scenes_root, "all", index_file, num_sets=2,
+                         angle_range=(20.0, 45.0), rule="reference", frame_range=(440, 500),
+                         frame_step=2)
+    (name, path, source), = fit_size["index_sources"]([f"wide={index_file}"])
+    assert (name, path) == ("wide", str(index_file))
+    assert source == dict(dataset="7scenes", root=str(seven_scenes_root.resolve()),
+                          split="all", frame_range=(440, 500))
+    images, ks, rotations, index, _ = fit_size["load_sets"](path, source, max_sets=-1)
+    assert images.shape == (2, 7, 480, 640, 3) and images.dtype == np.uint8
+    np.testing.assert_allclose(ks, np.broadcast_to(
+        np.loadtxt(seven_scenes_root / "camera-intrinsics.txt"), (2, 7, 3, 3)))
+    np.testing.assert_array_equal(rotations, make_sets.load_index(index_file)["rotations"])
+    first = cv2.cvtColor(cv2.imread(str(index["image_paths"][1, 3])), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(images[1, 3], first)
+
+    for stem, root in (("empty", seven_scenes_root), ("rootless", tmp_path / "missing")):
+        with open(tmp_path / f"{stem}.npz", "wb") as f:
+            np.savez(f, rotations=np.zeros((0, 7, 3, 3)), meta=np.array(json.dumps(dict(
+                dataset="7scenes", root=str(root), split="all", frame_range=None))))
+    for entry, message in (("wide", "takes NAME=FILE"), ("a=/no/such.npz", "no sets index"),
+                           (f"a={tmp_path / 'empty.npz'}", "holds no set"),
+                           (f"a={tmp_path / 'rootless.npz'}", "is not a folder"),
+                           (f"a={index_file} a={index_file}", "given twice")):
+        with pytest.raises(SystemExit):
+            fit_size["main"](["fit_size.py", "--workdir", str(tmp_path / "no_run"),
+                              *(f"--sets={e}" for e in entry.split(" "))])
+        assert message in capsys.readouterr().err
