@@ -16,7 +16,7 @@ RANSAC and the poses as ground truth; built once per run into a temporary folder
 few minutes on two cores), one graph per row.
 
 Solvers (`SOLVERS`): the robust sparse CARA (`sparse_cara(weighting="uniform",
-robust="gm")`: cycle-consistency tree, IRLS-L1, the graduated GM steps, alpha 40 ->
+robust="gm")`: cycle-consistency tree, IRLS-L1, the graduated GM steps, alpha
 20 -> 10 deg and on until the steps settle; "robust_fixed": 3 GM steps at 5 deg, the
 defaults before the graduated schedule; "robust10": 10 GM steps at 5 deg; "cauchy":
 Cauchy, graduated),

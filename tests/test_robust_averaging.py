@@ -360,7 +360,7 @@ def test_dense_robust_start_gradients(x64):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_graduated_default_beats_the_fixed_steps_at_5_deg_noise(seed):
-    """The default robust schedule on edge lists ("graduated": GM alpha 40 -> 20 -> 10 deg,
+    """The default robust schedule on edge lists ("graduated": GM alpha 20 -> 10 deg,
     then steps until they settle) against the known truth of a graph with 5 deg noise per
     axis and 20 % random outliers: median camera error under 2.9 deg, where the fixed
     3 GM steps at 5 deg (the old defaults) end above 3.1 (measured 2.56-2.73 vs

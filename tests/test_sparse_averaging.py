@@ -86,6 +86,65 @@ def test_sparse_cao_gradients(x64):
     check_grads(f, (v, conf), order=1, modes=("rev",))
 
 
+def _kruskal_forest(edge_i, edge_j, weights, n):
+    """Edge ids of the maximum spanning forest by Kruskal with union-find (brute-force
+    reference), and the number of components of the edges of positive weight."""
+    def find(parent, v):
+        while parent[v] != v:
+            parent[v] = parent[parent[v]]
+            v = parent[v]
+        return v
+
+    forest, parent = set(), list(range(n))
+    for e in np.argsort(-weights, kind="stable"):
+        a, b = find(parent, edge_i[e]), find(parent, edge_j[e])
+        if a != b:
+            parent[a] = b
+            forest.add(int(e))
+    positive = list(range(n))
+    for e in np.flatnonzero(weights > 0):
+        a, b = find(positive, edge_i[e]), find(positive, edge_j[e])
+        positive[a] = b
+    return forest, len({find(positive, v) for v in range(n)})
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_spanning_tree_is_the_maximum_forest(seed):
+    """SpanningTree against Kruskal: the same edges (distinct weights: a unique forest;
+    with tied zero weights, the same number and total weight), each vertex's parent edge
+    joins it to its parent (`flip` says which end it is), the parents reach a root
+    without cycles, one root a component, and `connected` as the components of the
+    positive edges say. Sparse random graphs are often forests; every third has zero
+    weights."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(20, 60))
+    e = rng.integers(0, n, (int(rng.integers(n // 2, 3 * n)), 2))
+    e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], 1), axis=0)
+    e[::2] = e[::2, ::-1]  # both orientations
+    i, j = e[:, 0], e[:, 1]
+    w = rng.permutation(len(i)) / len(i) + 0.5 / len(i)
+    if seed % 3 == 0:
+        w[rng.uniform(size=len(i)) < 0.3] = 0.0
+    tree = sparse_averaging.SpanningTree(i, j, w, n)
+    forest, components = _kruskal_forest(i, j, w, n)
+    roots = np.flatnonzero(tree.parent == np.arange(n))
+    edges = tree.parent_edge[tree.parent_edge >= 0]
+    if seed % 3:
+        assert set(edges.tolist()) == forest
+    assert len(edges) == len(forest) and w[edges].sum() == pytest.approx(w[list(forest)].sum())
+    assert len(roots) == n - len(forest) and tree.root in roots
+    assert np.all(tree.parent_edge[roots] == -1)
+    v = np.flatnonzero(tree.parent_edge >= 0)
+    pe = tree.parent_edge[v]
+    np.testing.assert_array_equal(np.where(tree.flip[v], i[pe], j[pe]), v)
+    np.testing.assert_array_equal(np.where(tree.flip[v], j[pe], i[pe]), tree.parent[v])
+    up = np.arange(n)
+    for _ in range(n):
+        up = tree.parent[up]
+    assert np.all(np.isin(up, roots))
+    assert tree.connected == (components == 1)
+
+
 def test_disconnected_and_zero_weights():
     rng = np.random.default_rng(3)
     pts = rng.uniform(size=(40, 3))

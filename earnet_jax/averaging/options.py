@@ -73,10 +73,10 @@ class CaraOptions:
     l1_iterations: int = 50
     l1_tol_deg: float = 0.05
     robust_schedule: str | None = None
-    robust_alpha_start_deg: float = 40.0
+    robust_alpha_start_deg: float = 20.0
     robust_decay: float = 0.5
     robust_max_iterations: int = 20
-    robust_tol_deg: float = 0.01
+    robust_tol_deg: float = 0.05
     robust_alpha_end_deg: float | None = None
     outlier_threshold_deg: float | None = None
 

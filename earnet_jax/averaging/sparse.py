@@ -62,33 +62,42 @@ class SpanningTree:
     """
 
     def __init__(self, edge_i, edge_j, weights, num_images):
-        edge_i, edge_j = np.asarray(edge_i), np.asarray(edge_j)
+        edge_i, edge_j = np.asarray(edge_i, np.int64), np.asarray(edge_j, np.int64)
         weights = np.asarray(weights, np.float64)
         n = num_images
         total = np.bincount(edge_i, weights, n) + np.bincount(edge_j, weights, n)
         self.root = int(np.argmax(total))
         # csgraph drops zero entries, so a maximum tree over w is a minimum tree over 2 - w > 0.
-        cost = scipy.sparse.coo_matrix((2.0 - np.clip(weights, 0.0, 1.0), (edge_i, edge_j)), (n, n))
-        tree = scipy.sparse.csgraph.minimum_spanning_tree(cost.tocsr())
+        cost = scipy.sparse.csr_matrix((2.0 - np.clip(weights, 0.0, 1.0), (edge_i, edge_j)),
+                                       (n, n))
+        tree = scipy.sparse.csgraph.minimum_spanning_tree(cost)
         _, pred = scipy.sparse.csgraph.breadth_first_order(tree, self.root, directed=False)
-        # A disconnected edge list gives a forest: each other component gets its own root.
-        num_comp, labels = scipy.sparse.csgraph.connected_components(tree, directed=False)
-        for c in range(num_comp):
-            members = np.flatnonzero(labels == c)
-            if labels[self.root] != c:
-                _, sub = scipy.sparse.csgraph.breadth_first_order(tree, members[0], directed=False)
-                pred[members] = sub[members]
+        if np.sum(pred < 0) > 1:  # a forest: each other component gets its own root
+            _, labels = scipy.sparse.csgraph.connected_components(tree, directed=False)
+            for c in np.unique(labels[pred < 0]):
+                if c != labels[self.root]:
+                    members = np.flatnonzero(labels == c)
+                    _, sub = scipy.sparse.csgraph.breadth_first_order(tree, members[0],
+                                                                      directed=False)
+                    pred[members] = sub[members]
         vertices = np.arange(n)
         is_root = pred < 0
         self.parent = np.where(is_root, vertices, pred).astype(np.int32)
-        ids = scipy.sparse.coo_matrix((np.arange(1, edge_i.size + 1), (edge_i, edge_j)), (n, n))
-        ids = (ids + ids.T).tocsr()
-        self.parent_edge = np.where(is_root, 0, np.asarray(ids[vertices, self.parent]).ravel() - 1)
-        self.parent_edge = np.where(is_root, -1, self.parent_edge).astype(np.int32)
+        # Each vertex's edge to its parent, by the sorted keys of the (unique) camera pairs.
+        key = np.minimum(edge_i, edge_j) * n + np.maximum(edge_i, edge_j)
+        order = np.argsort(key)
+        wanted = np.minimum(vertices, self.parent) * n + np.maximum(vertices, self.parent)
+        found = order[np.minimum(np.searchsorted(key, wanted, sorter=order), key.size - 1)]
+        self.parent_edge = np.where(is_root, -1, found).astype(np.int32)
         self.flip = ~is_root & (edge_i[np.maximum(self.parent_edge, 0)] == vertices)
-        positive = scipy.sparse.coo_matrix(
-            (np.ones(int(np.sum(weights > 0))), (edge_i[weights > 0], edge_j[weights > 0])), (n, n))
-        self.connected = scipy.sparse.csgraph.connected_components(positive, directed=False)[0] == 1
+        if np.all(weights > 0):  # the tree spans the edges of positive weight
+            self.connected = int(np.sum(is_root)) == 1
+        else:
+            positive = scipy.sparse.csr_matrix(
+                (np.ones(int(np.sum(weights > 0))), (edge_i[weights > 0], edge_j[weights > 0])),
+                (n, n))
+            self.connected = scipy.sparse.csgraph.connected_components(
+                positive, directed=False)[0] == 1
 
     def to_parent(self, rel_rotations):
         """`R_v R_parent(v)^T` per vertex from edge rotations `[E, 3, 3]` -> `[N, 3, 3]`."""
@@ -310,7 +319,7 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
         (`robust.cycle_consistency`), then `l1_stage`; otherwise the paper's CAI
         tree. The robust steps follow (`CaraOptions.resolved_schedule`): by default
         after the robust start the "graduated" GM / Cauchy steps (`robust_stage`:
-        alpha 40 -> 20 -> 10 deg, then until they settle, at most 20; with
+        alpha 20 -> 10 deg, then until they settle, at most 20; with
         `outlier_threshold_deg`, COLMAP's residual filter and the steps again),
         otherwise the T steps (`sparse_cao`); weights (confidences, or ones with
         weighting="uniform") multiply the robust and L1 weights.
