@@ -70,8 +70,9 @@ def resolve_sampling(sampling, scans):
     return sampling
 
 
-def _scan_seed(seed, scan_id):
-    # Stable per-scan stream: adding or removing scans leaves the others' sets unchanged.
+def scan_seed(seed, scan_id):
+    """The random generator of one scan's sets: a stable per-scan stream, so that adding
+    or removing scans leaves the others' sets unchanged (`wide_pairs` draws by it too)."""
     return np.random.default_rng([seed, zlib.crc32(scan_id.encode())])
 
 
@@ -79,7 +80,7 @@ def scan_sets(scan, *, sets_per_scan, set_size, overlap_range, seed, grid_width,
               sampling, angle_range):
     """The sets of one scan (`build_index` arguments; `sampling` resolved):
     `[(rows [set_size], overlaps [set_size, set_size], angles [set_size, set_size])]`.
-    Drawn from the scan's own seed (`_scan_seed`), so a scan's sets do not depend on
+    Drawn from the scan's own seed (`scan_seed`), so a scan's sets do not depend on
     which other scans are indexed with it (`data.shards` prepares scans one by one)."""
     if len(scan.frames) < set_size:
         log.warning("%s: only %d frames, no sets", scan.scan_id, len(scan.frames))
@@ -88,7 +89,7 @@ def scan_sets(scan, *, sets_per_scan, set_size, overlap_range, seed, grid_width,
     matrix = overlap_lib.overlap_matrix(clouds, rel_tol)
     rotations = np.stack([f.rotation for f in scan.frames])
     angles = sampling_lib.relative_angles(rotations)
-    rng = _scan_seed(seed, scan.scan_id)
+    rng = scan_seed(seed, scan.scan_id)
     if sampling == "overlap":
         chosen = sampling_lib.sample_sets(matrix, sets_per_scan, set_size, overlap_range, rng)
     else:

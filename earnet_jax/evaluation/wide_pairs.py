@@ -132,7 +132,7 @@ def _reference_index(dataset, root, split, out, *, num_sets, set_size, angle_ran
             if clouds.has_depth.all():  # as build_index: overlap only where depth says it
                 ok &= sampling_lib.pairs_in_range(overlaps, overlap_range)
             # The scan's own seed, as build_index: its sets do not depend on other scans.
-            rows = reference_sets(ok, num_sets, set_size, make_sets._scan_seed(seed, scan.scan_id))
+            rows = reference_sets(ok, num_sets, set_size, make_sets.scan_seed(seed, scan.scan_id))
             sets += [(scan_idx, r, overlaps[np.ix_(r, r)], angles[np.ix_(r, r)]) for r in rows]
         per_scan[scan.scan_id] = len(rows)
     if sets:
