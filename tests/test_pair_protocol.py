@@ -295,7 +295,7 @@ def test_wide_sets_lie_in_the_angle_range(seven_scenes_root, tmp_path):
     count = wide_pairs.wide_sets("7scenes", seven_scenes_root, "all", out, num_sets=6,
                                  angle_range=(20.0, 45.0), rule="reference", **frames)
     index = make_sets.load_index(out)
-    assert count == len(index["scan"]) == 6 and index["meta"]["rule"] == "reference"
+    assert count == len(index["scan"]) == 6 and index["meta"]["sampling"] == "reference"
     assert index["image_paths"].shape == (6, 7)
     assert len({frozenset(ids) for ids in index["frame_ids"].tolist()}) == 6
     for paths, ids, rotations in zip(index["image_paths"], index["frame_ids"],

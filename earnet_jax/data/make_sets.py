@@ -2,14 +2,16 @@
 
     python -m earnet_jax.data.make_sets --dataset scannet --root DIR --split train \
         --out sets.npz [--frame_range 0:500] [--frame_step 10] [--sets_per_scan 150] \
-        [--overlap_min 0.4 --overlap_max 0.8] [--sampling auto|overlap|angle] \
+        [--overlap_min 0.4 --overlap_max 0.8] [--sampling auto|overlap|angle|reference] \
         [--angle_min 5 --angle_max 30] [--num_outliers 0] [--seed 0]
 
 Sampling (`build_index`): "overlap" keeps sets whose pairwise overlaps lie in
 overlap_range; "angle" sets whose pairwise relative rotation angles lie in
 angle_range (degrees, `sampling.relative_angles`) and, where the frames have
 depth, whose overlaps lie in overlap_range as well (so that wide pairs still
-share content; `overlap_range=(0, 1)` drops that). Without a choice, datasets
+share content; `overlap_range=(0, 1)` drops that); "reference" the same for each
+image and the set's first only (`sampling.sample_sets_by_reference`: wide sets along
+paths where no set is wide in every pair). Without a choice, datasets
 without depth (DTU) are sampled by angle, the others by overlap.
 
 Index file (npz, no pickles; `load_index` reads it), with S sets of N images
@@ -56,7 +58,7 @@ def read_split(dataset, root, split, frame_range=None):
     return reader.read_split(root, split, frame_range)
 
 
-SAMPLINGS = ("overlap", "angle")
+SAMPLINGS = ("overlap", "angle", "reference")
 DEFAULT_ANGLE_RANGE = (5.0, 30.0)  # degrees, of the "angle" sampling
 
 
@@ -70,9 +72,8 @@ def resolve_sampling(sampling, scans):
     return sampling
 
 
-def scan_seed(seed, scan_id):
-    """The random generator of one scan's sets: a stable per-scan stream, so that adding
-    or removing scans leaves the others' sets unchanged (`wide_pairs` draws by it too)."""
+def _scan_seed(seed, scan_id):
+    # Stable per-scan stream: adding or removing scans leaves the others' sets unchanged.
     return np.random.default_rng([seed, zlib.crc32(scan_id.encode())])
 
 
@@ -80,7 +81,7 @@ def scan_sets(scan, *, sets_per_scan, set_size, overlap_range, seed, grid_width,
               sampling, angle_range):
     """The sets of one scan (`build_index` arguments; `sampling` resolved):
     `[(rows [set_size], overlaps [set_size, set_size], angles [set_size, set_size])]`.
-    Drawn from the scan's own seed (`scan_seed`), so a scan's sets do not depend on
+    Drawn from the scan's own seed (`_scan_seed`), so a scan's sets do not depend on
     which other scans are indexed with it (`data.shards` prepares scans one by one)."""
     if len(scan.frames) < set_size:
         log.warning("%s: only %d frames, no sets", scan.scan_id, len(scan.frames))
@@ -89,14 +90,15 @@ def scan_sets(scan, *, sets_per_scan, set_size, overlap_range, seed, grid_width,
     matrix = overlap_lib.overlap_matrix(clouds, rel_tol)
     rotations = np.stack([f.rotation for f in scan.frames])
     angles = sampling_lib.relative_angles(rotations)
-    rng = scan_seed(seed, scan.scan_id)
+    rng = _scan_seed(seed, scan.scan_id)
     if sampling == "overlap":
         chosen = sampling_lib.sample_sets(matrix, sets_per_scan, set_size, overlap_range, rng)
     else:
         allowed = (sampling_lib.pairs_in_range(matrix, overlap_range)
                    if clouds.has_depth.all() else None)
-        chosen = sampling_lib.sample_sets_by_angle(rotations, sets_per_scan, set_size,
-                                                   angle_range, rng, allowed=allowed)
+        sampler = (sampling_lib.sample_sets_by_angle if sampling == "angle"
+                   else sampling_lib.sample_sets_by_reference)
+        chosen = sampler(rotations, sets_per_scan, set_size, angle_range, rng, allowed=allowed)
     if len(chosen) < sets_per_scan:
         log.warning("%s: only %d of %d sets found", scan.scan_id, len(chosen), sets_per_scan)
     return [(row, matrix[np.ix_(row, row)], angles[np.ix_(row, row)]) for row in chosen]
@@ -144,8 +146,8 @@ def build_index(dataset, root, split, out, *, sets_per_scan, set_size=7, overlap
                 grid_width=40, rel_tol=0.1, sampling=None, angle_range=DEFAULT_ANGLE_RANGE):
     """Samples `sets_per_scan` sets per scan and writes the index. Returns `out`.
 
-    sampling: "overlap", "angle" or None (by depth; module docstring);
-    angle_range: `(lo, hi)` degrees of the "angle" sampling.
+    sampling: "overlap", "angle", "reference" or None (by depth; module docstring);
+    angle_range: `(lo, hi)` degrees of the "angle" and "reference" samplings.
 
     frame_range: `(a, b)`, frame numbers a <= k < b; frame_step: keep every
     k-th readable frame (ScanNet at 30 fps is very redundant: 10 is typical).

@@ -92,6 +92,36 @@ def sample_sets_by_angle(rotations, num_sets, set_size, angle_range_deg, rng=Non
     return grow_sets(ok, num_sets, set_size, rng, max_attempts)
 
 
+def sample_sets_by_reference(rotations, num_sets, set_size, angle_range_deg, rng=None,
+                             max_attempts=None, allowed=None):
+    """Sets of a reference frame and `set_size - 1` others whose rotation angles to it
+    (`relative_angles`) are in range; the others' angles to each other are free.
+
+    rotations: `[F, 3, 3]` world-to-camera; allowed: optional `[F, F]` bool that each
+    (reference, other) pair must satisfy as well. Returns int `[S, set_size]`: column 0
+    the reference, then the others ascending; S < num_sets where fewer distinct sets (as
+    frame sets, whatever their reference) were drawn in `max_attempts` (default 50 per
+    set) random draws of a reference and its others.
+    """
+    rng = rng if rng is not None else np.random.default_rng()
+    ok = pairs_in_range(relative_angles(rotations), angle_range_deg)
+    if allowed is not None:
+        ok &= allowed
+    np.fill_diagonal(ok, False)
+    references = np.flatnonzero(ok.sum(1) >= set_size - 1)
+    found, seen = [], set()
+    for _ in range((max_attempts or 50 * num_sets) if len(references) else 0):
+        reference = int(rng.choice(references))
+        others = np.sort(rng.choice(np.flatnonzero(ok[reference]), set_size - 1, replace=False))
+        frames = (reference, *map(int, others))
+        if frozenset(frames) not in seen:
+            seen.add(frozenset(frames))
+            found.append(frames)
+            if len(found) == num_sets:
+                break
+    return np.array(found, np.int64).reshape(-1, set_size)
+
+
 def view_graph(clouds, *, temporal_window=3, neighbours=10, candidates=40, min_overlap=0.1,
                rel_tol=0.1, max_angle_deg=90.0, chunk=1024):
     """Sparse view graph of a whole scan for large-scale inference.

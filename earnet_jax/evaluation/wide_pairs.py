@@ -33,23 +33,20 @@ What the angle range means for a set (`--rule`):
                sets.
     reference  the set's first image is its reference: each other image's rotation
                relative to it, and with depth its overlap with it, lies in range; the
-               other images' angles to each other are free (they may be close).
+               other images' angles to each other are free (they may be close)
+               (`make_sets.build_index(sampling="reference")`).
 A range that holds no set is an error, never a silently lowered range.
 """
 
-import json
 import pathlib
 
 import numpy as np
 from absl import app, flags, logging
 
 from earnet_jax.data import make_sets
-from earnet_jax.data import overlap as overlap_lib
-from earnet_jax.data import sampling as sampling_lib
 
-SET_RULES = ("pairs", "reference")
-# make_sets.build_index's overlap grid and depth tolerance: both rules measure overlap alike.
-GRID_WIDTH, REL_TOL = 40, 0.1
+# A set rule of `wide_sets` -> the `make_sets` sampling that draws by it.
+SET_RULES = {"pairs": "angle", "reference": "reference"}
 
 
 def check_frames(root, frame_range):
@@ -91,69 +88,12 @@ def wide_pairs(dataset, root, split, out, *, num_pairs, angle_range, overlap_ran
     return len(lines)
 
 
-def reference_sets(compatible, num_sets, set_size, rng, max_attempts=None):
-    """Up to `num_sets` distinct sets of a reference frame and `set_size - 1` frames
-    compatible with it.
-
-    compatible: `[F, F]` symmetric bool (diagonal ignored). Returns int `[S, set_size]`:
-    column 0 the reference, then the others ascending; S < num_sets where fewer distinct
-    sets (as frame sets, whatever their reference) were drawn in `max_attempts` (default
-    50 per set) random draws of a reference and its others.
-    """
-    ok = np.array(compatible, bool)
-    np.fill_diagonal(ok, False)
-    references = np.flatnonzero(ok.sum(1) >= set_size - 1)
-    found, seen = [], set()
-    for _ in range((max_attempts or 50 * num_sets) if len(references) else 0):
-        reference = int(rng.choice(references))
-        others = np.sort(rng.choice(np.flatnonzero(ok[reference]), set_size - 1, replace=False))
-        frames = (reference, *map(int, others))
-        if frozenset(frames) not in seen:
-            seen.add(frozenset(frames))
-            found.append(frames)
-            if len(found) == num_sets:
-                break
-    return np.array(found, np.int64).reshape(-1, set_size)
-
-
-def _reference_index(dataset, root, split, out, *, num_sets, set_size, angle_range,
-                     overlap_range, frame_range, frame_step, seed):
-    """`wide_sets` by the reference rule: writes the index `out`; returns its set count."""
-    scans, missing = make_sets.read_split(dataset, root, split, frame_range)
-    sets, per_scan = [], {}
-    for scan_idx, scan in enumerate(scans):
-        scan.frames = scan.frames[::frame_step]
-        rows = []
-        if len(scan.frames) >= set_size:
-            clouds = overlap_lib.frame_clouds(scan, GRID_WIDTH)
-            overlaps = overlap_lib.overlap_matrix(clouds, REL_TOL)
-            angles = sampling_lib.relative_angles(np.stack([f.rotation for f in scan.frames]))
-            ok = sampling_lib.pairs_in_range(angles, angle_range)
-            if clouds.has_depth.all():  # as build_index: overlap only where depth says it
-                ok &= sampling_lib.pairs_in_range(overlaps, overlap_range)
-            # The scan's own seed, as build_index: its sets do not depend on other scans.
-            rows = reference_sets(ok, num_sets, set_size, make_sets.scan_seed(seed, scan.scan_id))
-            sets += [(scan_idx, r, overlaps[np.ix_(r, r)], angles[np.ix_(r, r)]) for r in rows]
-        per_scan[scan.scan_id] = len(rows)
-    if sets:
-        arrays = make_sets.set_arrays(sets, scans, scans, set_size=set_size, num_outliers=0,
-                                      seed=seed)
-        meta = dict(dataset=dataset, root=str(root), split=split, set_size=set_size,
-                    num_outliers=0, outlier_source=None, sampling="angle", rule="reference",
-                    angle_range=list(angle_range), overlap_range=list(overlap_range),
-                    seed=seed, frame_range=list(frame_range) if frame_range else None,
-                    frame_step=frame_step, rel_tol=REL_TOL, grid_width=GRID_WIDTH,
-                    sets_per_scan=per_scan, missing_scans=missing)
-        with open(out, "wb") as f:
-            np.savez(f, **arrays, meta=np.array(json.dumps(meta)))
-    return len(sets)
-
-
 def wide_sets(dataset, root, split, out, *, num_sets, angle_range, set_size=7, rule="pairs",
               overlap_range=(0.1, 1.0), frame_range=None, frame_step=1, seed=0):
     """Samples up to `num_sets` wide-baseline sets of `set_size` images per scan by `rule`
     (module docstring) and writes them as a `make_sets` index `out` (`.npz`; meta holds the
-    resolved root and `rule`). Returns the number of sets, logged with the range.
+    resolved root and the rule's `sampling`). Returns the number of sets, logged with the
+    range.
 
     Raises ValueError for a missing root, an empty frame range, an unknown rule, or when
     no set lies in range (nothing is written then).
@@ -165,22 +105,15 @@ def wide_sets(dataset, root, split, out, *, num_sets, angle_range, set_size=7, r
         raise ValueError(f"a set needs at least 2 images, got set_size={set_size}")
     root, out = pathlib.Path(root).resolve(), pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if rule == "pairs":
-        make_sets.build_index(dataset, root, split, out, sets_per_scan=num_sets,
-                              set_size=set_size, overlap_range=overlap_range, seed=seed,
-                              frame_range=frame_range, frame_step=frame_step, sampling="angle",
-                              angle_range=angle_range)
-        count = len(make_sets.load_index(out)["scan"])
-        if not count:
-            out.unlink()
-    else:
-        count = _reference_index(dataset, root, split, out, num_sets=num_sets,
-                                 set_size=set_size, angle_range=angle_range,
-                                 overlap_range=overlap_range, frame_range=frame_range,
-                                 frame_step=frame_step, seed=seed)
+    make_sets.build_index(dataset, root, split, out, sets_per_scan=num_sets, set_size=set_size,
+                          overlap_range=overlap_range, seed=seed, frame_range=frame_range,
+                          frame_step=frame_step, sampling=SET_RULES[rule],
+                          angle_range=angle_range)
+    count = len(make_sets.load_index(out)["scan"])
     frames = "all" if frame_range is None else "{}:{}".format(*frame_range)
     where = f"{root} frames {frames} (step {frame_step})"
     if not count:  # the frame count tells an empty range from one without wide sets
+        out.unlink()
         scans, _ = make_sets.read_split(dataset, root, split, frame_range)
         read = sum(len(s.frames[::frame_step]) for s in scans)
         raise ValueError(f"no {set_size}-image set of rule {rule!r} at {angle_range[0]}-"
