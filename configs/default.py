@@ -58,6 +58,7 @@ def get_config():
             max_displacement=ml_collections.FieldReference(None, field_type=tuple),
             match_base=False,  # rotation bins: a residual on the features' matches' fit
             match_focal=0.95,  # focal length in image widths that the fit assumes
+            match_intrinsics=False,  # the fit reads each image's K (training too)
             pair_fit=None,  # "epipolar": at inference, pair rotations refitted to matches
             pair_fit_matches=1024,  # matches per pair that fit reads
             pair_fit_directions=64,  # translation directions it searches

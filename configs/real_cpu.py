@@ -24,10 +24,13 @@ both directions and averages them (`model.symmetric_pairs`), so that a set's est
 do not depend on its order at all; training steps are unchanged by it.
 
 The pair head starts from geometry (`model.match_base`): the rotation fitted to the
-mutual matches of the pair's frozen ImageNet features (a camera of 0.95 image widths'
-focal length, between the training cameras' 0.90-1.03), and its bins decode a residual
-on that fit. The PFA correlates those stride-8 features (`model.feature_stride=8`, 15x20
-maps) by displacement (`model.correlation_layout`, offsets up to 7 rows and 11 columns:
+mutual matches of the pair's frozen ImageNet features, and its bins decode a residual
+on that fit. The fit reads each image's K (`model.match_intrinsics`: the training
+cameras are 0.90, 0.91 and 1.03 image widths at 120x160, HoloLens' principal point 3.4
+px above the centre) in training and wherever K is given at inference; images given
+without K get a centred camera of 0.95 widths (`model.match_focal`). The PFA
+correlates those stride-8 features (`model.feature_stride=8`, 15x20 maps) by
+displacement (`model.correlation_layout`, offsets up to 7 rows and 11 columns:
 `model.max_displacement`), so that a rotation moves the same channels in any room.
 3 seeds lower on validation than without the fit, outside its spread, in both stages
 (docs/experiments.md, "A pair head that starts from its features' matches").
@@ -71,7 +74,7 @@ def get_config():
                         rotation_hidden=128, confidence_hidden=(64, 32), num_bins=120,
                         confidence_init="zero", symmetric_pairs=True,
                         correlation_layout="displacements", feature_stride=8,
-                        max_displacement=(7, 11), match_base=True, match_focal=0.95,
+                        max_displacement=(7, 11), match_base=True, match_intrinsics=True,
                         pair_fit="epipolar", pair_fit_confidence="inliers",
                         pair_fit_robust="gm", fit_image_size=(240, 320))
     config.init_encoder = "imagenet"

@@ -85,10 +85,11 @@ def to_model_intrinsics(intrinsics, images_hw, model_config, size=None):
 
 def check_intrinsics(intrinsics, shape, model_config):
     """Raises ValueError unless `intrinsics` are finite `shape + (3, 3)` pinhole matrices
-    (positive focal lengths, last row (0, 0, 1)) and the model reads them (`pair_fit`)."""
-    if not model_config.get("pair_fit"):
-        raise ValueError("intrinsics are read by model.pair_fit, which this model does not "
-                         "run: predict without them")
+    (positive focal lengths, last row (0, 0, 1)) and the model reads them (`pair_fit`,
+    `match_intrinsics`)."""
+    if not (model_config.get("pair_fit") or model_config.get("match_intrinsics")):
+        raise ValueError("intrinsics are read by model.pair_fit and model.match_intrinsics, "
+                         "neither of which this model runs: predict without them")
     k = np.asarray(intrinsics, np.float64)
     if k.shape != (*shape, 3, 3):
         raise ValueError(f"expected intrinsics of shape {(*shape, 3, 3)} (one K per image, "
@@ -124,13 +125,15 @@ def _jitted_predict(model_config_json):
     @jax.jit
     def predict(variables, images_uint8, intrinsics=None):
         n = images_uint8.shape[1]
+        head_k = None
         if intrinsics is not None:
-            intrinsics = to_model_intrinsics(intrinsics, images_uint8.shape[2:4], model_config,
-                                             fit_size)
+            images_hw = images_uint8.shape[2:4]
+            head_k = to_model_intrinsics(intrinsics, images_hw, model_config)
+            intrinsics = to_model_intrinsics(intrinsics, images_hw, model_config, fit_size)
         fit_images = None if fit_size is None else to_model_size(images_uint8, model_config,
                                                                  fit_size)
         out = net.apply(variables, to_model_size(images_uint8, model_config), train=False,
-                        intrinsics=intrinsics, fit_images=fit_images)
+                        intrinsics=intrinsics, fit_images=fit_images, head_intrinsics=head_k)
         rel = pairs_to_dense(out.relative_rotations, n, feature_ndim=2, transpose_fn=_transpose)
         rel = rel + jnp.eye(n)[:, :, None, None] * jnp.eye(3)  # diagonal was zero
         conf = pairs_to_dense(out.confidences, n)
@@ -146,8 +149,9 @@ def make_predict_fn(variables, model_config):
     inside to the model's `image_size`, squashed or scaled and centre-cropped
     as `keep_aspect_ratio` says (`resize`), and for `pair_fit` also to its
     `fit_image_size`. intrinsics: `[B, N, 3, 3]` K in pixels of the images given, moved
-    with the resize and crop; `pair_fit` fits each pair with its images' K (None: a
-    centred camera of `model.match_focal` image widths). Wrong
+    with the resize and crop; `pair_fit` fits each pair with its images' K, and with
+    `match_intrinsics` the head's match base does too (None: a centred camera of
+    `model.match_focal` image widths). Wrong
     rank, dtype, N < 2 or intrinsics that are not pinhole matrices raise ValueError.
     The variables are passed as a jit argument, not baked in as constants, so
     compilation stays fast for large models.
@@ -205,8 +209,9 @@ def _jitted_scene_parts(model_config_json):
         return feats, *net.apply(variables, to_model_size(images_uint8, model_config, fit_size),
                                  method=model_lib.EARNet.encode_with_fine)
 
-    def decode_pairs(module, f_i, f_j, fit_i, fit_j, fine_i, fine_j, intrinsics):
-        _, rel, conf = module.decode_pairs(f_i, f_j)
+    def decode_pairs(module, f_i, f_j, fit_i, fit_j, fine_i, fine_j, intrinsics, head_k):
+        _, rel, conf = module.decode_pairs(f_i, f_j, intrinsics=head_k,
+                                           image_hw=model_input_size(model_config)[0])
         if module.pair_fit:
             fit_i, fit_j = (f_i, f_j) if fit_i is None else (fit_i, fit_j)
             rel, conf = module.fit_pairs(fit_i, fit_j, fine_i, fine_j, rel, conf,
@@ -216,9 +221,9 @@ def _jitted_scene_parts(model_config_json):
 
     @jax.jit
     def decode(variables, f_i, f_j, fit_i=None, fit_j=None, fine_i=None, fine_j=None,
-               intrinsics=None):
+               intrinsics=None, head_intrinsics=None):
         return net.apply(variables, f_i, f_j, fit_i, fit_j, fine_i, fine_j, intrinsics,
-                         method=decode_pairs)
+                         head_intrinsics, method=decode_pairs)
 
     return encode, decode
 
@@ -242,7 +247,7 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     with the model's own CARA options (`CaraOptions.from_model_config`: T =
     `num_iterations`, as in the dense path); `averaging_kwargs` override them
     or set `cg_tol` and `cg_maxiter`. intrinsics: `[K, 3, 3]` K of the images in their
-    pixels, as for `make_predict_fn` (read by `pair_fit`).
+    pixels, as for `make_predict_fn` (read by `pair_fit` and `match_intrinsics`).
 
     Returns numpy `(rotations [K, 3, 3], relative_rotations [E, 3, 3],
     confidences [E], ok)`.
@@ -257,10 +262,13 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
         load, k = (lambda index: images[index]), len(images)
     edges = np.asarray(edges, np.int32).reshape(-1, 2)
     variables = jax.device_put(variables)
+    head_k = None
     if intrinsics is not None:
         check_intrinsics(intrinsics, (k,), model_config)
-        intrinsics = np.asarray(to_model_intrinsics(intrinsics, np.shape(load(0))[:2],
-                                                    model_config, fit_input_size(model_config)))
+        images_hw = np.shape(load(0))[:2]
+        head_k = np.asarray(to_model_intrinsics(intrinsics, images_hw, model_config))
+        intrinsics = np.asarray(to_model_intrinsics(intrinsics, images_hw, model_config,
+                                                    fit_input_size(model_config)))
 
     files = (feature_file,) + ((None,) * 2 if feature_file is None else tuple(
         pathlib.Path(feature_file).with_name(f"{pathlib.Path(feature_file).stem}_{kind}.npy")
@@ -281,10 +289,11 @@ def predict_scene(variables, model_config, images, edges, *, num_images=None, im
     conf = np.empty((len(edges),), np.float32)
     for start in range(0, len(edges), edge_batch):
         chunk = _padded(edges[start:start + edge_batch], edge_batch)
-        pair_k = None if intrinsics is None else (intrinsics[chunk[:, 0]],
-                                                  intrinsics[chunk[:, 1]])
+        pair_k, head_pair_k = ((None, None) if intrinsics is None else tuple(
+            (x[chunk[:, 0]], x[chunk[:, 1]]) for x in (intrinsics, head_k)))
         r, c = decode(variables, *(None if x is None else x[chunk[:, side]]
-                                   for x in stores for side in (0, 1)), intrinsics=pair_k)
+                                   for x in stores for side in (0, 1)), intrinsics=pair_k,
+                      head_intrinsics=head_pair_k)
         stop = min(start + edge_batch, len(edges))
         rel[start:stop] = np.asarray(r)[:stop - start]
         conf[start:stop] = np.asarray(c)[:stop - start]

@@ -133,11 +133,13 @@ def ema_decay_at(decay, step):
 def stage_loss(model, stage, params, batch_stats, batch, rng):
     """Training loss of one global batch and the new BatchNorm statistics.
 
-    batch: images `[B, N, H, W, 3]`, rotations `[B, N, 3, 3]` (N = 2 for pretraining).
+    batch: images `[B, N, H, W, 3]`, rotations `[B, N, 3, 3]` (N = 2 for pretraining), and
+    with `model.match_intrinsics` their K `[B, N, 3, 3]` (`intrinsics`).
     """
     out, updates = model.apply(
         {"params": params, "batch_stats": batch_stats}, batch["images"], train=True,
-        use_averaging=stage == E2E, mutable=["batch_stats"], rngs={"dropout": rng})
+        use_averaging=stage == E2E, head_intrinsics=batch.get("intrinsics"),
+        mutable=["batch_stats"], rngs={"dropout": rng})
     if stage == PRETRAIN:
         targets = losses.relative_targets(batch["rotations"])
         if out.base_rotations is not None:  # the bins hold R_ij base^T (`model.match_base`)

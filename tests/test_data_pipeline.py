@@ -228,15 +228,18 @@ def test_random_image_order_keeps_each_image_with_its_label(prepared, images_per
 
 
 class _ReadsIntrinsics:
-    """A model that "fits" (`pair_fit`) and returns each pair's first focal length as its
-    confidence: what the evaluation engine gave it as K."""
+    """A model that "fits" (`pair_fit`) and returns as each pair's confidence its first
+    image's fx in the K the engine gave it, plus 1000 times its fy in the head's K
+    (`head_intrinsics`, where given)."""
 
     pair_fit = "epipolar"
+    match_intrinsics = True
 
     def __init__(self):
         self.shapes = None  # (head's images, fit's images) shapes, as traced
 
-    def apply(self, variables, images, train, use_averaging, intrinsics, fit_images=None):
+    def apply(self, variables, images, train, use_averaging, intrinsics, fit_images=None,
+              head_intrinsics=None):
         import jax.numpy as jnp
 
         from earnet_jax.view_pairs import pair_indices
@@ -246,6 +249,8 @@ class _ReadsIntrinsics:
         i, _ = pair_indices(images.shape[1])
         conf = jnp.zeros(images.shape[:1] + i.shape) if intrinsics is None else \
             intrinsics[:, i, 0, 0]
+        if head_intrinsics is not None:
+            conf = conf + 1000 * head_intrinsics[:, i, 1, 1]
         rel = jnp.broadcast_to(jnp.eye(3), conf.shape + (3, 3))
         return type("Out", (), dict(relative_rotations=rel, confidences=conf))
 
@@ -254,8 +259,9 @@ def test_evaluation_batches_carry_each_images_intrinsics(prepared, index_file):
     """With `intrinsics=True` evaluation batches hold each image's K moved from the image
     file's 64x48 grid to the prepared 32x32 one (pixel edges on pixel edges: x' + 0.5 =
     (x + 0.5) s), and the evaluation engine hands them to a model with `pair_fit` (with a
-    `head_input`, the batch's images as the fit's and resized for the head); training
-    batches hold none."""
+    `head_input`, the batch's images as the fit's and resized for the head, their K moved
+    to the head's grid for its match base); training batches hold them only when asked
+    (`model.match_intrinsics`)."""
     from earnet_jax.evaluation import engine
     from earnet_jax.models import earnet as model_lib
 
@@ -264,18 +270,26 @@ def test_evaluation_batches_carry_each_images_intrinsics(prepared, index_file):
                                             train=False, intrinsics=True)))
     sx, sy = 32 / 64, 32 / 48
     moved = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-    np.testing.assert_allclose(batch["intrinsics"], moved @ index["intrinsics"][:3], rtol=1e-12)
-    train = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=3, seed=0,
-                                            train=True, intrinsics=True)))
-    assert "intrinsics" not in train
+    np.testing.assert_allclose(batch["intrinsics"], moved @ index["intrinsics"][:3], rtol=1e-6)
+    for intrinsics in (False, True):
+        train = next(iter(pipeline.make_dataset(prepared, image_size=32, batch_size=3, seed=0,
+                                                train=True, intrinsics=intrinsics)))
+        assert ("intrinsics" in train) == intrinsics
+    cameras = np.unique(moved @ index["intrinsics"].reshape(-1, 3, 3), axis=0)
+    for k in train["intrinsics"].reshape(-1, 3, 3):  # the shuffled sets' own cameras
+        assert np.abs(cameras - k).max((1, 2)).min() < 1e-5
     methods = {"EAR-Net": engine.variant_method("EAR-Net", model_lib.default_model_config())}
     i, _ = np.triu_indices(batch["images"].shape[1], 1)
     for head_input in (None, ((16, 24), False)):  # batches at the fit's own size
         model = _ReadsIntrinsics()
         _, extras = engine.evaluate_sets(engine.Predictor(model, head_input=head_input), {},
                                          [batch], methods, with_extras=True)
+        # Without a head_input the model reads `intrinsics` on the images' own grid; with
+        # one, the head's K is moved 32x32 -> 16x24 (squashed): fy' = fy 16 / 32.
+        head_fy = 0 if head_input is None else batch["intrinsics"][:, i, 1, 1] * 16 / 32
         np.testing.assert_allclose(extras["confidences"],
-                                   batch["intrinsics"][:, i, 0, 0].ravel(), rtol=1e-6)
+                                   (batch["intrinsics"][:, i, 0, 0] + 1000 * head_fy).ravel(),
+                                   rtol=1e-6)
         shape = batch["images"].shape
         assert model.shapes == ((shape, None) if head_input is None else
                                 ((*shape[:2], 16, 24, 3), shape))

@@ -68,6 +68,31 @@ def test_fitted_rotation_recovers_a_camera_that_only_rotates(angles):
     assert 0.3 < float(support[0]) <= 1.0
 
 
+def test_fitted_rotation_reads_each_images_intrinsics():
+    # The same rotating camera with a long lens (1.8 image widths) and an off-centre
+    # principal point, each cell's ray from K^-1 of its pixel: with K the fit finds the
+    # rotation, with the default centred camera of 0.95 widths it does not.
+    (h, w), (height, width) = (15, 20), (120, 160)
+    k = np.array([[1.8 * width, 0, 70.0], [0, 1.8 * width, 66.0], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    frequencies, phases = rng.normal(scale=12.0, size=(64, 3)), rng.uniform(0, 6.3, 64)
+    true = Rotation.from_euler("YXZ", (4.0, -2.0, 3.0), degrees=True).as_matrix()
+    y, x = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    pixels = np.stack([x * width / w - 0.5, y * height / h - 0.5, np.ones_like(x)], -1)
+    rays = pixels.reshape(-1, 3) @ np.linalg.inv(k).T
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    f_i = _sphere_features(rays, frequencies, phases).reshape(1, h, w, 64)
+    f_j = _sphere_features(rays @ true, frequencies, phases).reshape(1, h, w, 64)
+    q = model_lib.correlation_volume(jnp.asarray(f_i, jnp.float32),
+                                     jnp.asarray(f_j, jnp.float32), "cosine")
+    pair_k = (jnp.asarray(k[None], jnp.float32),) * 2
+    errors = [np.degrees(Rotation.from_matrix(np.asarray(fitted[0]) @ true.T).magnitude())
+              for fitted, _ in (match_rotation.fitted_rotations(q, w, 0.95, intrinsics=pair_k,
+                                                                image_hw=(height, width)),
+                                match_rotation.fitted_rotations(q, w, 0.95))]
+    assert errors[0] < 0.3 < 1.0 < errors[1], errors
+
+
 def test_refined_matches_are_the_brute_force_window_peaks():
     # Random features, coarse matches anywhere: each fine cell's match is the best cosine
     # within one fine cell of where its coarse match puts it (numpy loops), parabola-placed.
@@ -179,6 +204,12 @@ def test_match_base_rotations_and_pretraining_targets_are_residuals_on_the_fit()
         return out, fit, loss, train_out
 
     out, fit, loss, train_out = run(variables)
+    _check_residual_on_the_fit(out, fit, loss, train_out, rotations)
+
+
+def _check_residual_on_the_fit(out, fit, loss, train_out, rotations):
+    """The head's rotations are its bins' residual on `fit`, and the pretraining loss is
+    the cross-entropy of the bins of `R_ij base^T`."""
     np.testing.assert_allclose(np.asarray(out.base_rotations[:, 0]), np.asarray(fit),
                                atol=1e-5)
     angles = geometry.expected_angle(out.euler_logits)
@@ -190,3 +221,91 @@ def test_match_base_rotations_and_pretraining_targets_are_residuals_on_the_fit()
     residual = rel @ np.swapaxes(np.asarray(train_out.base_rotations), -1, -2)
     expected = losses.euler_cross_entropy(train_out.euler_logits, jnp.asarray(residual))
     np.testing.assert_allclose(float(loss), float(jnp.mean(expected)), rtol=1e-5)
+
+
+def test_match_base_reads_each_images_intrinsics_in_training_and_at_inference():
+    """`match_intrinsics`: the base is the fit with each image's K (`head_intrinsics`, or
+    `intrinsics` when the fit reads the head's images), in training steps too; the same
+    model without the key ignores K."""
+    config = _tiny_match_base_config()
+    config.match_intrinsics = True
+    model = model_lib.build_model(config)
+    fixed = model_lib.build_model(_tiny_match_base_config())
+    images = jax.random.uniform(jax.random.PRNGKey(1), (2, 2, 48, 64, 3)) * 255
+    rotations = jnp.asarray(Rotation.random(4, random_state=2).as_matrix().reshape(2, 2, 3, 3),
+                            jnp.float32)
+    k = np.array([[[1.6 * 64, 0, 30.0], [0, 1.6 * 64, 25.0], [0, 0, 1]],
+                  [[1.2 * 64, 0, 33.0], [0, 1.2 * 64, 22.0], [0, 0, 1]]])
+    k = jnp.asarray(np.broadcast_to(k, (2, 2, 3, 3)), jnp.float32)  # a camera per image
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (48, 64),
+                                         {"xla_backend_optimization_level": 0})
+
+    @jax.jit
+    def run(variables):
+        out = model.apply(variables, images, train=False, use_averaging=False,
+                          head_intrinsics=k)
+        as_fit = model.apply(variables, images, train=False, use_averaging=False,
+                             intrinsics=k)
+        ignored = fixed.apply(variables, images, train=False, use_averaging=False,
+                              head_intrinsics=k)
+        plain = fixed.apply(variables, images, train=False, use_averaging=False)
+        feats = model.apply(variables, images.reshape(4, 48, 64, 3),
+                            method=model_lib.EARNet.encode).reshape(2, 2, 6, 8, -1)
+        q = model_lib.correlation_volume(feats[:, 0], feats[:, 1], "cosine")
+        fit, _ = match_rotation.fitted_rotations(q, 8, 0.95, intrinsics=(k[:, 0], k[:, 1]),
+                                                 image_hw=(48, 64))
+        loss, _ = training.stage_loss(model, training.PRETRAIN, variables["params"],
+                                      variables["batch_stats"],
+                                      dict(images=images, rotations=rotations, intrinsics=k),
+                                      jax.random.PRNGKey(3))
+        train_out, _ = model.apply(variables, images, train=True, use_averaging=False,
+                                   head_intrinsics=k, mutable=["batch_stats"])
+        return out, as_fit, ignored, plain, fit, loss, train_out
+
+    out, as_fit, ignored, plain, fit, loss, train_out = run(variables)
+    _check_residual_on_the_fit(out, fit, loss, train_out, rotations)
+    np.testing.assert_allclose(np.asarray(as_fit.base_rotations), np.asarray(out.base_rotations),
+                               atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(ignored.base_rotations),
+                                  np.asarray(plain.base_rotations))
+    assert np.abs(np.asarray(out.base_rotations) - np.asarray(plain.base_rotations)).max() > 1e-3
+
+
+def test_predictors_move_each_images_intrinsics_to_the_match_base():
+    """`make_predict_fn` and `predict_scene` give a `match_intrinsics` model the K of the
+    images given (96x128) moved to the head's 48x64 (squashed: x' + 0.5 = (x + 0.5) / 2),
+    and the pairs' rotations follow K; a model that reads no K refuses it."""
+    import earnet_jax
+    from earnet_jax.data import resize
+
+    config = _tiny_match_base_config()
+    config.update(match_intrinsics=True, image_size=(48, 64))
+    model = model_lib.build_model(config)
+    variables = model_lib.init_variables(model, jax.random.PRNGKey(0), 2, (48, 64),
+                                         {"xla_backend_optimization_level": 0})
+    images = np.asarray(jax.random.uniform(jax.random.PRNGKey(4), (1, 3, 96, 128, 3)) * 255,
+                        np.uint8)
+    k = np.array([[1.7 * 128, 0, 60.0], [0, 1.7 * 128, 50.0], [0, 0, 1]])
+    moved = np.array([[0.5, 0, -0.25], [0, 0.5, -0.25], [0, 0, 1]]) @ k
+
+    @jax.jit
+    def heads(variables):  # with the moved K, and with the default camera
+        return [model.apply(variables, resize.resize_images(images, (48, 64)), train=False,
+                            use_averaging=False, head_intrinsics=head_k).relative_rotations[0]
+                for head_k in (np.broadcast_to(moved, (1, 3, 3, 3)), None)]
+
+    head, plain = (np.asarray(x) for x in heads(variables))
+    assert np.abs(head - plain).max() > 1e-3
+    with_k = earnet_jax.make_predict_fn(variables, config)(images,
+                                                           np.broadcast_to(k, (1, 3, 3, 3)))
+    for (i, j), rel in zip([(0, 1), (0, 2), (1, 2)], head, strict=True):
+        np.testing.assert_allclose(np.asarray(with_k.relative_rotations[0, i, j]), rel,
+                                   atol=1e-5)
+    _, rel, _, _ = earnet_jax.predict_scene(variables, config, images[0],
+                                            np.array([[0, 1], [1, 2]]), edge_batch=2,
+                                            intrinsics=np.stack([k] * 3))
+    np.testing.assert_allclose(rel, np.asarray(with_k.relative_rotations[0, [0, 1], [1, 2]]),
+                               atol=1e-5)
+    config.match_intrinsics = False
+    with pytest.raises(ValueError, match="neither"):
+        earnet_jax.make_predict_fn(variables, config)(images, np.broadcast_to(k, (1, 3, 3, 3)))

@@ -45,7 +45,7 @@ def test_flipped_renders_are_related_by_the_mirrored_labels(turn_deg):
     pose_j[:3, :3] = pose_i[:3, :3] @ turn.T  # world-to-camera R_j = turn R_i
     images = np.stack([_render(room, pose_i, K), _render(room, pose_j, K)])
     rotations = np.stack([pose_i[:3, :3].T, pose_j[:3, :3].T]).astype(np.float32)
-    flipped, mirrored = mirror.mirror_set(images, rotations)
+    flipped, mirrored, k_out = mirror.mirror_set(images, rotations, np.stack([K, K]))
 
     np.testing.assert_array_equal(flipped, images[:, :, ::-1])
     for r, m in zip(rotations, mirrored, strict=True):
@@ -55,6 +55,7 @@ def test_flipped_renders_are_related_by_the_mirrored_labels(turn_deg):
                                    want, atol=1e-5)  # yaw and roll change sign, pitch stays
     k_mirrored = K.copy()
     k_mirrored[0, 2] = WIDTH - 1 - K[0, 2]
+    np.testing.assert_allclose(k_out, np.stack([k_mirrored] * 2), atol=1e-12)
     rel, rel_mirrored = rotations[1] @ rotations[0].T, mirrored[1] @ mirrored[0].T
     assert _warp_error(*images, K, rel) < 6.0  # the renders are what the test assumes
     exact = _warp_error(*flipped, k_mirrored, rel_mirrored)
@@ -67,15 +68,23 @@ def test_pipeline_flips_images_and_mirrors_labels(tiny_dataset_root, tmp_path):
     index = make_sets.build_index("scannet", tiny_dataset_root, "train", tmp_path / "sets.npz",
                                   sets_per_scan=4, set_size=3, overlap_range=(0.3, 1.0), seed=0)
     kw = dict(image_size=32, seed=2, train=True, random_order=True)
+    s_diag = np.array([-1.0, 1.0, 1.0])
 
     def take(batch_size=4, **extra):
         return next(iter(pipeline.make_dataset(index, batch_size=batch_size, **kw, **extra)))
 
-    plain, off, on = take(), take(mirror_probability=0.0), take(mirror_probability=1.0)
+    plain, off, on = (take(intrinsics=True), take(mirror_probability=0.0, intrinsics=True),
+                      take(mirror_probability=1.0, intrinsics=True))
     for key in plain:
         np.testing.assert_array_equal(off[key], plain[key])
+    # The flipped pixel x' = W - 1 - x of any ray is where the mirrored K sends S ray.
+    ray = np.array([0.3, -0.2, 1.0])
+    for k, k_flipped in zip(plain["intrinsics"].reshape(-1, 3, 3),
+                            on["intrinsics"].reshape(-1, 3, 3), strict=True):
+        x, x_flipped = k.astype(float) @ ray, k_flipped.astype(float) @ (s_diag * ray)
+        np.testing.assert_allclose(x_flipped[:2], [32 - 1 - x[0], x[1]], atol=1e-4)
     np.testing.assert_array_equal(on["images"], plain["images"][:, :, :, ::-1])
-    s = np.diag([-1.0, 1.0, 1.0])
+    s = np.diag(s_diag)
     np.testing.assert_allclose(on["rotations"], s @ plain["rotations"] @ s, atol=1e-6)
     np.testing.assert_array_equal(on["jitter"], plain["jitter"])
     half = take(mirror_probability=0.5, batch_size=16)

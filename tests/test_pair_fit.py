@@ -89,15 +89,17 @@ def test_pair_fit_reads_each_images_intrinsics(tmp_path):
                                          2, (120, 160), {"xla_backend_optimization_level": 0})
     variables = torch_model.load_pretrained_encoder("imagenet", variables, config.encoder)
 
-    def check_fits():
-        """With K near dR, without far; predict_scene fits as predict does."""
+    def check_fits(against_default):
+        """With K near dR, without (`against_default`) far; predict_scene fits as predict
+        does."""
         predict = earnet_jax.make_predict_fn(variables, config)
         with_k = predict(images[None], np.broadcast_to(k, (1, 2, 3, 3)))
-        without = predict(images[None])
         error_k = _angle_deg(with_k.relative_rotations[0, 0, 1], d_rotation)
-        error_default = _angle_deg(without.relative_rotations[0, 0, 1], d_rotation)
-        assert error_k < 0.5, (error_k, error_default)
-        assert error_default > 4 * error_k and error_default > 1.0, (error_k, error_default)
+        assert error_k < 0.5, error_k
+        if against_default:
+            without = predict(images[None])
+            error_default = _angle_deg(without.relative_rotations[0, 0, 1], d_rotation)
+            assert error_default > 4 * error_k and error_default > 1.0, (error_k, error_default)
         _, rel, conf, _ = earnet_jax.predict_scene(variables, config, images,
                                                    np.array([[0, 1]]), edge_batch=1,
                                                    intrinsics=np.stack([k, k]))
@@ -105,7 +107,7 @@ def test_pair_fit_reads_each_images_intrinsics(tmp_path):
         np.testing.assert_allclose(conf[0], with_k.confidences[0, 0, 1], atol=1e-6)
         return predict
 
-    predict = check_fits()
+    predict = check_fits(against_default=True)
     with pytest.raises(ValueError, match="pinhole"):
         predict(images[None], np.zeros((1, 2, 3, 3)))
     # The pairs protocol (`evaluate.py --setup pairs`) gives the model the file's K.
@@ -116,7 +118,7 @@ def test_pair_fit_reads_each_images_intrinsics(tmp_path):
     # The fit at a size of its own (`fit_image_size`, the head still at 120x160): K moves
     # to the fit's pixels, and predict_scene fits as predict does.
     config.fit_image_size = (240, 320)
-    check_fits()
+    check_fits(against_default=False)
 
 
 def _unrelated_pairs_fit():

@@ -94,10 +94,11 @@ def test_labels_are_the_renderers_poses(axis):
     k = synthetic.default_intrinsics(width, height)
     ranges = ra.RotationRanges(5, 5, 5)
     source = _render(room, pose, k, width, height)
-    images, labels = ra.rotate_images(source[None], pose[None, :3, :3].transpose(0, 2, 1),
-                                      k[None], d_rotation[None], ranges)
+    images, labels, k_given = ra.rotate_images(
+        source[None], pose[None, :3, :3].transpose(0, 2, 1), k[None], d_rotation[None], ranges)
     np.testing.assert_allclose(labels[0], target[:3, :3].T, atol=1e-6)
     k_out = ra.zoomed_intrinsics(k, ra.border_safe_zoom(k, (height, width), ranges))
+    np.testing.assert_allclose(k_given[0], k_out, rtol=1e-12)  # the camera it rendered
     rendered = _render(room, target, k_out, width, height)
     turned_back = ra.warp_image(source, ra.homography(k, d_rotation.T, k_out))
     assert _mad(images[0], rendered) < min(3.0, 0.25 * _mad(turned_back, rendered))
@@ -258,13 +259,15 @@ def test_pipeline_images_and_labels_match_renders_at_the_labels(one_set):
     index, prepared = make_sets.load_index(index_file), make_sets.load_index(prepared_file)
     batch = next(iter(pipeline.make_dataset(
         prepared_file, image_size=SIZE, keep_aspect_ratio=True, batch_size=2, seed=0,
-        train=True, rotation_augment=dict(yaw_deg=6, pitch_deg=4, roll_deg=8))))
-    assert set(batch) == {"images", "rotations", "jitter"}
+        train=True, rotation_augment=dict(yaw_deg=6, pitch_deg=4, roll_deg=8),
+        intrinsics=True)))
+    assert set(batch) == {"images", "rotations", "jitter", "intrinsics"}
     seed = json.loads((root / "scans" / "scene0000_00" / "scene.json").read_text())["seed"]
     room = synthetic.make_room(np.random.default_rng(seed))
     originals = np.load(root / "prepared" / prepared["meta"]["images_file"])[
         prepared["image_idx"][0]]
-    for images, labels in zip(batch["images"], batch["rotations"], strict=True):
+    for images, labels, cameras in zip(batch["images"], batch["rotations"],
+                                       batch["intrinsics"], strict=True):
         for m, (image, label) in enumerate(zip(images, labels, strict=True)):
             k = prepared["intrinsics"][0, m]
             turn = np.degrees(Rotation.from_matrix(label @ index["rotations"][0, m].T)
@@ -274,6 +277,7 @@ def test_pipeline_images_and_labels_match_renders_at_the_labels(one_set):
                               f"{index['frame_ids'][0, m]}.txt")
             pose[:3, :3] = label.T.astype(np.float64)
             k_out = ra.zoomed_intrinsics(k, ra.border_safe_zoom(k, SIZE, RANGES))
+            np.testing.assert_allclose(cameras[m], k_out, rtol=1e-6)  # the batch's K
             rendered = _render(room, pose, k_out, *SIZE[::-1])
             # JPEG, sensor noise and two resamplings separate them by a few grey levels.
             assert _mad(image, rendered) < 0.25 * _mad(originals[m], rendered)
@@ -307,6 +311,8 @@ def test_pipeline_off_is_as_before_and_old_indexes_need_re_preparing(one_set, tm
                                   index["rotations"][0].astype(np.float32))
     with pytest.raises(ValueError, match="holds no intrinsics.*data_config.json"):
         take(old_file, rotation_augment=dict(roll_deg=5))
+    with pytest.raises(ValueError, match="match_intrinsics.*hold none"):
+        take(old_file, intrinsics=True)
     # On: the same sets, jitter factors and sizes; turned images and labels.
     on = take(prepared_file, rotation_augment=dict(roll_deg=5))
     np.testing.assert_array_equal(on["jitter"], plain["jitter"])

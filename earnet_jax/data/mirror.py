@@ -20,6 +20,19 @@ def mirror_rotations(rotations):
     return (MIRROR @ rotations @ MIRROR).astype(rotations.dtype)
 
 
-def mirror_set(images, rotations):
-    """One set: images `[N, H, W, 3]` flipped along W, rotations `[N, 3, 3]` mirrored."""
-    return np.ascontiguousarray(images[:, :, ::-1]), mirror_rotations(rotations)
+def mirror_intrinsics(k, width):
+    """K `[..., 3, 3]` of images `width` pixels wide -> K of the flipped images `S' K S`,
+    `S' = [[-1, 0, width - 1], [0, 1, 0], [0, 0, 1]]` (pixel centres at integers): the
+    principal point at `width - 1 - cx`, the skew's sign flipped (same dtype)."""
+    k = np.asarray(k)
+    flip = np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return (flip @ k @ MIRROR.astype(np.float64)).astype(k.dtype)
+
+
+def mirror_set(images, rotations, intrinsics=None):
+    """One set: images `[N, H, W, 3]` flipped along W, rotations `[N, 3, 3]` mirrored ->
+    `(images, rotations)`, and with `intrinsics` `[N, 3, 3]` their mirrored K as well."""
+    flipped = np.ascontiguousarray(images[:, :, ::-1]), mirror_rotations(rotations)
+    if intrinsics is None:
+        return flipped
+    return (*flipped, mirror_intrinsics(intrinsics, images.shape[2]))

@@ -98,6 +98,7 @@ class SetSource(grain.sources.RandomAccessDataSource):
                 f"workdir, delete {stamp} and train.py does), or set the angles of "
                 f"data.rotation_augment to 0")
         self.has_outliers = bool(self._outlier.any())
+        self.has_intrinsics = self._intrinsics is not None
         self._images_file = None
         self._images = None
         if self._image_idx is not None:
@@ -141,7 +142,8 @@ class SetSource(grain.sources.RandomAccessDataSource):
 
 class _MakeExample(grain.transforms.RandomMap):
     def __init__(self, images_per_example, keep_outlier, augment, rotation_ranges=None,
-                 random_order=False, reverse=False, mirror_probability=0.0):
+                 random_order=False, reverse=False, mirror_probability=0.0,
+                 keep_intrinsics=False):
         self._k = images_per_example
         self._keep_outlier = keep_outlier
         self._augment = augment
@@ -149,6 +151,7 @@ class _MakeExample(grain.transforms.RandomMap):
         self._random_order = random_order
         self._reverse = reverse
         self._mirror_probability = mirror_probability
+        self._keep_intrinsics = keep_intrinsics
 
     def random_map(self, element, rng):
         n = len(element["rotations"])
@@ -168,15 +171,24 @@ class _MakeExample(grain.transforms.RandomMap):
         if self._rotation_ranges is not None:
             # Drawn after the jitter factors, so those stay what they were without it.
             element = dict(element)
-            k = element.pop("intrinsics")
             if rng.random() < self._rotation_ranges.probability:
-                element["images"], element["rotations"] = rotation_lib.augment_images(
-                    element["images"], element["rotations"], k, self._rotation_ranges, rng)
+                element["images"], element["rotations"], element["intrinsics"] = (
+                    rotation_lib.augment_images(element["images"], element["rotations"],
+                                                element["intrinsics"], self._rotation_ranges,
+                                                rng))
         # Drawn last (and only when on), so the draws above stay what they were without it.
         if self._mirror_probability > 0 and rng.random() < self._mirror_probability:
             element = dict(element)
-            element["images"], element["rotations"] = mirror_lib.mirror_set(
-                element["images"], element["rotations"])
+            flipped = mirror_lib.mirror_set(element["images"], element["rotations"],
+                                            element.get("intrinsics"))
+            element["images"], element["rotations"] = flipped[:2]
+            if "intrinsics" in element:
+                element["intrinsics"] = flipped[2]
+        if "intrinsics" in element:
+            element = dict(element)
+            cameras = element.pop("intrinsics")
+            if self._keep_intrinsics:
+                element["intrinsics"] = np.asarray(cameras, np.float32)
         return element
 
 
@@ -213,8 +225,10 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
         sets as a model would get them in the other order (validation, `val_reversed`).
     mirror_probability: (train only) the share of examples flipped left to right, with
         their labels mirrored (`earnet_jax.data.mirror`).
-    intrinsics: (evaluation only) batches carry the index's K of the images they hold,
-        `[B, N, 3, 3]` (where the index has them), for a model's `pair_fit`.
+    intrinsics: batches carry the index's K of the images they hold, `[B, N, 3, 3]`
+        float32 (where the index has them; training needs them), moved with the
+        rotation augmentation's zoom and the mirror: for a model's `pair_fit` and
+        `match_intrinsics`.
     """
     if isinstance(index_files, str | pathlib.Path):
         index_files = [index_files]
@@ -232,8 +246,14 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     rotation_ranges = rotation_lib.RotationRanges.from_config(rotation_augment)
     rotation_ranges = rotation_ranges if train and rotation_ranges.active else None
     sources = [(shards.ShardedSetSource if pathlib.Path(f).suffix == ".json" else SetSource)(
-        f, image_size, keep_aspect_ratio, rotation_ranges, intrinsics and not train)
+        f, image_size, keep_aspect_ratio, rotation_ranges, intrinsics)
         for f in index_files]
+    without_k = [str(f) for f, s in zip(index_files, sources, strict=True)
+                 if not getattr(s, "has_intrinsics", True)]
+    if intrinsics and train and without_k:
+        raise ValueError(f"training reads each image's K (model.match_intrinsics), but "
+                         f"{without_k} hold none (made before indexes recorded them): make "
+                         f"and prepare them again")
     keep_outlier = any(s.has_outliers for s in sources)
     parts = [grain.MapDataset.source(s).seed(seed + k) for k, s in enumerate(sources)]
     if train:
@@ -243,7 +263,7 @@ def make_dataset(index_files, *, image_size, batch_size: int, seed: int, train: 
     # so the global batches are the same sets for any number of processes.
     ds = ds.random_map(_MakeExample(images_per_example, keep_outlier, augment and train,
                                     rotation_ranges, random_order and train, reverse,
-                                    mirror_probability if train else 0.0))
+                                    mirror_probability if train else 0.0, intrinsics))
     ds = ds[jax.process_index()::jax.process_count()]
     ds = ds.batch(batch_size, drop_remainder=train)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,

@@ -185,16 +185,18 @@ def rotate_images(images, rotations, intrinsics, d_rotation, ranges):
 
     images: uint8 `[N, H, W, 3]`; rotations: `[N, 3, 3]` world-to-camera; intrinsics:
     `[N, 3, 3]` K of these images; d_rotation: `[N, 3, 3]`, within `ranges`. Returns
-    `(images, rotations dR R)`, same shapes and dtypes; each image is zoomed by its
-    camera's `border_safe_zoom` for the ranges.
+    `(images, rotations dR R, K_out [N, 3, 3])`, images and rotations of the same shapes
+    and dtypes; each image is zoomed by its camera's `border_safe_zoom` for the ranges,
+    and K_out is its camera's K so zoomed (`zoomed_intrinsics`), in the dtype of K.
     """
     hw = images.shape[1:3]
     out = np.empty_like(images)
+    k_out = np.empty_like(np.asarray(intrinsics))
     for n, (image, k, dr) in enumerate(zip(images, intrinsics, d_rotation, strict=True)):
-        k_out = zoomed_intrinsics(k, border_safe_zoom(k, hw, ranges))
-        out[n] = warp_image(image, homography(k, dr, k_out))
+        k_out[n] = zoomed_intrinsics(k, border_safe_zoom(k, hw, ranges))
+        out[n] = warp_image(image, homography(k, dr, k_out[n]))
     new_rotations = np.asarray(d_rotation, np.float64) @ np.asarray(rotations, np.float64)
-    return out, new_rotations.astype(np.asarray(rotations).dtype)
+    return out, new_rotations.astype(np.asarray(rotations).dtype), k_out
 
 
 def augment_images(images, rotations, intrinsics, ranges, rng):

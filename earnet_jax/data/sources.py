@@ -298,6 +298,7 @@ def train_dataset(config, workdir, batch_size, *, seed, images_per_example=None)
         rotation_augment=config.data.get("rotation_augment"),
         random_order=config.data.get("random_image_order", False),
         mirror_probability=config.data.get("mirror_probability", 0.0),
+        intrinsics=bool(config.model.get("match_intrinsics")),
         **pipeline.read_ahead(config.data))
 
 

@@ -49,6 +49,7 @@ from earnet_jax import sharding as sharding_lib
 from earnet_jax import view_pairs as pairs
 from earnet_jax.averaging import dense as averaging
 from earnet_jax.averaging.options import CaraOptions
+from earnet_jax.data import intrinsics as intrinsics_lib
 from earnet_jax.data import resize
 from earnet_jax.evaluation import classical, metrics
 
@@ -146,12 +147,17 @@ class Predictor:
         batch = sharding_lib.batch_sharding(self.mesh)
         replicated = sharding_lib.replicated_sharding(self.mesh)
         self._batch, self._replicated = batch, replicated
-        self.reads_intrinsics = bool(getattr(model, "pair_fit", None))
+        self.reads_intrinsics = bool(getattr(model, "pair_fit", None)
+                                     or getattr(model, "match_intrinsics", False))
         if model is not None:
             def pair_outputs(variables, images, intrinsics):
                 fit = dict(intrinsics=intrinsics) if self.reads_intrinsics else {}
                 if head_input is not None:
                     fit["fit_images"] = images
+                    if self.reads_intrinsics and intrinsics is not None:
+                        move = intrinsics_lib.resized_intrinsics(
+                            np.eye(3), images.shape[2:4], *head_input)
+                        fit["head_intrinsics"] = jnp.asarray(move, jnp.float32) @ intrinsics
                     images = resize.resize_images(images, *head_input)
                 out = model.apply(variables, images, train=False, use_averaging=False, **fit)
                 return out.relative_rotations, out.confidences

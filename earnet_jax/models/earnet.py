@@ -53,8 +53,6 @@ ENCODERS = ("resnet18", "efficientnet_lite0")
 FEATURE_STRIDES = {16: (3, efficientnet.ENCODER_BLOCKS), 8: (2, 5)}
 # Config keys that describe the model's input, not EARNet fields.
 INPUT_KEYS = ("image_size", "keep_aspect_ratio", "fit_image_size")
-# Config keys that change how the model runs, not its variables (a run may resume with
-# another value).
 # Keys that change no parameter: a run resumes, or an export is evaluated, with others.
 RUNTIME_KEYS = ("layers", "pair_fit", "pair_fit_matches", "pair_fit_directions",
                 "pair_fit_confidence", "pair_fit_robust", "fit_image_size")
@@ -135,6 +133,12 @@ def default_model_config():
             # docs/experiments.md, "A pair head that starts from its features' matches").
             match_base=False,
             match_focal=0.95,
+            # The match base's fit reads each image's K (`data.intrinsics`: the index's,
+            # moved with the resize, the crop, the rotation augmentation's zoom and the
+            # mirror), in training and at inference, instead of a centred camera of
+            # `match_focal` widths, which it keeps for images given without K. Off for
+            # models trained on the fixed camera (their head learnt that base).
+            match_intrinsics=False,
             # At inference (not in training, nor in its validation), each pair's rotation
             # is refitted with the camera's translation to its features' matches:
             # "epipolar" (`relative_pose.fitted_rotations`, a camera of `match_focal`
@@ -417,14 +421,17 @@ class PairHead(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, f_i, f_j, train):
+    def __call__(self, f_i, f_j, train, intrinsics=None, image_hw=None):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, num_bins]`,
         relative_rotations `[M, 3, 3]`, confidences `[M]`, base rotations `[M, 3, 3]` or
-        None: `ModelOutput.base_rotations`), all float32."""
+        None: `ModelOutput.base_rotations`), all float32. intrinsics: `(k_i, k_j)`
+        `[M, 3, 3]` each on the pixel grid of `image_hw` images, the cameras of the match
+        base's fit (None: a centred camera of `match_focal` image widths)."""
         base = None
         if self.match_base:
             base, inliers = match_rotation.fitted_rotations(
-                correlation_volume(f_i, f_j, "cosine"), f_i.shape[2], self.match_focal)
+                correlation_volume(f_i, f_j, "cosine"), f_i.shape[2], self.match_focal,
+                intrinsics=intrinsics, image_hw=image_hw)
         q = correlation_volume(f_i.astype(self.dtype), f_j.astype(self.dtype))
         check_correlation_layout(self.correlation_layout, self.max_displacement)
         if self.correlation_layout == "displacements":
@@ -479,6 +486,7 @@ class EARNet(nn.Module):
     max_displacement: Sequence[int] | None = None
     match_base: bool = False
     match_focal: float = 0.95
+    match_intrinsics: bool = False
     pair_fit: str | None = None
     pair_fit_matches: int = 1024
     pair_fit_directions: int = 64
@@ -610,9 +618,13 @@ class EARNet(nn.Module):
             conf = jnp.where(kept, MIN_FIT_CONFIDENCE, jnp.maximum(share, MIN_FIT_CONFIDENCE))
         return rel, conf
 
-    def decode_pairs(self, f_i, f_j, train=False):
+    def decode_pairs(self, f_i, f_j, train=False, intrinsics=None, image_hw=None):
         """Feature pairs `[M, h, w, C]` x 2 -> (euler_logits `[M, 3, B]`,
         relative_rotations `[M, 3, 3]`, confidences `[M]`).
+
+        intrinsics: `(k_i, k_j)` `[M, 3, 3]` each, the pairs' cameras on the pixel grid of
+        the head's `image_hw` images, read by the match base with `match_intrinsics`
+        (`head_intrinsics`); else, or None, the base assumes `match_focal`.
 
         `symmetric_pairs` (at inference, `train=False`): the head also reads every pair
         as (j, i), and the pair's rotation is the nearest rotation to `R_ij + R_ji^T`,
@@ -623,26 +635,36 @@ class EARNet(nn.Module):
         (`data.random_image_order` gives both orders): the option changes no training
         step, only what validation (and so model selection) and the predictor see.
         """
-        return self._decode_pairs(f_i, f_j, train)[:3]
+        return self._decode_pairs(f_i, f_j, train, intrinsics, image_hw)[:3]
 
-    def _decode_pairs(self, f_i, f_j, train):
+    def _decode_pairs(self, f_i, f_j, train, intrinsics, image_hw):
         """`decode_pairs` and the base rotations of the logits of (i, j) (`PairHead`)."""
+        if not self.match_intrinsics:
+            intrinsics = None
         if not self.symmetric_pairs or train:
-            return self.pair_head(f_i, f_j, train)
+            return self.pair_head(f_i, f_j, train, intrinsics, image_hw)
         m = f_i.shape[0]
+        if intrinsics is not None:
+            k_i, k_j = intrinsics
+            intrinsics = jnp.concatenate([k_i, k_j]), jnp.concatenate([k_j, k_i])
         logits, rel, conf, base = self.pair_head(jnp.concatenate([f_i, f_j]),
-                                                 jnp.concatenate([f_j, f_i]), train)
+                                                 jnp.concatenate([f_j, f_i]), train,
+                                                 intrinsics, image_hw)
         rel = geometry.project_to_so3(rel[:m] + jnp.swapaxes(rel[m:], -1, -2))
         return logits[:m], rel, 0.5 * (conf[:m] + conf[m:]), None if base is None else base[:m]
 
-    def __call__(self, images, train, use_averaging=True, intrinsics=None, fit_images=None):
+    def __call__(self, images, train, use_averaging=True, intrinsics=None, fit_images=None,
+                 head_intrinsics=None):
         """Image sets `[B, N, H, W, 3]` (RGB in [0, 255], uint8 or float32) -> ModelOutput.
 
         fit_images: the same sets at another size `[B, N, H', W', 3]` (`fit_image_size`)
         that `pair_fit` matches and fits on (None: `images`); the head reads `images`.
         intrinsics: `[B, N, 3, 3]` K on the pixel grid of the images the fit reads, read
-        by `pair_fit` (None: a centred camera of `match_focal` image widths); the head's
-        match base keeps `match_focal`, the camera it was trained with.
+        by `pair_fit` (None: a centred camera of `match_focal` image widths).
+        head_intrinsics: `[B, N, 3, 3]` K on the pixel grid of `images`, read by the match
+        base with `match_intrinsics` (training too, so that the head learns on the base
+        it will be given); None: `intrinsics` where the fit reads `images`, else the
+        base's centred camera of `match_focal` widths.
 
         Any H, W: the features are ceil(H/s) x ceil(W/s) (`encode`), and the pair head's
         parameters fit the size they were built for. The encoder sees each
@@ -661,7 +683,10 @@ class EARNet(nn.Module):
             return x[:, i].reshape(b * p, *x.shape[2:]), x[:, j].reshape(b * p, *x.shape[2:])
 
         f_i, f_j = pairs(feats)
-        logits, rel, conf, base = self._decode_pairs(f_i, f_j, train)
+        if head_intrinsics is None and fit_images is None:
+            head_intrinsics = intrinsics
+        head_k = None if head_intrinsics is None else pairs(head_intrinsics.reshape(b * n, 3, 3))
+        logits, rel, conf, base = self._decode_pairs(f_i, f_j, train, head_k, (h, w))
         if self.pair_fit and not train:
             fit_hw = (h, w)
             if fit_images is not None:

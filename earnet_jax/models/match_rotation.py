@@ -155,11 +155,13 @@ def rotation_refit(b_i, b_j, weights, start, scale=0.02, iterations=8):
     return rotations, support
 
 
-def fitted_rotations(q, w, focal, scale=0.02, iterations=8):
+def fitted_rotations(q, w, focal, scale=0.02, iterations=8, intrinsics=None, image_hw=None):
     """Cosine correlations `[M, h, w, h w]` of two feature maps (`correlation_volume(f_i,
     f_j, "cosine")`, `w` columns) -> (rotations `[M, 3, 3]` float32 with `b_j = R b_i`
     (`R_ij = R_j R_i^T`) for the bearings of their mutual matches, the share of the
     cells that support it `[M]`: the last round's weights over h w).
+    intrinsics: `(k_i, k_j)` `[M, 3, 3]` each, the pairs' cameras on the pixel grid of
+    `image_hw` images (`pixel_bearings`), instead of a centred camera of `focal` widths.
 
     The rotation-only fit (it ignores the camera's translation) starts from the mutual
     matches' Kabsch fit (`rotation_refit`). Pairs with fewer than `MIN_MATCHES` mutual
@@ -168,8 +170,14 @@ def fitted_rotations(q, w, focal, scale=0.02, iterations=8):
     m, h, _, k = q.shape
     q = jax.lax.stop_gradient(q.astype(jnp.float32)).reshape(m, k, k)
     second, mutual = mutual_matches(q, w)
-    b_i = jnp.broadcast_to(bearings(cell_grid(h, w), h, w, focal), (m, k, 3))
-    b_j = bearings(second, h, w, focal)
+    if intrinsics is None:
+        b_i = bearings(cell_grid(h, w), h, w, focal)
+        b_j = bearings(second, h, w, focal)
+    else:
+        k_i, k_j = (jnp.asarray(x, jnp.float32)[:, None] for x in intrinsics)
+        b_i = pixel_bearings(cell_grid(h, w), (h, w), image_hw, k_i)
+        b_j = pixel_bearings(second, (h, w), image_hw, k_j)
+    b_i = jnp.broadcast_to(b_i, (m, k, 3))
     weights = mutual.astype(jnp.float32)
     rotations, support = rotation_refit(b_i, b_j, weights, kabsch(b_i, b_j, weights), scale,
                                         iterations)
