@@ -10,7 +10,8 @@ For every source of the split (the run's own sets, `data/<split>/<source>/sets.n
 median and mean of the per-camera errors (degrees, after gauge alignment, as the test
 tables score them) of the predictor with the fit at each size, with the images' K
 (`predict(images, intrinsics)`; at the first size also without: a camera of
-`model.match_focal` widths), and
+`model.match_focal` widths, for the fit and, with `model.match_intrinsics`, the head's
+match base), and
 the seconds a set takes (compiled; images decoded beforehand), NS / NT the sets solved of
 those scored (the errors are over the solved ones); identity, and with
 `--sift` the classical SIFT + 5-point + IRLS row on the same sets at the images' own

@@ -136,10 +136,10 @@ def stage_loss(model, stage, params, batch_stats, batch, rng):
     batch: images `[B, N, H, W, 3]`, rotations `[B, N, 3, 3]` (N = 2 for pretraining), and
     with `model.match_intrinsics` their K `[B, N, 3, 3]` (`intrinsics`).
     """
+    cameras = {"head_intrinsics": batch["intrinsics"]} if "intrinsics" in batch else {}
     out, updates = model.apply(
         {"params": params, "batch_stats": batch_stats}, batch["images"], train=True,
-        use_averaging=stage == E2E, head_intrinsics=batch.get("intrinsics"),
-        mutable=["batch_stats"], rngs={"dropout": rng})
+        use_averaging=stage == E2E, mutable=["batch_stats"], rngs={"dropout": rng}, **cameras)
     if stage == PRETRAIN:
         targets = losses.relative_targets(batch["rotations"])
         if out.base_rotations is not None:  # the bins hold R_ij base^T (`model.match_base`)
