@@ -87,7 +87,7 @@ def check_intrinsics(intrinsics, shape, model_config):
     """Raises ValueError unless `intrinsics` are finite `shape + (3, 3)` pinhole matrices
     (positive focal lengths, last row (0, 0, 1)) and the model reads them (`pair_fit`,
     `match_intrinsics`)."""
-    if not (model_config.get("pair_fit") or model_config.get("match_intrinsics")):
+    if not model_lib.reads_intrinsics(model_config):
         raise ValueError("intrinsics are read by model.pair_fit and model.match_intrinsics, "
                          "neither of which this model runs: predict without them")
     k = np.asarray(intrinsics, np.float64)

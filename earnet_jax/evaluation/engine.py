@@ -52,6 +52,7 @@ from earnet_jax.averaging.options import CaraOptions
 from earnet_jax.data import intrinsics as intrinsics_lib
 from earnet_jax.data import resize
 from earnet_jax.evaluation import classical, metrics
+from earnet_jax.models import earnet as model_lib
 
 # name -> CARA overrides of the model's own options, and "init" ("random" variants are
 # run with several seeds).
@@ -147,8 +148,7 @@ class Predictor:
         batch = sharding_lib.batch_sharding(self.mesh)
         replicated = sharding_lib.replicated_sharding(self.mesh)
         self._batch, self._replicated = batch, replicated
-        self.reads_intrinsics = bool(getattr(model, "pair_fit", None)
-                                     or getattr(model, "match_intrinsics", False))
+        self.reads_intrinsics = model_lib.reads_intrinsics(model)
         if model is not None:
             def pair_outputs(variables, images, intrinsics):
                 fit = dict(intrinsics=intrinsics) if self.reads_intrinsics else {}

@@ -403,6 +403,18 @@ def displacement_volume(q, max_displacement=None):
     return jnp.take_along_axis(padded, jnp.broadcast_to(index, (m, *index.shape)), axis=-1)
 
 
+def both_ways(a, b):
+    """Pairs `(a, b)` `[M, ...]` each -> `([a; b], [b; a])` `[2M, ...]`: every pair as
+    (i, j) and as (j, i)."""
+    return jnp.concatenate([a, b]), jnp.concatenate([b, a])
+
+
+def reads_intrinsics(model):
+    """Whether a model (an EARNet, or its config) reads the images' K: `pair_fit` or
+    `match_intrinsics` (missing fields: no)."""
+    return bool(getattr(model, "pair_fit", None) or getattr(model, "match_intrinsics", None))
+
+
 class PairHead(nn.Module):
     """PFA (correlation + residual block + average pool) and the dual-branch decoder."""
 
@@ -598,15 +610,13 @@ class EARNet(nn.Module):
             _, matched, valid = match_rotation.refined_matches(second, fine_a, fine_b)
             return matched[0], (valid & jnp.repeat(mutual, matched.shape[1] // (h * w), 1))[0]
 
-        both = (jnp.concatenate([f_i, f_j]), jnp.concatenate([f_j, f_i]),
-                jnp.concatenate([fine_i, fine_j]), jnp.concatenate([fine_j, fine_i]))
+        both = (*both_ways(f_i, f_j), *both_ways(fine_i, fine_j))
         matched, valid = jax.lax.map(matches, both,
                                      batch_size=max(1, MATCH_CHUNK_FLOATS // (h * w) ** 2))
         first = match_rotation.fine_cells(h, w, fine_hw[0] // h) + 0.5
         start = jnp.concatenate([rel, jnp.swapaxes(rel, -1, -2)])
         if intrinsics is not None:
-            k_i, k_j = intrinsics
-            intrinsics = jnp.concatenate([k_i, k_j]), jnp.concatenate([k_j, k_i])
+            intrinsics = both_ways(*intrinsics)
         rotations, shares = relative_pose.fitted_rotations(
             first, matched, valid, start, fine_hw, self.match_focal, image_hw[1],
             self.pair_fit_matches, self.pair_fit_directions, intrinsics, image_hw)
@@ -645,11 +655,9 @@ class EARNet(nn.Module):
             return self.pair_head(f_i, f_j, train, intrinsics, image_hw)
         m = f_i.shape[0]
         if intrinsics is not None:
-            k_i, k_j = intrinsics
-            intrinsics = jnp.concatenate([k_i, k_j]), jnp.concatenate([k_j, k_i])
-        logits, rel, conf, base = self.pair_head(jnp.concatenate([f_i, f_j]),
-                                                 jnp.concatenate([f_j, f_i]), train,
-                                                 intrinsics, image_hw)
+            intrinsics = both_ways(*intrinsics)
+        logits, rel, conf, base = self.pair_head(*both_ways(f_i, f_j), train, intrinsics,
+                                                 image_hw)
         rel = geometry.project_to_so3(rel[:m] + jnp.swapaxes(rel[m:], -1, -2))
         return logits[:m], rel, 0.5 * (conf[:m] + conf[m:]), None if base is None else base[:m]
 

@@ -133,6 +133,21 @@ def pixel_bearings(cells, map_hw, image_hw, k):
     return rays / jnp.linalg.norm(rays, axis=-1, keepdims=True)
 
 
+def pair_rays(first, second, map_hw, focal, intrinsics=None, image_hw=None):
+    """Unit rays of first-map cells `[K, 2]` and of their matches `[M, K, 2]` on `map_hw`
+    maps -> (b_i, b_j) `[M, K, 3]` each: for the pairs' cameras `(k_i, k_j)` `[M, 3, 3]`
+    on the pixel grid of `image_hw` images (`pixel_bearings`), or where `intrinsics` is
+    None for a centred camera of `focal` image widths (`bearings`)."""
+    h, w = map_hw
+    if intrinsics is None:
+        b_i, b_j = bearings(first, h, w, focal), bearings(second, h, w, focal)
+    else:
+        k_i, k_j = (jnp.asarray(k, jnp.float32)[:, None] for k in intrinsics)
+        b_i = pixel_bearings(first, map_hw, image_hw, k_i)
+        b_j = pixel_bearings(second, map_hw, image_hw, k_j)
+    return jnp.broadcast_to(b_i, second.shape[:2] + (3,)), b_j
+
+
 def kabsch(x, y, weights):
     """Rotations `[M, 3, 3]` minimising `sum_k w_k |y_k - R x_k|^2` (x, y `[M, K, 3]`,
     weights `[M, K]`)."""
@@ -161,7 +176,7 @@ def fitted_rotations(q, w, focal, scale=0.02, iterations=8, intrinsics=None, ima
     (`R_ij = R_j R_i^T`) for the bearings of their mutual matches, the share of the
     cells that support it `[M]`: the last round's weights over h w).
     intrinsics: `(k_i, k_j)` `[M, 3, 3]` each, the pairs' cameras on the pixel grid of
-    `image_hw` images (`pixel_bearings`), instead of a centred camera of `focal` widths.
+    `image_hw` images, instead of a centred camera of `focal` widths (`pair_rays`).
 
     The rotation-only fit (it ignores the camera's translation) starts from the mutual
     matches' Kabsch fit (`rotation_refit`). Pairs with fewer than `MIN_MATCHES` mutual
@@ -170,14 +185,7 @@ def fitted_rotations(q, w, focal, scale=0.02, iterations=8, intrinsics=None, ima
     m, h, _, k = q.shape
     q = jax.lax.stop_gradient(q.astype(jnp.float32)).reshape(m, k, k)
     second, mutual = mutual_matches(q, w)
-    if intrinsics is None:
-        b_i = bearings(cell_grid(h, w), h, w, focal)
-        b_j = bearings(second, h, w, focal)
-    else:
-        k_i, k_j = (jnp.asarray(x, jnp.float32)[:, None] for x in intrinsics)
-        b_i = pixel_bearings(cell_grid(h, w), (h, w), image_hw, k_i)
-        b_j = pixel_bearings(second, (h, w), image_hw, k_j)
-    b_i = jnp.broadcast_to(b_i, (m, k, 3))
+    b_i, b_j = pair_rays(cell_grid(h, w), second, (h, w), focal, intrinsics, image_hw)
     weights = mutual.astype(jnp.float32)
     rotations, support = rotation_refit(b_i, b_j, weights, kabsch(b_i, b_j, weights), scale,
                                         iterations)

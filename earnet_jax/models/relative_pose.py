@@ -159,19 +159,13 @@ def fitted_rotations(first, second, valid, start, map_hw, focal, width, max_matc
     floats per array). A pair with fewer than `match_rotation.MIN_MATCHES` valid matches,
     or a non-finite fit, keeps its start.
     """
-    h, w = map_hw
     weights = jax.lax.stop_gradient(valid.astype(jnp.float32))
     second = jax.lax.stop_gradient(second)
+    b_i, b_j = match_rotation.pair_rays(first, second, map_hw, focal, intrinsics, image_hw)
     if intrinsics is None:
-        b_i = match_rotation.bearings(first, h, w, focal)
-        b_j = match_rotation.bearings(second, h, w, focal)
         pixels = jnp.full(second.shape[:1], focal * width, jnp.float32)
     else:
-        k_i, k_j = (jnp.asarray(k, jnp.float32) for k in intrinsics)
-        b_i = match_rotation.pixel_bearings(first, map_hw, image_hw, k_i[:, None])
-        b_j = match_rotation.pixel_bearings(second, map_hw, image_hw, k_j[:, None])
-        pixels = 0.5 * (k_i[:, 0, 0] + k_j[:, 0, 0])
-    b_i = jnp.broadcast_to(b_i, second.shape[:2] + (3,))
+        pixels = 0.5 * (intrinsics[0][:, 0, 0] + intrinsics[1][:, 0, 0]).astype(jnp.float32)
     start = jax.lax.stop_gradient(start.astype(jnp.float32))
     refit, _ = match_rotation.rotation_refit(b_i, b_j, weights, start)
     index = _some_matches(weights, max_matches)
