@@ -141,7 +141,8 @@ def test_fitted_pairs_average_with_their_own_robust_loss():
 
 def test_every_robust_loss_means_the_same_to_dense_and_sparse():
     """One option set: both solvers of a complete graph agree for each loss, weighting and
-    start (the robust start's trees may differ; its L1 steps run to convergence)."""
+    start (the robust start's trees may differ; its L1 steps run to convergence: the
+    sparse solver's cost rule off)."""
     n = 5
     rng = np.random.default_rng(0)
     gt = Rotation.random(n, random_state=rng).as_matrix()
@@ -157,7 +158,7 @@ def test_every_robust_loss_means_the_same_to_dense_and_sparse():
             # The dense solver runs the fixed T steps only; so does the sparse one here.
             options = CaraOptions(num_iterations=3, weighting=weighting, robust=robust,
                                   robust_start=start, l1_iterations=200, l1_tol_deg=1e-7,
-                                  robust_schedule="fixed")
+                                  l1_cost_tol=0.0, robust_schedule="fixed")
             dense = averaging.cara(rel, conf, options)
             sparse = sparse_averaging.sparse_cara(i, j, rel, conf, n, options, cg_tol=1e-12)
             assert bool(dense.ok) and bool(sparse.ok)

@@ -250,6 +250,41 @@ def test_robust_sparse_cara_matches_classical_l1_irls(outlier_frac, max_gap_deg)
     assert np.median(_errors_deg(plain.rotations, gt)) > 5.0
 
 
+def test_l1_steps_stop_once_the_l1_cost_settles():
+    """`l1_stage` with `l1_cost_tol` stops at the first step that lowered the L1 cost
+    `sum_e |r_e|` (residual angles by scipy, float64) by less than that fraction of it,
+    with the rotations of the same number of steps without the rule."""
+    n = 120
+    i, j, _, rel, _ = _graph(9, n, 8, 2.0, 0.3)
+    rel32, ones = jnp.asarray(rel, jnp.float32), jnp.ones(len(i), jnp.float32)
+    tree = sparse_averaging.SpanningTree(i, j, np.ones(len(i)), n)
+
+    def run(start, **options):
+        opts = sparse_averaging.resolve(robust="gm", l1_tol_deg=0.0, **options)
+        rot, steps, _ = sparse_averaging.l1_stage(jnp.asarray(i), jnp.asarray(j), rel32, ones,
+                                                  start, opts, num_images=n)
+        return rot, int(steps)
+
+    # One step at a time (120 cameras: direct solves, which the CG guess does not enter).
+    paths = [tree.start(rel32)]
+    for _ in range(21):
+        paths.append(run(paths[-1], l1_cost_tol=0.0, l1_iterations=1)[0])
+    paths = [np.asarray(r, np.float64) for r in paths]
+    costs = np.array([Rotation.from_matrix(np.swapaxes(r[j], -1, -2) @ rel @ r[i]).magnitude().sum()
+                      for r in paths])
+    falls = (costs[:-1] - costs[1:]) / costs[:-1]  # falls[k]: the fraction step k + 1 took off
+    # From a plain tree at 30 % outliers the falls first grow (L1 pulls whole subtrees
+    # back), then shrink: the rule must not stop on the way.
+    assert falls[2] > 2 * falls[0] and np.all(falls[:16] > 1e-3)
+    first = int(np.argmax(falls < 1e-3))
+    # A tolerance midway (geometrically) between that fall and all before it.
+    tol = float(np.sqrt(falls[first] * falls[:first].min()))
+    assert falls[first] < 0.8 * tol < tol < 0.8 * falls[:first].min()
+    rot, steps = run(tree.start(rel32), l1_cost_tol=tol)
+    assert steps == first + 1
+    np.testing.assert_allclose(rot, paths[first + 1], atol=1e-5)
+
+
 def _bridged_clusters(seed, noise_deg):
     """Two k-NN clusters of 30 cameras joined by 4 bridges of distinct ends (so no
     triangle holds a bridge): 3 inliers of confidence 0.5 and 1 outlier of confidence 1,

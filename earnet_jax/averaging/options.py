@@ -50,6 +50,9 @@ class CaraOptions:
     l1_iterations: most IRLS-L1 steps of the robust start.
     l1_tol_deg: the robust start stops once the mean update norm of an L1 step
         is below this, degrees.
+    l1_cost_tol: the edge-list solver's robust start (`sparse_averaging.l1_stage`)
+        also stops once an L1 step lowers the L1 cost `sum_e w_e |r_e|` by less
+        than this fraction of it (0: off; the dense `cara` does not use it).
     robust_schedule: the robust steps of the edge-list solver (`sparse_cara`; the
         dense `cara` always runs "fixed"): "fixed", the T steps at alpha;
         "graduated", steps with alpha shrinking from `robust_alpha_start_deg` by
@@ -72,6 +75,7 @@ class CaraOptions:
     robust_start: bool | None = None
     l1_iterations: int = 50
     l1_tol_deg: float = 0.05
+    l1_cost_tol: float = 1e-3
     robust_schedule: str | None = None
     robust_alpha_start_deg: float = 20.0
     robust_decay: float = 0.5
@@ -94,8 +98,8 @@ class CaraOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {value!r}")
-        for name in ("robust_alpha_deg", "l1_tol_deg", "ridge", "robust_alpha_start_deg",
-                     "robust_tol_deg"):
+        for name in ("robust_alpha_deg", "l1_tol_deg", "l1_cost_tol", "ridge",
+                     "robust_alpha_start_deg", "robust_tol_deg"):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")

@@ -142,12 +142,14 @@ class SolveInfo(NamedTuple):
 
 
 def _lie_step(rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
-              cg_maxiter, reweight, guess=None):
+              cg_maxiter, reweight, guess=None, residuals=None):
     """One Lie-algebra step `R_i <- R_i exp(dv_i)`, dv from the weighted solve of
     `dv_j - dv_i = db_e`, weights `weights * reweight(|db|^2)`; guess: None or a
-    `[N, 3]` start for CG (`laplacian.solve`). Returns `(rotations [N, 3, 3], mean
-    update norm, CG iterations, dv [N, 3])`."""
-    db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
+    `[N, 3]` start for CG (`laplacian.solve`); residuals: None or db `[E, 3]` at
+    `rotations` (`edge_residuals`), where the caller has them. Returns `(rotations
+    [N, 3, 3], mean update norm, CG iterations, dv [N, 3])`."""
+    db = edge_residuals(rotations, rel_rotations, edge_i, edge_j) if residuals is None \
+        else residuals
     w = weights * reweight(jnp.sum(db * db, -1))
     rhs = (jax.ops.segment_sum(w[:, None] * db, edge_j, num_images)
            - jax.ops.segment_sum(w[:, None] * db, edge_i, num_images))
@@ -199,8 +201,14 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
 
     edge_i, edge_j `[E]`; rel_rotations `[E, 3, 3]`; weights `[E]` (they multiply
     the L1 weights `robust.l1_weights`); init_rotations `[N, 3, 3]`; options:
-    CaraOptions. Steps until one's mean update norm is below `options.l1_tol_deg`,
-    at most `options.l1_iterations`; each solve to relative residual `L1_CG_TOL`
+    CaraOptions. Steps until one's mean update norm is below `options.l1_tol_deg` or
+    it lowers the L1 cost `sum_e w_e |r_e|` by less than `options.l1_cost_tol` of
+    it, at most `options.l1_iterations`. IRLS-L1 descends that cost monotonically
+    and slowly near its minimum: on the chain-like HoloLens graph of
+    `benchmarks/averaging.py` the mean update stays above the tolerance for 8 more
+    steps that change the final medians by under 0.01 deg (docs/averaging.md);
+    a cluster that the tree left behind a wrong edge lowers the cost by more at
+    each step as L1 pulls it back. Each solve to relative residual `L1_CG_TOL`
     (inexact Gauss-Newton: the residuals are exact at every step, so the tolerance
     moves the path, not the fixed point), at most cg_maxiter CG iterations. CG starts
     from the previous step's update, scaled (`laplacian.solve`'s guess): IRLS-L1
@@ -214,21 +222,30 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
     def reweight(residual_sq):
         return robust.l1_weights(residual_sq, options.robust_alpha_deg)
 
+    def residuals_and_cost(rotations):
+        db = edge_residuals(rotations, rel_rotations, edge_i, edge_j)
+        return db, jnp.sum(weights * jnp.sqrt(jnp.sum(db * db, -1)))
+
     def not_done(state):
-        _, steps, mean_update, _, _ = state
-        return (steps < options.l1_iterations) & (mean_update >= tol)
+        _, _, cost, previous_cost, steps, mean_update, _, _ = state
+        going = (steps < options.l1_iterations) & (mean_update >= tol)
+        if options.l1_cost_tol == 0:  # off: a rounding-level rise in cost must not stop it
+            return going
+        return going & (previous_cost - cost >= options.l1_cost_tol * previous_cost)
 
     def step(state):
-        rotations, steps, _, cg_total, dv = state
+        rotations, db, cost, _, steps, _, cg_total, dv = state
         rotations, mean_update, cg_iterations, dv = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
-            L1_CG_TOL, cg_maxiter, reweight, dv)
-        return rotations, steps + 1, mean_update, cg_total + cg_iterations, dv
+            L1_CG_TOL, cg_maxiter, reweight, dv, residuals=db)
+        return (rotations, *residuals_and_cost(rotations), cost, steps + 1, mean_update,
+                cg_total + cg_iterations, dv)
 
     zero = jnp.zeros((), jnp.int32)
-    state = (init_rotations, zero, jnp.asarray(jnp.inf, weights.dtype), zero,
+    inf = jnp.asarray(jnp.inf, weights.dtype)
+    state = (init_rotations, *residuals_and_cost(init_rotations), inf, zero, inf, zero,
              jnp.zeros((num_images, 3), weights.dtype))
-    rotations, steps, _, cg_total, _ = jax.lax.while_loop(not_done, step, state)
+    rotations, _, _, _, steps, _, cg_total, _ = jax.lax.while_loop(not_done, step, state)
     return rotations, steps, cg_total
 
 
