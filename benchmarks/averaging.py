@@ -272,12 +272,12 @@ def _reset_peak_rss():
 
 def phases(edge_i, edge_j, rel, n):
     """Seconds of each part of the robust sparse CARA's default solve (as `sparse_cara`
-    runs them, warm): triangles and their scores, the tree, the L1 steps, the graduated
-    GM steps."""
+    runs them, warm, but each part its own call): triangles and their scores, the tree
+    and the band order, the L1 steps, the graduated GM steps."""
     import jax
     import jax.numpy as jnp
 
-    from earnet_jax.averaging import robust, sparse
+    from earnet_jax.averaging import laplacian, robust, sparse
     from earnet_jax.averaging.options import CaraOptions
 
     options = CaraOptions(weighting="uniform", robust="gm")
@@ -291,16 +291,20 @@ def phases(edge_i, edge_j, rel, n):
         times["cycles_s"] = time.perf_counter() - start
         start = time.perf_counter()
         tree = sparse.SpanningTree(edge_i, edge_j, robust.tree_weights(ones, scores), n)
+        band = laplacian.band_order(edge_i, edge_j, n)
         init = jax.block_until_ready(tree.start(rel32))
         times["tree_s"] = time.perf_counter() - start
         start = time.perf_counter()
         init, _, _ = jax.block_until_ready(sparse.l1_stage(ei, ej, rel32, jnp.asarray(ones), init,
-                                                           options, num_images=n))
+                                                           options, num_images=n, band=band))
         times["l1_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        jax.block_until_ready(sparse._graduated(ei, ej, rel32, jnp.asarray(ones), init,
-                                                sparse.ROBUST_CG_TOL, options, n,
-                                                sparse.CG_MAXITER)[0])
+        jax.block_until_ready(sparse.robust_stage(
+            ei, ej, rel32, jnp.asarray(ones), init, options.robust_alpha_start_deg,
+            options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
+            sparse.ROBUST_CG_TOL, robust_loss=options.robust,
+            max_steps=options.robust_max_iterations, num_images=n, ridge=options.ridge,
+            band=band)[0])
         times["t_steps_s"] = time.perf_counter() - start
     return times
 

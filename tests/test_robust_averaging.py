@@ -186,6 +186,102 @@ def test_cg_from_a_guess_reaches_the_same_solution(x64):
         assert int(warm) < int(cold) if fewer else int(warm) == int(cold)
 
 
+def _chain_problem(seed, n, near=3, far=4):
+    """A video-like graph (each frame joined to its `near` next ones, plus `far` edges
+    of frames 4-6 apart), its cameras shuffled; weights, a right-hand side with a mean
+    (so that the gauge term counts), numpy's solve of `(L_w + 11^T / N + 1e-6 I) x =
+    rhs`, and each camera's frame `[N]` (an ordering of band 6)."""
+    rng = np.random.default_rng(seed)
+    pairs_ = {(a, a + d) for a in range(n) for d in range(1, near + 1) if a + d < n}
+    for start in rng.integers(0, n - 6, far):
+        pairs_.add((int(start), int(start + rng.integers(4, 7))))
+    i, j = (np.array(x, np.int32) for x in zip(*sorted(pairs_), strict=True))
+    camera = rng.permutation(n).astype(np.int32)  # camera[frame]
+    i, j = camera[i], camera[j]
+    frame = np.argsort(camera).astype(np.int32)
+    w = rng.uniform(0.01, 2.0, len(i))
+    rhs = rng.normal(size=(n, 3)) + 0.5
+    lap = scipy.sparse.coo_matrix((np.r_[-w, -w, w, w], (np.r_[i, j, i, j], np.r_[j, i, i, j])),
+                                  (n, n)).toarray()
+    expected = np.linalg.solve(lap + np.full((n, n), 1.0 / n) + 1e-6 * np.eye(n), rhs)
+    return i, j, w, rhs, expected, frame
+
+
+def test_band_order_puts_every_edge_in_one_block_or_the_next():
+    """`band_order`: a permutation in which each edge joins rows of one block or of two
+    consecutive blocks, on a shuffled video-like graph; None for a 1000-camera k-NN graph
+    of random points (no narrow band) and for a few cameras (the dense solve)."""
+    n = 400
+    i, j, *_ = _chain_problem(0, n)
+    band = laplacian.band_order(i, j, n)
+    assert band is not None and band.block % 8 == 0 and -(-n // band.block) >= 5
+    assert sorted(band.position) == list(range(n))
+    blocks = np.asarray(band.position) // band.block
+    assert np.all(np.abs(blocks[i] - blocks[j]) <= 1)
+    rng = np.random.default_rng(1)
+    assert laplacian.band_order(*_knn_edges(rng.uniform(size=(1000, 3)), 8), 1000) is None
+    assert laplacian.band_order(i[:100], j[:100], 100) is None  # few cameras: dense
+
+
+def test_band_solve_matches_numpy(x64):
+    """The block-tridiagonal solve (pinned factor and Woodbury's gauge correction)
+    against numpy's dense solve of the same system, a right-hand side with a mean."""
+    n = 300
+    i, j, w, rhs, expected, _ = _chain_problem(2, n)
+    band = laplacian.band_order(i, j, n)
+    assert band is not None
+    x, iterations = laplacian.solve(jnp.asarray(w), jnp.asarray(rhs), i, j, n, 1e-6, 1e-3, 5,
+                                    band=band)
+    np.testing.assert_allclose(x, expected, rtol=1e-8, atol=1e-9)
+    assert int(iterations) == 0
+
+
+def test_band_solve_in_float32_matches_scipy():
+    """In float32, as accurate as the dense factorisation (against scipy in float64) on
+    a 400-camera chain, where the gauge correction meets the weakest-coupled modes."""
+    n = 400
+    i, j, w, rhs, expected, _ = _chain_problem(3, n)
+    scale = np.abs(expected).max()
+    args = (jnp.asarray(w, jnp.float32), jnp.asarray(rhs, jnp.float32), i, j, n, 1e-6, 1e-3, 5)
+    banded, _ = laplacian.solve(*args, band=laplacian.band_order(i, j, n))
+    dense, _ = laplacian.solve(*args, direct=True)
+    band_error = np.abs(np.asarray(banded) - expected).max() / scale
+    assert band_error < max(2 * np.abs(np.asarray(dense) - expected).max() / scale, 1e-5)
+
+
+def test_band_solve_gradients(x64):
+    """Gradients through the banded solve (custom_linear_solve: the transposed solve by
+    the same factor) against finite differences."""
+    n = 40
+    i, j, w, rhs, _, frame = _chain_problem(4, n, far=2)
+    band = laplacian.Band(frame, 8)  # frame order, blocks of 8: a valid band, small
+
+    def f(w, rhs):
+        return laplacian.solve(w, rhs, i, j, n, 1e-6, 1e-13, 5, band=band)[0]
+
+    jax.test_util.check_grads(f, (jnp.asarray(w), jnp.asarray(rhs)), order=1,
+                              modes=("fwd", "rev"))
+
+
+def test_sparse_cara_on_a_chain_is_the_same_with_and_without_the_band(monkeypatch):
+    """A video-like graph with 10 % outliers: the default robust solve through the banded
+    factorisation and through the dense one (band_order patched to None) agree."""
+    n = 300
+    i, j, *_ = _chain_problem(5, n, near=5, far=20)
+    rng = np.random.default_rng(5)
+    gt = Rotation.random(n, random_state=rng).as_matrix()
+    rel = _measure(gt, i, j, rng, 1.0)
+    wrong = rng.uniform(size=len(i)) < 0.1
+    rel[wrong] = Rotation.random(int(wrong.sum()), random_state=rng).as_matrix()
+    assert laplacian.band_order(i, j, n) is not None
+    banded = _robust(i, j, rel, n)
+    monkeypatch.setattr(laplacian, "band_order", lambda *args: None)
+    dense = _robust(i, j, rel, n)
+    assert bool(banded.ok) and bool(dense.ok)
+    assert _errors_deg(banded.rotations, np.asarray(dense.rotations, np.float64)).max() < 0.01
+    assert np.median(_errors_deg(banded.rotations, gt)) < 1.5
+
+
 def _gm_objective(rotvecs, fixed, rel, i, j, alpha):
     """`sum_e r_e^2 / (r_e^2 + a^2)`, r_e the angle of `R_j^T R_e R_i`, `R = exp(x) fixed`.
 

@@ -142,11 +142,12 @@ class SolveInfo(NamedTuple):
 
 
 def _lie_step(rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
-              cg_maxiter, reweight, guess=None, residuals=None):
+              cg_maxiter, reweight, guess=None, residuals=None, band=None):
     """One Lie-algebra step `R_i <- R_i exp(dv_i)`, dv from the weighted solve of
     `dv_j - dv_i = db_e`, weights `weights * reweight(|db|^2)`; guess: None or a
     `[N, 3]` start for CG (`laplacian.solve`); residuals: None or db `[E, 3]` at
-    `rotations` (`edge_residuals`), where the caller has them. Returns `(rotations
+    `rotations` (`edge_residuals`), where the caller has them; band: None or the
+    edges' `laplacian.Band` (the solve's block-tridiagonal factorisation). Returns `(rotations
     [N, 3, 3], mean update norm, CG iterations, dv [N, 3])`."""
     db = edge_residuals(rotations, rel_rotations, edge_i, edge_j) if residuals is None \
         else residuals
@@ -154,13 +155,13 @@ def _lie_step(rotations, rel_rotations, weights, edge_i, edge_j, num_images, rid
     rhs = (jax.ops.segment_sum(w[:, None] * db, edge_j, num_images)
            - jax.ops.segment_sum(w[:, None] * db, edge_i, num_images))
     dv, cg_iterations = laplacian.solve(w, rhs, edge_i, edge_j, num_images, ridge, cg_tol,
-                                        cg_maxiter, guess=guess)
+                                        cg_maxiter, guess=guess, band=band)
     mean_update = jnp.mean(jnp.sqrt(jnp.sum(dv * dv, -1)))
     return rotations @ geometry.exp_so3(dv), mean_update, cg_iterations, dv
 
 
 def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, options=None, *,
-               num_images, cg_tol=CG_TOL, cg_maxiter=CG_MAXITER, **overrides):
+               num_images, cg_tol=CG_TOL, cg_maxiter=CG_MAXITER, band=None, **overrides):
     """CAO on an edge list (jittable, differentiable).
 
     edge_i, edge_j: `[E]` int; rel_rotations `[E, 3, 3]`; weights `[E]`;
@@ -168,16 +169,17 @@ def sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, options=N
     fields (its weighting is the caller's: the weights are given; its robust
     start is the caller's too: start from init_rotations). Returns `[N, 3, 3]`.
     Each of the `num_iterations` steps is one Jacobi-preconditioned CG solve
-    (`laplacian.solve`: relative residual cg_tol, at most cg_maxiter iterations).
+    (`laplacian.solve`: relative residual cg_tol, at most cg_maxiter iterations), or
+    with band (`laplacian.band_order` of the edges) the block-tridiagonal direct solve.
     """
     return _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol,
                        resolve(options, **overrides), num_images=num_images,
-                       cg_maxiter=cg_maxiter)[0]
+                       cg_maxiter=cg_maxiter, band=band)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("options", "num_images", "cg_maxiter"))
 def _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol, options, *,
-                num_images, cg_maxiter):
+                num_images, cg_maxiter, band=None):
     """`sparse_cao` with its options resolved (static: one compile per option set);
     returns `(rotations, CG iterations in all)`."""
     def reweight(residual_sq):
@@ -187,7 +189,7 @@ def _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol, 
         rotations, cg_total = state
         rotations, _, cg_iterations, _ = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
-            cg_tol, cg_maxiter, reweight)
+            cg_tol, cg_maxiter, reweight, band=band)
         return rotations, cg_total + cg_iterations
 
     return jax.lax.fori_loop(0, options.num_iterations, step,
@@ -196,7 +198,7 @@ def _sparse_cao(edge_i, edge_j, rel_rotations, weights, init_rotations, cg_tol, 
 
 @functools.partial(jax.jit, static_argnames=("options", "num_images", "cg_maxiter"))
 def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *, num_images,
-             cg_maxiter=CG_MAXITER):
+             cg_maxiter=CG_MAXITER, band=None):
     """The robust start's IRLS-L1 steps on an edge list (jitted; not differentiable).
 
     edge_i, edge_j `[E]`; rel_rotations `[E, 3, 3]`; weights `[E]` (they multiply
@@ -237,7 +239,7 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
         rotations, db, cost, _, steps, _, cg_total, dv = state
         rotations, mean_update, cg_iterations, dv = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, options.ridge,
-            L1_CG_TOL, cg_maxiter, reweight, dv, residuals=db)
+            L1_CG_TOL, cg_maxiter, reweight, dv, residuals=db, band=band)
         return (rotations, *residuals_and_cost(rotations), cost, steps + 1, mean_update,
                 cg_total + cg_iterations, dv)
 
@@ -253,7 +255,7 @@ def l1_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, options, *,
                                              "cg_maxiter", "ridge"))
 def robust_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, alpha_start_deg,
                  alpha_end_deg, decay, tol_deg, cg_tol, *, robust_loss, max_steps, num_images,
-                 ridge, cg_maxiter=CG_MAXITER):
+                 ridge, cg_maxiter=CG_MAXITER, band=None):
     """Graduated robust steps on an edge list (jitted; the schedule of `sparse_cara`).
 
     IRLS steps with the weights of `robust_loss` at scale alpha, alpha starting at
@@ -278,7 +280,7 @@ def robust_stage(edge_i, edge_j, rel_rotations, weights, init_rotations, alpha_s
 
         rotations, mean_update, cg_iterations, _ = _lie_step(
             rotations, rel_rotations, weights, edge_i, edge_j, num_images, ridge, cg_tol,
-            cg_maxiter, reweight)
+            cg_maxiter, reweight, band=band)
         return (rotations, steps + 1, mean_update, jnp.maximum(alpha * decay, alpha_end),
                 cg_total + cg_iterations)
 
@@ -374,20 +376,18 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
                                                          options.robust_alpha_deg)
         tree_weights = robust.tree_weights(tree_weights, scores)
     tree = SpanningTree(host_i, host_j, tree_weights, num_images)
-    start = tree.start(rel)
-    l1_steps = l1_cg = jnp.zeros((), jnp.int32)
-    if robust_start:
-        start, l1_steps, l1_cg = l1_stage(edge_i, edge_j, rel, weights, start, options,
-                                          num_images=num_images, cg_maxiter=cg_maxiter)
+    band = laplacian.band_order(host_i, host_j, num_images)
     if cg_tol is None:
         cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
-    if options.resolved_schedule(True) == "graduated":
-        rot, robust_steps, cao_cg, _ = _graduated(edge_i, edge_j, rel, weights, start, cg_tol,
-                                                  options, num_images, cg_maxiter)
-    else:
-        rot, cao_cg = _sparse_cao(edge_i, edge_j, rel, weights, start, cg_tol, options,
-                                  num_images=num_images, cg_maxiter=cg_maxiter)
-        robust_steps = options.num_iterations
+    graduated = options.resolved_schedule(True) == "graduated"
+    rot, l1_steps, l1_cg, robust_steps, cao_cg = _solve_from_tree(
+        tree.parent, tree.parent_edge, tree.flip, edge_i, edge_j, rel, weights, cg_tol, band,
+        options=options, num_images=num_images, cg_maxiter=cg_maxiter,
+        robust_start=robust_start, graduated=graduated)
+    if graduated and options.outlier_threshold_deg is not None:
+        rot, more, cg = _residual_filter(edge_i, edge_j, rel, weights, rot, cg_tol, options,
+                                         num_images, cg_maxiter, band)
+        robust_steps, cao_cg = robust_steps + more, cao_cg + cg
     rot, finite = _jit_finite_or_identity(rot)
     result = AveragingResult(rot, finite & tree.connected)
     if not return_info:
@@ -399,26 +399,49 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
 _jit_finite_or_identity = jax.jit(finite_or_identity)
 
 
-def _graduated(edge_i, edge_j, rel, weights, start, cg_tol, options, num_images, cg_maxiter):
-    """The "graduated" schedule of `CaraOptions.robust_schedule`: `(rotations, steps,
-    CG iterations in all, edges dropped by the residual filter)`."""
-    kwargs = dict(robust_loss=options.robust, max_steps=options.robust_max_iterations,
-                  num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter)
+@functools.partial(jax.jit, static_argnames=("options", "num_images", "cg_maxiter",
+                                             "robust_start", "graduated"))
+def _solve_from_tree(parent, parent_edge, flip, edge_i, edge_j, rel, weights, cg_tol, band, *,
+                     options, num_images, cg_maxiter, robust_start, graduated):
+    """`sparse_cara`'s steps from the host's spanning tree, in one jitted call (the
+    dispatches of separate calls cost as much as a step on the real graphs of
+    `benchmarks/averaging.py`): the tree's rotations, the L1 steps where robust_start,
+    then the "graduated" robust steps (`robust_stage`, without the residual filter) or
+    the T steps. Returns `(rotations, L1 steps, their CG iterations, robust steps, their
+    CG iterations)`."""
+    rotations = chain_tree(parent, _to_parent(parent_edge, flip, rel, jnp))
+    l1_steps = l1_cg = jnp.zeros((), jnp.int32)
+    if robust_start:
+        rotations, l1_steps, l1_cg = l1_stage(edge_i, edge_j, rel, weights, rotations, options,
+                                              num_images=num_images, cg_maxiter=cg_maxiter,
+                                              band=band)
+    if not graduated:
+        rotations, cg = _sparse_cao(edge_i, edge_j, rel, weights, rotations, cg_tol, options,
+                                    num_images=num_images, cg_maxiter=cg_maxiter, band=band)
+        return rotations, l1_steps, l1_cg, jnp.asarray(options.num_iterations, jnp.int32), cg
+    rotations, steps, cg = robust_stage(
+        edge_i, edge_j, rel, weights, rotations, options.robust_alpha_start_deg,
+        options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
+        cg_tol, robust_loss=options.robust, max_steps=options.robust_max_iterations,
+        num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter, band=band)
+    return rotations, l1_steps, l1_cg, steps, cg
+
+
+def _residual_filter(edge_i, edge_j, rel, weights, rotations, cg_tol, options, num_images,
+                     cg_maxiter, band=None):
+    """COLMAP's residual filter after the "graduated" steps (`outlier_threshold_deg`):
+    the edges whose residual exceeds it are dropped and the steps run again at the final
+    alpha. Returns `(rotations, steps, CG iterations)`."""
+    keep = residual_norms_deg(rotations, rel, edge_i, edge_j) <= options.outlier_threshold_deg
+    if bool(jnp.all(keep)):
+        return rotations, 0, 0
     alpha = options.graduated_alpha_end_deg()
-    rot, steps, cg_total = robust_stage(edge_i, edge_j, rel, weights, start,
-                                        options.robust_alpha_start_deg, alpha,
-                                        options.robust_decay, options.robust_tol_deg, cg_tol,
-                                        **kwargs)
-    dropped = 0
-    if options.outlier_threshold_deg is not None:
-        keep = residual_norms_deg(rot, rel, edge_i, edge_j) <= options.outlier_threshold_deg
-        dropped = int(keep.size - jnp.sum(keep))
-        if dropped:
-            rot, more, cg = robust_stage(edge_i, edge_j, rel, weights * keep, rot, alpha, alpha,
-                                         options.robust_decay, options.robust_tol_deg, cg_tol,
-                                         **kwargs)
-            steps, cg_total = steps + more, cg_total + cg
-    return rot, steps, cg_total, dropped
+    rotations, steps, cg = robust_stage(
+        edge_i, edge_j, rel, weights * keep, rotations, alpha, alpha, options.robust_decay,
+        options.robust_tol_deg, cg_tol, robust_loss=options.robust,
+        max_steps=options.robust_max_iterations, num_images=num_images, ridge=options.ridge,
+        cg_maxiter=cg_maxiter, band=band)
+    return rotations, steps, cg
 
 
 def _np_residuals(rotations, rel, edge_i, edge_j):
