@@ -159,9 +159,8 @@ def build_real_graphs(scenarios, data_root, cache_dir):
 
 
 def sparse_solver(key):
-    """`solve(edge_i, edge_j, rel, n) -> (rotations or None, info dict)` for a JAX row."""
-    import jax.numpy as jnp
-
+    """`solve(edge_i, edge_j, rel, n) -> (rotations or None, info dict)` for a JAX row:
+    float32 measurements from numpy, as a user holds them."""
     from earnet_jax.averaging import sparse as sparse_averaging
 
     kwargs = dict(robust=dict(robust="gm"),
@@ -173,7 +172,7 @@ def sparse_solver(key):
 
     def solve(edge_i, edge_j, rel, n):
         res, info = sparse_averaging.sparse_cara(
-            edge_i, edge_j, jnp.asarray(rel, jnp.float32), np.ones(len(edge_i), np.float32), n,
+            edge_i, edge_j, np.asarray(rel, np.float32), np.ones(len(edge_i), np.float32), n,
             weighting="uniform", return_info=True, **kwargs)
         rotations = np.asarray(res.rotations, np.float64)
         return (rotations if bool(res.ok) else None), info._asdict()

@@ -109,8 +109,10 @@ def cycle_scores(rel_rotations, order, slots, reversed_, valid, scale):
     rel = jnp.where(reversed_[:, None, None], jnp.swapaxes(rel, -1, -2), rel)  # tail -> head
     # Slots p < q of one row first: in the sorted order these gathers are nearly local.
     r_uv, r_uw, r_vw = (rel[slots[:, k]] for k in range(3))
-    # tr(R_uw^T R_vw R_uv): the cycle u -> v -> w -> u, identity for exact edges.
-    trace = jnp.sum(r_uw * (r_vw @ r_uv), (-2, -1))
+    # tr(R_uw^T R_vw R_uv): the cycle u -> v -> w -> u, identity for exact edges. As 27
+    # fused products over the triangles: XLA's batched 3 x 3 matmul is 2.5x slower on CPU.
+    trace = sum(r_uw[:, a, b] * r_vw[:, a, c] * r_uv[:, c, b]
+                for a in range(3) for b in range(3) for c in range(3))
     cos = jnp.clip(0.5 * (trace - 1.0), -1.0, 1.0)
     kernel = jnp.where(valid, jnp.exp(-0.5 * (jnp.arccos(cos) / scale) ** 2), 0.0)
     by_position = jax.ops.segment_sum(jnp.repeat(kernel, 3), slots.reshape(-1), order.shape[0])
@@ -118,8 +120,10 @@ def cycle_scores(rel_rotations, order, slots, reversed_, valid, scale):
 
 
 def cycle_consistency(rel_rotations, edge_i, edge_j, num_images, alpha_deg):
-    """Cycle-consistency scores of the edges (module docstring), on the host:
-    `(scores [E] numpy, number of triangles)` from rel_rotations `[E, 3, 3]`.
+    """Cycle-consistency scores of the edges (module docstring): `(scores [E], number of
+    triangles)` from rel_rotations `[E, 3, 3]`; the triangles are listed on the host,
+    and the scores are a JAX array still being computed when this returns (a caller
+    can do host work meanwhile; `tree_weights` reads them).
 
     The triangles are padded to a multiple of an eighth of a power of two (so that
     graphs of similar size share one compiled scorer, at most 1/8 of it padding).
@@ -133,7 +137,7 @@ def cycle_consistency(rel_rotations, edge_i, edge_j, num_images, alpha_deg):
     scores = _jit_cycle_scores(jnp.asarray(rel_rotations), tri.order,
                                np.pad(tri.slots, ((0, size - count), (0, 0))), tri.reversed,
                                np.arange(size) < count, math.radians(CYCLE_SCALE * alpha_deg))
-    return np.asarray(scores), count
+    return scores, count
 
 
 _jit_cycle_scores = jax.jit(cycle_scores)

@@ -317,11 +317,13 @@ def _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images):
     loops = int(np.sum(edge_i == edge_j))
     if loops:
         raise ValueError(f"{loops} edges join a camera to itself")
-    # One int64 key per unordered pair: a 1-D unique (a row-wise unique sorts records).
+    # One int64 key per unordered pair, sorted: repeats are neighbours (np.unique hashes,
+    # 20x slower here).
     low = np.minimum(edge_i, edge_j).astype(np.int64)
-    pairs = np.unique(low * num_images + np.maximum(edge_i, edge_j))
-    if len(pairs) < num_edges:
-        raise ValueError(f"{num_edges - len(pairs)} edges repeat another's pair of cameras "
+    keys = np.sort(low * num_images + np.maximum(edge_i, edge_j))
+    repeats = int(np.sum(keys[1:] == keys[:-1]))
+    if repeats:
+        raise ValueError(f"{repeats} edges repeat another's pair of cameras "
                          "(in either direction): give each pair once")
     return edge_i.astype(np.int32), edge_j.astype(np.int32)
 
@@ -355,10 +357,11 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     options = resolve(options, **overrides)
     host_i, host_j = _checked_edges(edge_i, edge_j, rel_rotations, confidences, num_images)
     rel = jnp.asarray(rel_rotations)
-    weights = jnp.asarray(confidences, rel.dtype)
-    # On the host (the inputs are concrete): eager JAX reductions cost more here.
-    bad = int(np.sum(~np.all(np.isfinite(np.asarray(rel)), (-2, -1))
-                     | ~np.isfinite(np.asarray(weights))))
+    # The checks, the triangles and the trees run on the host and the steps take numpy
+    # arrays as arguments: each eager JAX op here would cost a dispatch.
+    weights = np.asarray(confidences, rel.dtype)
+    bad = int(np.sum(~np.all(np.isfinite(np.asarray(rel_rotations)), (-2, -1))
+                     | ~np.isfinite(weights)))
     if bad:
         # A solve would carry the NaNs into CG's stopping test, which then stops at once.
         log.warning("sparse_cara: %d of %d edges are not finite; returning identities",
@@ -367,29 +370,32 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
                                                   (num_images, 3, 3)), jnp.asarray(False))
         return (result, SolveInfo(0, 0, 0, 0)) if return_info else result
     if options.weighting == "uniform":
-        weights = jnp.ones_like(weights)
-    edge_i, edge_j = jnp.asarray(host_i), jnp.asarray(host_j)
+        weights = np.ones_like(weights)
     robust_start = options.uses_robust_start(True)
-    tree_weights, num_triangles = np.asarray(weights), 0
+    tree_weights, num_triangles = weights, 0
     if robust_start:
         scores, num_triangles = robust.cycle_consistency(rel, host_i, host_j, num_images,
                                                          options.robust_alpha_deg)
+    band = laplacian.band_order(host_i, host_j, num_images)  # while the scores compute
+    if robust_start:
         tree_weights = robust.tree_weights(tree_weights, scores)
     tree = SpanningTree(host_i, host_j, tree_weights, num_images)
-    band = laplacian.band_order(host_i, host_j, num_images)
     if cg_tol is None:
         cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
     graduated = options.resolved_schedule(True) == "graduated"
-    rot, l1_steps, l1_cg, robust_steps, cao_cg = _solve_from_tree(
-        tree.parent, tree.parent_edge, tree.flip, edge_i, edge_j, rel, weights, cg_tol, band,
+    rot, finite, l1_steps, l1_cg, robust_steps, cao_cg = _solve_from_tree(
+        tree.parent, tree.parent_edge, tree.flip, host_i, host_j, rel, weights, cg_tol, band,
         options=options, num_images=num_images, cg_maxiter=cg_maxiter,
         robust_start=robust_start, graduated=graduated)
     if graduated and options.outlier_threshold_deg is not None:
-        rot, more, cg = _residual_filter(edge_i, edge_j, rel, weights, rot, cg_tol, options,
-                                         num_images, cg_maxiter, band)
+        rot, more, cg = _residual_filter(jnp.asarray(host_i), jnp.asarray(host_j), rel,
+                                         jnp.asarray(weights), rot, cg_tol, options, num_images,
+                                         cg_maxiter, band)
         robust_steps, cao_cg = robust_steps + more, cao_cg + cg
-    rot, finite = _jit_finite_or_identity(rot)
-    result = AveragingResult(rot, finite & tree.connected)
+        rot, still_finite = _jit_finite_or_identity(rot)
+        finite = finite & still_finite
+    # A forest's components are not tied together: not ok (a host bool, not an eager op).
+    result = AveragingResult(rot, finite if tree.connected else jnp.asarray(False))
     if not return_info:
         return result
     return result, SolveInfo(num_triangles, int(l1_steps), int(l1_cg), int(cao_cg),
@@ -407,24 +413,25 @@ def _solve_from_tree(parent, parent_edge, flip, edge_i, edge_j, rel, weights, cg
     dispatches of separate calls cost as much as a step on the real graphs of
     `benchmarks/averaging.py`): the tree's rotations, the L1 steps where robust_start,
     then the "graduated" robust steps (`robust_stage`, without the residual filter) or
-    the T steps. Returns `(rotations, L1 steps, their CG iterations, robust steps, their
-    CG iterations)`."""
+    the T steps. Returns `(rotations (identities where not finite), finite, L1 steps,
+    their CG iterations, robust steps, their CG iterations)`."""
     rotations = chain_tree(parent, _to_parent(parent_edge, flip, rel, jnp))
     l1_steps = l1_cg = jnp.zeros((), jnp.int32)
     if robust_start:
         rotations, l1_steps, l1_cg = l1_stage(edge_i, edge_j, rel, weights, rotations, options,
                                               num_images=num_images, cg_maxiter=cg_maxiter,
                                               band=band)
-    if not graduated:
+    if graduated:
+        rotations, steps, cg = robust_stage(
+            edge_i, edge_j, rel, weights, rotations, options.robust_alpha_start_deg,
+            options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
+            cg_tol, robust_loss=options.robust, max_steps=options.robust_max_iterations,
+            num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter, band=band)
+    else:
         rotations, cg = _sparse_cao(edge_i, edge_j, rel, weights, rotations, cg_tol, options,
                                     num_images=num_images, cg_maxiter=cg_maxiter, band=band)
-        return rotations, l1_steps, l1_cg, jnp.asarray(options.num_iterations, jnp.int32), cg
-    rotations, steps, cg = robust_stage(
-        edge_i, edge_j, rel, weights, rotations, options.robust_alpha_start_deg,
-        options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
-        cg_tol, robust_loss=options.robust, max_steps=options.robust_max_iterations,
-        num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter, band=band)
-    return rotations, l1_steps, l1_cg, steps, cg
+        steps = jnp.asarray(options.num_iterations, jnp.int32)
+    return (*finite_or_identity(rotations), l1_steps, l1_cg, steps, cg)
 
 
 def _residual_filter(edge_i, edge_j, rel, weights, rotations, cg_tol, options, num_images,
