@@ -36,7 +36,9 @@ so compilation is excluded; median of `--repeats`; host solvers: one call); cold
 the JAX solvers' first call of the row (compilation included); peak MB =
 the solver's process's peak resident memory above its resident memory just before the
 solve (Linux VmHWM, reset through /proc/self/clear_refs; graph in memory before,
-compilation and XLA buffers included). Each row runs in its own worker process. The
+compilation and XLA buffers included). Each row runs in its own worker process; the
+checks against pycolmap time the two solvers call by call, alternately, in one more
+process per graph (`paired_speed`: the machine's speed drifts between processes). The
 load average is printed with the table: the machine may be shared. `--phases` times
 the parts of the robust solve and the info lines give its CG iterations.
 
@@ -308,6 +310,39 @@ def phases(edge_i, edge_j, rel, n):
     return times
 
 
+def load_graph(n, epc, scenario, seed, args):
+    """`(edge_i, edge_j, ground truth, measurements, N)` of a row's graph."""
+    if scenario in REAL_SCENARIOS:
+        edge_i, edge_j, gt, rel = real_graph(scenario, args.real_cache)
+    else:
+        edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, seed, args.seed)
+    return edge_i, edge_j, gt, rel, len(gt)
+
+
+def paired_speed(args):
+    """The robust sparse CARA and pycolmap timed call by call, alternately, on a row's
+    first graph: prints one JSON line (medians of `--repeats` calls each, and the median
+    of the per-round ratios). The shared machine's speed drifts by tens of percent
+    between the rows' worker processes; calls made side by side share its state."""
+    edge_i, edge_j, _, rel, n = load_graph(args.worker_n, args.worker_epc,
+                                           args.worker_scenario, 0, args)
+    ours, theirs = sparse_solver("robust"), pycolmap_solver()
+    ours(edge_i, edge_j, rel, n)  # compiles
+    theirs(edge_i, edge_j, rel, n)
+    times = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        ours(edge_i, edge_j, rel, n)
+        middle = time.perf_counter()
+        theirs(edge_i, edge_j, rel, n)
+        times.append((middle - start, time.perf_counter() - middle))
+    ours_s, theirs_s = np.array(times).T
+    print(json.dumps(dict(n=n, edges_per_camera=len(edge_i) / n, scenario=args.worker_scenario,
+                          ms=1e3 * float(np.median(ours_s)),
+                          pycolmap_ms=1e3 * float(np.median(theirs_s)),
+                          speedup=float(np.median(theirs_s / ours_s)), rounds=args.repeats)))
+
+
 def worker(args):
     """One solver on one (size, E/N, scenario), every seed: prints one JSON row."""
     n, epc, scenario, key = args.worker_n, args.worker_epc, args.worker_scenario, args.worker
@@ -319,11 +354,7 @@ def worker(args):
     errors, fails, times, peaks, infos, cold = [], 0, [], [], [], []
     real = scenario in REAL_SCENARIOS
     for seed in range(1 if real else args.seeds):
-        if real:
-            edge_i, edge_j, gt, rel = real_graph(scenario, args.real_cache)
-            n = len(gt)
-        else:
-            edge_i, edge_j, gt, rel = make_graph(n, epc, scenario, seed, args.seed)
+        edge_i, edge_j, gt, rel, n = load_graph(n, epc, scenario, seed, args)
         rss_before = _status_kb("VmRSS")
         measured = _reset_peak_rss()
         try:
@@ -439,25 +470,34 @@ def checks(rows):
     return lines
 
 
-def pycolmap_checks(rows):
-    """The targets against pycolmap: on the real graphs and at N = 1000, E/N 10, 10 and
-    30 %, the robust sparse CARA's median at most pycolmap's, and at least 5x faster."""
-    lines = []
+def pycolmap_pairs(rows):
+    """The rows `pycolmap_checks` compares: `{scenario: (ours, pycolmap)}`, on the real
+    graphs and at N = 1000, E/N 10, 10 and 30 %."""
+    pairs = {}
     for scenario in (*REAL_SCENARIOS, *LARGE_SCENARIOS):
         pick = {r["key"]: r for r in rows if r["scenario"] == scenario
                 and (scenario in REAL_SCENARIOS
                      or (r["n"] == 1000 and round(r["edges_per_camera"]) == 10))
                 and r["key"] in ("robust", "pycolmap")}
-        if len(pick) < 2:
-            continue
-        ours, ref = pick["robust"], pick["pycolmap"]
-        speedup = ref["ms"] / ours["ms"]
+        if len(pick) == 2:
+            pairs[scenario] = (pick["robust"], pick["pycolmap"])
+    return pairs
+
+
+def pycolmap_checks(rows, paired):
+    """The targets against pycolmap (`pycolmap_pairs`): the robust sparse CARA's median
+    at most pycolmap's, and at least 5x faster in the alternating calls of `paired`
+    (`{scenario: paired_speed's row}`; the rows' own times are printed beside it)."""
+    lines = []
+    for scenario, (ours, ref) in pycolmap_pairs(rows).items():
+        side = paired[scenario]
         median_ok = ours["median"] <= ref["median"] or np.isnan(ref["median"])
         lines.append(f"check vs pycolmap N={ours['n']} {scenario}: robust sparse CARA median "
                      f"{ours['median']:.2f} deg vs {ref['median']:.2f} "
-                     f"({'PASS' if median_ok else 'FAIL'}), {speedup:.1f}x faster "
-                     f"({ours['ms']:.0f} vs {ref['ms']:.0f} ms: "
-                     f"{'PASS' if speedup >= 5 else 'FAIL'})")
+                     f"({'PASS' if median_ok else 'FAIL'}), {side['speedup']:.1f}x faster in "
+                     f"{side['rounds']} alternating calls ({side['ms']:.0f} vs "
+                     f"{side['pycolmap_ms']:.0f} ms: {'PASS' if side['speedup'] >= 5 else 'FAIL'}"
+                     f"; the rows: {ref['ms'] / ours['ms']:.1f}x)")
     return lines
 
 
@@ -504,6 +544,8 @@ def main():
                        ("worker-scenario", str), ("real-cache", str)):
         parser.add_argument(f"--{name}", type=kind, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.worker == "paired":
+        return paired_speed(args)
     if args.worker:
         return worker(args)
 
@@ -544,8 +586,14 @@ def main():
         for row in dense_rows(args):
             rows.append(row)
             print(format_row(row), flush=True)
+    paired = {}
+    for scenario, (ours, _) in pycolmap_pairs(rows).items():
+        paired[scenario] = common.run_worker(__file__, "paired", [
+            f"--worker-n={ours['n']}", "--worker-epc=10",  # the E/N pycolmap_pairs compares
+            f"--worker-scenario={scenario}", f"--repeats={max(args.repeats, 5)}",
+            f"--seed={args.seed}", f"--real-cache={cache.name}"])
     cache.cleanup()
-    for line in checks(rows) + pycolmap_checks(rows):
+    for line in checks(rows) + pycolmap_checks(rows, paired):
         print(line)
     for row in rows:
         if row["info"]:
@@ -555,7 +603,8 @@ def main():
                       for k, v in row["info"].items()))
     print(f"load average {os.getloadavg()}")
     with open(args.json, "w") as f:
-        json.dump(dict(cpu=common.cpu_name(), cores=os.cpu_count(), rows=rows), f, indent=1)
+        json.dump(dict(cpu=common.cpu_name(), cores=os.cpu_count(), rows=rows, paired=paired), f,
+                  indent=1)
     print(f"wrote {args.json}")
 
 

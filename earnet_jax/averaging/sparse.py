@@ -398,8 +398,8 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     result = AveragingResult(rot, finite if tree.connected else jnp.asarray(False))
     if not return_info:
         return result
-    return result, SolveInfo(num_triangles, int(l1_steps), int(l1_cg), int(cao_cg),
-                             int(robust_steps))
+    counts = jax.device_get((l1_steps, l1_cg, cao_cg, robust_steps))  # one transfer
+    return result, SolveInfo(num_triangles, *(int(c) for c in counts))
 
 
 _jit_finite_or_identity = jax.jit(finite_or_identity)
