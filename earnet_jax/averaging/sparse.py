@@ -6,14 +6,16 @@ Edge e = (edge_i[e], edge_j[e]) carries `R_e ~ R_j R_i^T` and a weight in
 - `sparse_cara`: CAI + CAO of `averaging` with the Laplacian applied by
   `segment_sum` and each step's solve done by Jacobi-preconditioned conjugate
   gradients (`laplacian.solve`, three right-hand sides as one block-diagonal
-  system), or on graphs of at most `laplacian.DIRECT_MAX_N` cameras by a dense
-  Cholesky factorisation. Memory O(N + E). It solves the same system as the dense
+  system), or directly: by a block-tridiagonal Cholesky factorisation where the
+  cameras order into a narrow band (`laplacian.band_order`: video-like sequences), else
+  by a dense one on graphs of at most `laplacian.DIRECT_MAX_N` cameras. Memory O(N + E)
+  (the band: O(N b)). It solves the same system as the dense
   `averaging.cara` (`L_w + 11^T / N + ridge I`), so the two agree on complete
   graphs, with the same options (`averaging_options.CaraOptions`). With the
   redescending losses ("cauchy", "gm") it starts robustly by default: a tree
   over cycle-consistent edges, then IRLS-L1 steps (`l1_stage`; `robust`), so
-  that it needs no weights that flag the outliers. The spanning tree and the
-  triangles are found on the host (scipy, NumPy); the steps are jitted.
+  that it needs no weights that flag the outliers. The spanning tree, the band and
+  the triangles are found on the host (scipy, NumPy); the steps run in one jitted call.
 - `classical_robust_averaging_edges`: Chatterjee & Govindu's robust averaging
   in NumPy/SciPy (tree init, L1 stage, IRLS with the robust losses of
   `averaging_options`, Geman-McClure by default).
