@@ -256,6 +256,7 @@ def test_band_solve_gradients(x64):
     i, j, w, rhs, _, frame = _chain_problem(4, n, far=2)
     band = laplacian.Band(frame, 8)  # frame order, blocks of 8: a valid band, small
 
+    @jax.jit  # check_grads calls it many times: one compile, not an eager scan each
     def f(w, rhs):
         return laplacian.solve(w, rhs, i, j, n, 1e-6, 1e-13, 5, band=band)[0]
 
