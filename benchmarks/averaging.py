@@ -300,12 +300,9 @@ def phases(edge_i, edge_j, rel, n):
                                                            options, num_images=n, band=band))
         times["l1_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        jax.block_until_ready(sparse.robust_stage(
+        jax.block_until_ready(sparse.graduated_steps(
             ei, ej, rel32, jnp.asarray(ones), init, options.robust_alpha_start_deg,
-            options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
-            sparse.ROBUST_CG_TOL, robust_loss=options.robust,
-            max_steps=options.robust_max_iterations, num_images=n, ridge=options.ridge,
-            band=band)[0])
+            sparse.ROBUST_CG_TOL, options, n, band=band)[0])
         times["t_steps_s"] = time.perf_counter() - start
     return times
 

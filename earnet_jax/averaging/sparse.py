@@ -417,23 +417,33 @@ def _solve_from_tree(parent, parent_edge, flip, edge_i, edge_j, rel, weights, cg
     then the "graduated" robust steps (`robust_stage`, without the residual filter) or
     the T steps. Returns `(rotations (identities where not finite), finite, L1 steps,
     their CG iterations, robust steps, their CG iterations)`."""
-    rotations = chain_tree(parent, _to_parent(parent_edge, flip, rel, jnp))
+    rotations = _tree_start(parent, parent_edge, flip, rel)
     l1_steps = l1_cg = jnp.zeros((), jnp.int32)
     if robust_start:
         rotations, l1_steps, l1_cg = l1_stage(edge_i, edge_j, rel, weights, rotations, options,
                                               num_images=num_images, cg_maxiter=cg_maxiter,
                                               band=band)
     if graduated:
-        rotations, steps, cg = robust_stage(
-            edge_i, edge_j, rel, weights, rotations, options.robust_alpha_start_deg,
-            options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
-            cg_tol, robust_loss=options.robust, max_steps=options.robust_max_iterations,
-            num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter, band=band)
+        rotations, steps, cg = graduated_steps(edge_i, edge_j, rel, weights, rotations,
+                                               options.robust_alpha_start_deg, cg_tol, options,
+                                               num_images, cg_maxiter, band)
     else:
         rotations, cg = _sparse_cao(edge_i, edge_j, rel, weights, rotations, cg_tol, options,
                                     num_images=num_images, cg_maxiter=cg_maxiter, band=band)
         steps = jnp.asarray(options.num_iterations, jnp.int32)
     return (*finite_or_identity(rotations), l1_steps, l1_cg, steps, cg)
+
+
+def graduated_steps(edge_i, edge_j, rel, weights, rotations, alpha_start_deg, cg_tol, options,
+                    num_images, cg_maxiter=CG_MAXITER, band=None):
+    """`robust_stage` with the "graduated" schedule of `options` (CaraOptions) from
+    alpha_start_deg down to `graduated_alpha_end_deg()`: `(rotations, steps, CG
+    iterations)`."""
+    return robust_stage(
+        edge_i, edge_j, rel, weights, rotations, alpha_start_deg,
+        options.graduated_alpha_end_deg(), options.robust_decay, options.robust_tol_deg,
+        cg_tol, robust_loss=options.robust, max_steps=options.robust_max_iterations,
+        num_images=num_images, ridge=options.ridge, cg_maxiter=cg_maxiter, band=band)
 
 
 def _residual_filter(edge_i, edge_j, rel, weights, rotations, cg_tol, options, num_images,
@@ -444,13 +454,9 @@ def _residual_filter(edge_i, edge_j, rel, weights, rotations, cg_tol, options, n
     keep = residual_norms_deg(rotations, rel, edge_i, edge_j) <= options.outlier_threshold_deg
     if bool(jnp.all(keep)):
         return rotations, 0, 0
-    alpha = options.graduated_alpha_end_deg()
-    rotations, steps, cg = robust_stage(
-        edge_i, edge_j, rel, weights * keep, rotations, alpha, alpha, options.robust_decay,
-        options.robust_tol_deg, cg_tol, robust_loss=options.robust,
-        max_steps=options.robust_max_iterations, num_images=num_images, ridge=options.ridge,
-        cg_maxiter=cg_maxiter, band=band)
-    return rotations, steps, cg
+    return graduated_steps(edge_i, edge_j, rel, weights * keep, rotations,
+                           options.graduated_alpha_end_deg(), cg_tol, options, num_images,
+                           cg_maxiter, band)
 
 
 def _np_residuals(rotations, rel, edge_i, edge_j):
