@@ -45,6 +45,29 @@ def _safe_where(cond, x):
     return jnp.where(cond, x, jnp.ones_like(x))
 
 
+# Cephes' atanf polynomial on [0, tan(pi / 8)]: atan(t) = t + t z P(z), z = t^2.
+_ATAN_COEFFICIENTS = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1)
+
+
+def upper_atan2(y, x):
+    """`atan2(y, x)` in [0, pi] for y >= 0 (`[...]` each; NaN propagates), as
+    elementwise arithmetic: XLA:CPU's atan2 is a scalar libm call, 30x the cost of
+    this fused polynomial, and the averagers' residuals (`log_so3`) take two per
+    edge (`benchmarks/averaging.py`). Relative error 2e-7, as float32's atan2."""
+    ay, ax = jnp.abs(y), jnp.abs(x)
+    high = jnp.maximum(ay, ax)
+    t = jnp.minimum(ay, ax) / jnp.where(high > 0, high, 1.0)  # in [0, 1]
+    reduced = t > math.sqrt(2.0) - 1.0  # atan(t) = pi / 4 + atan((t - 1) / (t + 1))
+    t = jnp.where(reduced, (t - 1.0) / (t + 1.0), t)
+    z = t * t
+    poly = _ATAN_COEFFICIENTS[0]
+    for c in _ATAN_COEFFICIENTS[1:]:
+        poly = poly * z + c
+    angle = jnp.where(reduced, math.pi / 4, 0.0) + t + t * z * poly
+    angle = jnp.where(ay > ax, math.pi / 2 - angle, angle)
+    return jnp.where(x < 0, math.pi - angle, angle)
+
+
 def exp_so3(v):
     """Rodrigues' formula. `[..., 3]` axis-angle -> `[..., 3, 3]` rotation."""
     theta_sq = jnp.sum(v * v, -1)
@@ -82,7 +105,7 @@ def log_so3(r):
     # theta / sin(theta) as a series in s = sin(theta): 1 + s^2/6 + 3 s^4/40.
     scale_small = 1.0 + s_sq / 6.0 + 3.0 * s_sq**2 / 40.0
     s = jnp.sqrt(_safe_where(mid, s_sq))
-    scale_mid = jnp.arctan2(s, cos) / s
+    scale_mid = upper_atan2(s, cos) / s
 
     sym = [[0.5 * (m[a, b] + m[b, a]) - (cos if a == b else 0.0) for b in range(3)]
            for a in range(3)]
@@ -95,7 +118,7 @@ def log_so3(r):
     axis = [c / col_norm for c in col]
     sin_along_axis = axis[0] * w[0] + axis[1] * w[1] + axis[2] * w[2]
     sign = jnp.where(sin_along_axis < 0, -1.0, 1.0)
-    angle_pi = sign * jnp.arctan2(jnp.abs(sin_along_axis), cos)
+    angle_pi = sign * upper_atan2(jnp.abs(sin_along_axis), cos)
 
     return jnp.stack([jnp.where(small, w[a] * scale_small,
                                 jnp.where(near_pi, axis[a] * angle_pi, w[a] * scale_mid))

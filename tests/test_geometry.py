@@ -35,6 +35,23 @@ def test_exp_log_match_scipy(angle):
                                atol=1e-5)
 
 
+def test_upper_atan2_matches_numpy():
+    rng = np.random.default_rng(3)
+    scale = np.exp(rng.uniform(-20, 5, (2, 4096)))
+    y = np.abs(rng.normal(size=4096)) * scale[0]
+    x = rng.normal(size=4096) * scale[1]
+    # The axes, the diagonals and the reduction's edge tan(pi / 8).
+    y = np.r_[y, 0, 0, 1, 1, 1, 1, math.sqrt(2) - 1, 0].astype(np.float32)
+    x = np.r_[x, 1, -1, 0, 1, -1, 1e-30, 1, 0].astype(np.float32)
+    ours = np.asarray(jax.jit(geometry.upper_atan2)(y, x), np.float64)
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    np.testing.assert_allclose(ours, ref, rtol=3e-7, atol=1e-7)
+    assert np.isnan(geometry.upper_atan2(jnp.float32(np.nan), jnp.float32(1.0)))
+    y, x = (jnp.asarray(v, jnp.float32) for v in (np.abs(rng.normal(size=64)) + 0.1,
+                                                   rng.normal(size=64)))
+    check_grads(geometry.upper_atan2, (y, x), order=1, modes=("rev",), atol=1e-2, rtol=1e-2)
+
+
 def test_hat_vee():
     v = jnp.asarray(np.random.default_rng(1).normal(size=(5, 3)), jnp.float32)
     np.testing.assert_allclose(geometry.hat(v) @ jnp.ones(3), np.cross(v, np.ones(3)), atol=1e-6)

@@ -52,7 +52,10 @@ def _robust(i, j, rel, n, **kw):
                                         weighting="uniform", robust="gm", **kw)
 
 
-def test_triangles_match_brute_force():
+@pytest.mark.parametrize("table", [True, False])
+def test_triangles_match_brute_force(table, monkeypatch):
+    if not table:  # the binary search of graphs too large for the table
+        monkeypatch.setattr(robust, "_TABLE_MAX_ENTRIES", 0)
     rng = np.random.default_rng(0)
     n = 70
     i, j = _knn_edges(rng.uniform(size=(n, 3)), 7)
