@@ -54,24 +54,55 @@ L1_CG_TOL = 1e-2
 CG_MAXITER = 300
 
 
+class EdgeOrder(NamedTuple):
+    """The sorts of an edge list that `SpanningTree` needs and its weights do not change
+    (`edge_order`; `sparse_cara` finds them while the cycle scores compute).
+
+    by_rows `[E]`: the edges sorted by (edge_i, edge_j), the CSR order of the matrix over
+    (edge_i, edge_j); row_start `[N + 1]`: where each edge_i starts in it; by_pair `[E]`:
+    the edges sorted by unordered pair, and pair_keys `[E]`: those sorted keys
+    `min * N + max`.
+    """
+
+    by_rows: np.ndarray
+    row_start: np.ndarray
+    by_pair: np.ndarray
+    pair_keys: np.ndarray
+
+
+def edge_order(edge_i, edge_j, num_images):
+    """EdgeOrder of an edge list `[E]`, `[E]` (host, int64; each pair of cameras once)."""
+    edge_i, edge_j = np.asarray(edge_i, np.int64), np.asarray(edge_j, np.int64)
+    n = num_images
+    by_rows = np.argsort(edge_i * n + edge_j)
+    row_start = np.concatenate([[0], np.cumsum(np.bincount(edge_i, minlength=n))])
+    keys = np.minimum(edge_i, edge_j) * n + np.maximum(edge_i, edge_j)
+    by_pair = np.argsort(keys)
+    return EdgeOrder(by_rows, row_start, by_pair, keys[by_pair])
+
+
 class SpanningTree:
     """Rooted maximum spanning tree (forest, if the edge list is disconnected) on the host.
 
     root: vertex of largest total weight. parent `[N]` (a root is its own
     parent), parent_edge `[N]` (edge index to the parent, -1 at roots), flip
     `[N]` (True when that edge is stored as (v, parent)), connected: True
-    when the edges of positive weight connect all vertices.
+    when the edges of positive weight connect all vertices. order: the edges'
+    EdgeOrder where the caller has it (None: found here).
     """
 
-    def __init__(self, edge_i, edge_j, weights, num_images):
+    def __init__(self, edge_i, edge_j, weights, num_images, order=None):
         edge_i, edge_j = np.asarray(edge_i, np.int64), np.asarray(edge_j, np.int64)
         weights = np.asarray(weights, np.float64)
         n = num_images
+        order = edge_order(edge_i, edge_j, n) if order is None else order
         total = np.bincount(edge_i, weights, n) + np.bincount(edge_j, weights, n)
         self.root = int(np.argmax(total))
         # csgraph drops zero entries, so a maximum tree over w is a minimum tree over 2 - w > 0.
-        cost = scipy.sparse.csr_matrix((2.0 - np.clip(weights, 0.0, 1.0), (edge_i, edge_j)),
-                                       (n, n))
+        # The CSR arrays directly (csr_matrix's COO conversion was a third of the tree's time).
+        cost = scipy.sparse.csr_matrix(
+            (2.0 - np.clip(weights[order.by_rows], 0.0, 1.0), edge_j[order.by_rows],
+             order.row_start), (n, n))
         tree = scipy.sparse.csgraph.minimum_spanning_tree(cost)
         _, pred = scipy.sparse.csgraph.breadth_first_order(tree, self.root, directed=False)
         if np.sum(pred < 0) > 1:  # a forest: each other component gets its own root
@@ -86,10 +117,9 @@ class SpanningTree:
         is_root = pred < 0
         self.parent = np.where(is_root, vertices, pred).astype(np.int32)
         # Each vertex's edge to its parent, by the sorted keys of the (unique) camera pairs.
-        key = np.minimum(edge_i, edge_j) * n + np.maximum(edge_i, edge_j)
-        order = np.argsort(key)
         wanted = np.minimum(vertices, self.parent) * n + np.maximum(vertices, self.parent)
-        found = order[np.minimum(np.searchsorted(key, wanted, sorter=order), key.size - 1)]
+        found = order.by_pair[np.minimum(np.searchsorted(order.pair_keys, wanted),
+                                         edge_i.size - 1)]
         self.parent_edge = np.where(is_root, -1, found).astype(np.int32)
         self.flip = ~is_root & (edge_i[np.maximum(self.parent_edge, 0)] == vertices)
         if np.all(weights > 0):  # the tree spans the edges of positive weight
@@ -378,10 +408,12 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     if robust_start:
         scores, num_triangles = robust.cycle_consistency(rel, host_i, host_j, num_images,
                                                          options.robust_alpha_deg)
-    band = laplacian.band_order(host_i, host_j, num_images)  # while the scores compute
+    # While the scores compute: the band and the tree's sorts.
+    band = laplacian.band_order(host_i, host_j, num_images)
+    order = edge_order(host_i, host_j, num_images)
     if robust_start:
         tree_weights = robust.tree_weights(tree_weights, scores)
-    tree = SpanningTree(host_i, host_j, tree_weights, num_images)
+    tree = SpanningTree(host_i, host_j, tree_weights, num_images, order)
     if cg_tol is None:
         cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
     graduated = options.resolved_schedule(True) == "graduated"
