@@ -77,6 +77,9 @@ SCENARIOS = {
     "repeated": (2.0, 0.05, 0.0, 0.2),
 }
 LARGE_SCENARIOS = ("random10", "random30")  # the default scenarios above 1000 cameras
+# Alternating calls of `paired_speed`, at least: the per-round ratios scatter on a shared
+# machine (20 rounds take ~8 s at N = 1000).
+PAIRED_ROUNDS = 20
 # Real view graphs (`view_graph.REAL_GRAPHS`): one graph each, sizes their own.
 REAL_SCENARIOS = ("7scenes", "hololens")
 # The turn of the repeated-structure outliers: the other side of a symmetric building.
@@ -587,7 +590,7 @@ def main():
     for scenario, (ours, _) in pycolmap_pairs(rows).items():
         paired[scenario] = common.run_worker(__file__, "paired", [
             f"--worker-n={ours['n']}", "--worker-epc=10",  # the E/N pycolmap_pairs compares
-            f"--worker-scenario={scenario}", f"--repeats={max(args.repeats, 5)}",
+            f"--worker-scenario={scenario}", f"--repeats={max(args.repeats, PAIRED_ROUNDS)}",
             f"--seed={args.seed}", f"--real-cache={cache.name}"])
     cache.cleanup()
     for line in checks(rows) + pycolmap_checks(rows, paired):
