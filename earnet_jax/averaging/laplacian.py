@@ -41,6 +41,11 @@ BAND_MIN_CAMERAS = 256
 BAND_MIN_ROWS = 32
 BAND_MAX_ROWS = 128
 BAND_MIN_BLOCKS = 5
+# Blocks per iteration of the banded factorisation's and substitutions' scans: a loop
+# iteration costs as much as a block's small LAPACK calls on CPU (unrolled 8, one solve
+# on the HoloLens graph of `benchmarks/averaging.py`, 8 blocks, is 1.3x faster), and
+# the compiled loop stays 8 blocks long for chains of any length.
+BAND_UNROLL = 8
 
 
 @jax.tree_util.register_dataclass
@@ -136,7 +141,7 @@ def _band_cholesky(diagonal, sub):
 
     b = diagonal.shape[-1]
     _, (factors, coupling) = jax.lax.scan(step, jnp.eye(b, dtype=diagonal.dtype),
-                                          (diagonal, sub))
+                                          (diagonal, sub), unroll=BAND_UNROLL)
     return factors, coupling
 
 
@@ -154,9 +159,10 @@ def _band_substitute(factors, coupling, rhs):
         return x, x
 
     zero = jnp.zeros(rhs.shape[1:], rhs.dtype)
-    _, y = jax.lax.scan(forward, zero, (factors, coupling, rhs))
+    _, y = jax.lax.scan(forward, zero, (factors, coupling, rhs), unroll=BAND_UNROLL)
     following = jnp.concatenate([coupling[1:], jnp.zeros_like(coupling[:1])])
-    _, x = jax.lax.scan(backward, zero, (factors, following, y), reverse=True)
+    _, x = jax.lax.scan(backward, zero, (factors, following, y), reverse=True,
+                        unroll=BAND_UNROLL)
     return x
 
 
