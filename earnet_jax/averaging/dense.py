@@ -191,7 +191,7 @@ def cycle_tree_weights(rel_rotations, weights, alpha_deg):
     a, b, c = np.array(list(itertools.combinations(range(n), 3)), np.int32).reshape(-1, 3).T
     slots = np.stack([index[a, b], index[a, c], index[b, c]], 1)  # u < v < w: all i -> j
     scores = robust.cycle_scores(rel_rotations, np.arange(num_pairs), slots,
-                                 np.zeros(num_pairs, bool), np.ones(len(a), bool),
+                                 np.zeros(num_pairs, bool), len(a),
                                  math.radians(robust.CYCLE_SCALE * alpha_deg))
     return weights * (1.0 + jax.lax.stop_gradient(scores))
 

@@ -113,10 +113,11 @@ def triangles(edge_i, edge_j, num_images, max_out_degree=MAX_OUT_DEGREE):
     return Triangles(order.astype(np.int32), slots, reversed_)
 
 
-def cycle_scores(rel_rotations, order, slots, reversed_, valid, scale):
+def cycle_scores(rel_rotations, order, slots, reversed_, count, scale):
     """Per-edge sums `[E]` of the cycle kernel `exp(-theta^2 / (2 scale^2))` over the
-    triangles (order, slots, reversed as Triangles; only slots rows where valid
-    `[T]`); rel_rotations `[E, 3, 3]`, scale in radians. Jittable, vmappable."""
+    triangles (order, slots, reversed as Triangles; only the first `count` rows of
+    slots, the rest padding); rel_rotations `[E, 3, 3]`, scale in radians. Jittable,
+    vmappable."""
     rel = rel_rotations[order]
     rel = jnp.where(reversed_[:, None, None], jnp.swapaxes(rel, -1, -2), rel)  # tail -> head
     # Slots p < q of one row first: in the sorted order these gathers are nearly local.
@@ -126,7 +127,8 @@ def cycle_scores(rel_rotations, order, slots, reversed_, valid, scale):
     trace = sum(r_uw[:, a, b] * r_vw[:, a, c] * r_uv[:, c, b]
                 for a in range(3) for b in range(3) for c in range(3))
     cos = jnp.clip(0.5 * (trace - 1.0), -1.0, 1.0)
-    kernel = jnp.where(valid, jnp.exp(-0.5 * (jnp.arccos(cos) / scale) ** 2), 0.0)
+    kernel = jnp.where(jnp.arange(slots.shape[0]) < count,
+                       jnp.exp(-0.5 * (jnp.arccos(cos) / scale) ** 2), 0.0)
     by_position = jax.ops.segment_sum(jnp.repeat(kernel, 3), slots.reshape(-1), order.shape[0])
     return jnp.zeros_like(by_position).at[order].set(by_position)
 
@@ -146,9 +148,10 @@ def cycle_consistency(rel_rotations, edge_i, edge_j, num_images, alpha_deg):
         return np.zeros(np.size(edge_i), np.float32), 0
     step = 1 << max(7, count.bit_length() - 3)
     size = -(-count // step) * step
-    scores = _jit_cycle_scores(jnp.asarray(rel_rotations), tri.order,
-                               np.pad(tri.slots, ((0, size - count), (0, 0))), tri.reversed,
-                               np.arange(size) < count, math.radians(CYCLE_SCALE * alpha_deg))
+    slots = np.zeros((size, 3), np.int32)
+    slots[:count] = tri.slots
+    scores = _jit_cycle_scores(jnp.asarray(rel_rotations), tri.order, slots, tri.reversed,
+                               count, math.radians(CYCLE_SCALE * alpha_deg))
     return scores, count
 
 
