@@ -1,8 +1,10 @@
 """Shared pytest setup.
 
 Grain workers read absl flags, so flags are parsed before any test runs. The tests run
-with the XLA flag that train.py sets on CPU hosts (`cpu.process.apply_xla_flags`), set
-here before JAX computes anything; test subprocesses inherit it.
+with the XLA flag that train.py sets on CPU hosts (`cpu.process.apply_xla_flags`) and with
+XLA's cheapest CPU backend optimisation (the tests are compile-bound: the default run took
+11 min instead of 14 with it; results move by rounding only), both set here before JAX
+computes anything; test subprocesses inherit them.
 """
 
 import os
@@ -17,6 +19,9 @@ from earnet_jax.cpu import process
 
 flags.FLAGS(sys.argv[:1], known_only=True)
 process.apply_xla_flags()
+CHEAP_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+if CHEAP_COMPILE_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CHEAP_COMPILE_FLAG}".strip()
 
 SHARED_DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 SEVEN_SCENES = SHARED_DATA / "7scenes-sample"
@@ -47,15 +52,13 @@ def tiny_dataset_root(tmp_path_factory):
 def subprocess_env(tmp_path_factory):
     """Environment of test subprocesses: the checkout on PYTHONPATH (scripts under tests/
     load configs, which import their base from `configs`), a shared persistent
-    compilation cache, and XLA's cheapest CPU backend optimisation (compiling dominates
-    tiny runs; every run that a test compares uses the same flags)."""
+    compilation cache, and this process's XLA flags (the cheap compile above: every run
+    that a test compares uses the same flags)."""
     paths = (str(TINY_CONFIG.parents[1]), os.environ.get("PYTHONPATH"))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in paths if p),
                JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
-                          + " --xla_backend_optimization_level=0").strip())
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     env.pop("JAX_NUM_CPU_DEVICES", None)
     return env
 
