@@ -417,7 +417,7 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
     if cg_tol is None:
         cg_tol = ROBUST_CG_TOL if robust_start else CG_TOL
     graduated = options.resolved_schedule(True) == "graduated"
-    rot, finite, l1_steps, l1_cg, robust_steps, cao_cg = _solve_from_tree(
+    rot, finite, counts = _solve_from_tree(
         tree.parent, tree.parent_edge, tree.flip, host_i, host_j, rel, weights, cg_tol, band,
         options=options, num_images=num_images, cg_maxiter=cg_maxiter,
         robust_start=robust_start, graduated=graduated)
@@ -425,15 +425,14 @@ def sparse_cara(edge_i, edge_j, rel_rotations, confidences, num_images, options=
         rot, more, cg = _residual_filter(jnp.asarray(host_i), jnp.asarray(host_j), rel,
                                          jnp.asarray(weights), rot, cg_tol, options, num_images,
                                          cg_maxiter, band)
-        robust_steps, cao_cg = robust_steps + more, cao_cg + cg
+        counts = counts + jnp.asarray([0, 0, cg, more], jnp.int32)
         rot, still_finite = _jit_finite_or_identity(rot)
         finite = finite & still_finite
     # A forest's components are not tied together: not ok (a host bool, not an eager op).
     result = AveragingResult(rot, finite if tree.connected else jnp.asarray(False))
     if not return_info:
         return result
-    counts = jax.device_get((l1_steps, l1_cg, cao_cg, robust_steps))  # one transfer
-    return result, SolveInfo(num_triangles, *(int(c) for c in counts))
+    return result, SolveInfo(num_triangles, *(int(c) for c in np.asarray(counts)))
 
 
 _jit_finite_or_identity = jax.jit(finite_or_identity)
@@ -447,8 +446,9 @@ def _solve_from_tree(parent, parent_edge, flip, edge_i, edge_j, rel, weights, cg
     dispatches of separate calls cost as much as a step on the real graphs of
     `benchmarks/averaging.py`): the tree's rotations, the L1 steps where robust_start,
     then the "graduated" robust steps (`robust_stage`, without the residual filter) or
-    the T steps. Returns `(rotations (identities where not finite), finite, L1 steps,
-    their CG iterations, robust steps, their CG iterations)`."""
+    the T steps. Returns `(rotations (identities where not finite), finite, counts)`,
+    counts `[4]` int32: L1 steps, their CG iterations, the robust steps' CG iterations,
+    robust steps (SolveInfo's order: one transfer)."""
     rotations = _tree_start(parent, parent_edge, flip, rel)
     l1_steps = l1_cg = jnp.zeros((), jnp.int32)
     if robust_start:
@@ -463,7 +463,7 @@ def _solve_from_tree(parent, parent_edge, flip, edge_i, edge_j, rel, weights, cg
         rotations, cg = _sparse_cao(edge_i, edge_j, rel, weights, rotations, cg_tol, options,
                                     num_images=num_images, cg_maxiter=cg_maxiter, band=band)
         steps = jnp.asarray(options.num_iterations, jnp.int32)
-    return (*finite_or_identity(rotations), l1_steps, l1_cg, steps, cg)
+    return (*finite_or_identity(rotations), jnp.stack([l1_steps, l1_cg, cg, steps]))
 
 
 def graduated_steps(edge_i, edge_j, rel, weights, rotations, alpha_start_deg, cg_tol, options,
