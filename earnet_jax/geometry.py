@@ -51,7 +51,7 @@ _ATAN_COEFFICIENTS = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.
 
 def upper_atan2(y, x):
     """`atan2(y, x)` in [0, pi] for y >= 0 (`[...]` each; NaN propagates), as
-    elementwise arithmetic: XLA:CPU's atan2 is a scalar libm call, 30x the cost of
+    elementwise arithmetic: XLA:CPU's atan2 is a scalar libm call, ~35x the cost of
     this fused polynomial, and the averagers' residuals (`log_so3`) take two per
     edge (`benchmarks/averaging.py`). Relative error 2e-7, as float32's atan2."""
     ay, ax = jnp.abs(y), jnp.abs(x)

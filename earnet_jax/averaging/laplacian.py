@@ -71,14 +71,9 @@ def band_order(edge_i, edge_j, num_images):
     n = num_images
     if edge_i.size == 0 or n <= BAND_MIN_CAMERAS:
         return None
-    rows = np.concatenate([edge_i, edge_j]).astype(np.int64)
-    cols = np.concatenate([edge_j, edge_i]).astype(np.int64)
-    # The CSR arrays directly (columns sorted within rows, as csr_matrix's COO conversion
-    # sorts them, at a fifth of its time here).
-    by_rows = np.argsort(rows * n + cols)
-    row_start = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
-    adjacency = scipy.sparse.csr_matrix((np.ones(rows.size, np.int8), cols[by_rows], row_start),
-                                        (n, n))
+    both = np.concatenate([edge_i, edge_j])
+    adjacency = scipy.sparse.csr_matrix(
+        (np.ones(both.size, np.int8), (both, np.concatenate([edge_j, edge_i]))), (n, n))
     order = scipy.sparse.csgraph.reverse_cuthill_mckee(adjacency, symmetric_mode=True)
     position = np.empty(n, np.int32)
     position[order] = np.arange(n, dtype=np.int32)

@@ -89,8 +89,9 @@ def triangles(edge_i, edge_j, num_images, max_out_degree=MAX_OUT_DEGREE):
     # Wedge (p, q): slots p < q of one row, both within the row's first max_out_degree.
     later = np.where(slot < max_out_degree, np.maximum(row_len - slot - 1, 0), 0)
     ends = np.cumsum(later)
+    table = None  # position + 1 of each (tail, head); 0: no edge
     if n * n <= _TABLE_MAX_ENTRIES:
-        table = np.zeros(n * n, np.int32)  # position + 1 of each (tail, head); 0: no edge
+        table = np.zeros(n * n, np.int32)
         table[key] = np.arange(1, num_edges + 1, dtype=np.int32)
     found = []
     p0 = 0
@@ -101,7 +102,7 @@ def triangles(edge_i, edge_j, num_images, max_out_degree=MAX_OUT_DEGREE):
         p = np.repeat(np.arange(p0, p1), counts)
         q = p + 1 + np.arange(p.size) - np.repeat(np.cumsum(counts) - counts, counts)
         closing = head[p] * n + head[q]
-        if n * n <= _TABLE_MAX_ENTRIES:
+        if table is not None:
             pos = table[closing] - 1
             hit = np.flatnonzero(pos >= 0)
         else:
